@@ -1,0 +1,42 @@
+"""sfftac-jax: a differentiable simulator of SFFTAC and NSFTSMC for robot manipulators.
+
+float64 is switched on at import: the paper's boundary layers (varpi = 1e-3) and the 1e-6 rad
+accuracy target are below what float32 resolves.
+"""
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+from .closed_loop import ClosedLoop, paper_closed_loop  # noqa: E402
+from .controllers import NSFTSMC, SFFTAC, AbstractController  # noqa: E402
+from .disturbance import PaperDisturbance  # noqa: E402
+from .gains import NSFTSMCParams, SFFTACGains, GainsError, load_gains  # noqa: E402
+from .plant import AbstractManipulator, TwoLinkArm  # noqa: E402
+from .reference import PaperReference  # noqa: E402
+from .simulate import ACCURATE, FAST, SolverConfig, Trajectory, simulate  # noqa: E402
+
+PAPER_CASES = {1: (1.0, 0.5, 0.0, 0.0), 2: (0.8, 0.8, 0.0, 0.0)}
+"""The paper's initial states [q1, q2, qd1, qd2] (Section IV)."""
+
+__all__ = [
+    "ACCURATE",
+    "FAST",
+    "PAPER_CASES",
+    "AbstractController",
+    "AbstractManipulator",
+    "ClosedLoop",
+    "GainsError",
+    "NSFTSMC",
+    "NSFTSMCParams",
+    "PaperDisturbance",
+    "PaperReference",
+    "SFFTAC",
+    "SFFTACGains",
+    "SolverConfig",
+    "Trajectory",
+    "TwoLinkArm",
+    "load_gains",
+    "paper_closed_loop",
+    "simulate",
+]

@@ -1,0 +1,1 @@
+"""One module per `python -m sfftac_jax` subcommand."""

@@ -1,0 +1,82 @@
+"""`simulate`: one rollout of the paper's example, written as trajectory.npz and summary.json."""
+
+import argparse
+
+import jax.numpy as jnp
+import numpy as np
+
+from .. import PAPER_CASES
+from ..cli import RolloutError, UsageError, positive_float
+from ..closed_loop import paper_closed_loop
+from ..gains import SFFTACGains, gains_to_dict, load_gains
+from ..io import prepare_out_dir, write_json, write_npz
+from ..metrics import TOL, summarize
+from ..simulate import ACCURATE, FAST, SAVE_DT, Trajectory, save_grid, simulate
+
+SOLVERS = {"accurate": ACCURATE, "fast": FAST}
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser(
+        "simulate",
+        help="one rollout: trajectory.npz and summary.json",
+        description=(
+            "Simulate one of the paper's initial-state cases. Writes DIR/trajectory.npz (t (N,); q, qd, "
+            "q_ref, u, v, z1, z2, eta (N, 2); theta_hat (N,); every 0.01 s) and DIR/summary.json "
+            "(settling time at 0.01 rad, ISE, steady-state error, peak |u|; see README)."
+        ),
+    )
+    p.add_argument("--case", type=int, choices=sorted(PAPER_CASES), required=True, help="paper initial state")
+    p.add_argument("--controller", choices=("sfftac", "nsftsmc"), required=True)
+    p.add_argument("--gains", metavar="FILE.json", help="gains JSON (DESIGN.md format); default: the paper's")
+    p.add_argument("--t1", type=positive_float, default=10.0, help="horizon [s], a multiple of 0.01 (default 10)")
+    p.add_argument("--no-disturbance", action="store_true", help="switch the paper's d(t) off")
+    p.add_argument("--solver", choices=sorted(SOLVERS), default="accurate", help="default: accurate (adaptive Tsit5)")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder (created if missing)")
+    p.set_defaults(run=run)
+
+
+def load_gains_arg(path: str | None) -> SFFTACGains:
+    return SFFTACGains() if path is None else load_gains(path)
+
+
+def check_horizon(t1: float) -> None:
+    try:
+        save_grid(t1, SAVE_DT)
+    except ValueError as e:
+        raise UsageError(f"--t1: {e}") from None
+
+
+def check_success(traj: Trajectory, what: str) -> None:
+    """Raise RolloutError if the solve failed or went non-finite, naming the time reached."""
+    if not bool(traj.success):
+        reached = float(traj.t_reached)
+        raise RolloutError(
+            f"{what}: the solve failed or went non-finite; values are finite only up to t = {reached:g} s"
+            if np.isfinite(reached)
+            else f"{what}: the solve failed or went non-finite at t = 0"
+        )
+
+
+def run(args: argparse.Namespace) -> int:
+    gains = load_gains_arg(args.gains)
+    check_horizon(args.t1)
+    out = prepare_out_dir(args.out)
+    loop = paper_closed_loop(args.controller, gains, disturbance=not args.no_disturbance)
+    traj = simulate(loop, jnp.array(PAPER_CASES[args.case]), args.t1, solver=SOLVERS[args.solver])
+    check_success(traj, f"case {args.case}, {args.controller}")
+
+    summary = {
+        "case": args.case,
+        "controller": args.controller,
+        "t1": args.t1,
+        "disturbance": not args.no_disturbance,
+        "solver": args.solver,
+        "num_steps": int(traj.num_steps),
+        **summarize(traj, TOL),
+        "gains": gains_to_dict(gains),
+    }
+    write_npz(out / "trajectory.npz", **{k: np.asarray(v) for k, v in traj.arrays().items()})
+    write_json(out / "summary.json", summary)
+    print(f"wrote {out / 'trajectory.npz'} and {out / 'summary.json'}")
+    return 0

@@ -1,0 +1,18 @@
+"""The external disturbance d(t) of Section IV."""
+
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+
+class PaperDisturbance(eqx.Module):
+    """d1 = 0.5 sin(200 pi t) + 2 sin t, d2 = 0.5 sin(200 pi t) + cos 2t [N m], times `scale`.
+
+    `scale = 0` switches it off without changing the compiled program's shape.
+    """
+
+    scale: float = 1.0
+
+    def __call__(self, t: Float[Array, ""]) -> Float[Array, " 2"]:
+        hf = 0.5 * jnp.sin(200.0 * jnp.pi * t)
+        return self.scale * jnp.array([hf + 2.0 * jnp.sin(t), hf + jnp.cos(2.0 * t)])

@@ -1,0 +1,165 @@
+"""One rollout: (closed loop, initial state, horizon) -> Trajectory, through diffrax.diffeqsolve.
+
+`simulate` is jit-compiled, differentiable with respect to every array leaf of the closed loop
+(gains, plant parameters) and the initial state, and vmap-able over both.
+"""
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int
+
+from .closed_loop import ClosedLoop, initial_state
+
+SAVE_DT = 0.01
+"""The saved grid [s] on which every metric is defined (DESIGN.md)."""
+
+
+class RK4(diffrax.AbstractERK):
+    """Classical fourth-order Runge-Kutta, for fixed steps (diffrax ships no RK4).
+
+    It has no embedded error estimate, so it must be used with a constant step size.
+    """
+
+    tableau = diffrax.ButcherTableau(
+        a_lower=(np.array([0.5]), np.array([0.0, 0.5]), np.array([0.0, 0.0, 1.0])),
+        b_sol=np.array([1 / 6, 1 / 3, 1 / 3, 1 / 6]),
+        b_error=np.zeros(4),
+        c=np.array([0.5, 0.5, 1.0]),
+    )
+    interpolation_cls = diffrax.ThirdOrderHermitePolynomialInterpolation.from_k
+
+    def order(self, terms):
+        return 4
+
+
+class SolverConfig(eqx.Module):
+    """How to integrate: a diffrax solver and either tolerances (adaptive) or a step (fixed).
+
+    `dt` is the constant step when `rtol` is None, and the first trial step otherwise.
+    """
+
+    solver: diffrax.AbstractSolver = eqx.field(static=True)
+    rtol: float | None = eqx.field(static=True, default=None)
+    atol: float | None = eqx.field(static=True, default=None)
+    dt: float = eqx.field(static=True, default=1e-3)
+    max_steps: int = eqx.field(static=True, default=500_000)
+    adjoint: diffrax.AbstractAdjoint = eqx.field(static=True, default=diffrax.RecursiveCheckpointAdjoint())
+
+    @property
+    def adaptive(self) -> bool:
+        return self.rtol is not None
+
+    def stepsize_controller(self) -> diffrax.AbstractStepSizeController:
+        if self.adaptive:
+            return diffrax.PIDController(rtol=self.rtol, atol=self.atol)
+        return diffrax.ConstantStepSize()
+
+
+# Chosen from benchmarks/accuracy.py: see benchmarks/RESULTS.md ("Accuracy against cost").
+ACCURATE = SolverConfig(solver=diffrax.Tsit5(), rtol=1e-8, atol=1e-8, dt=1e-4)
+FAST = SolverConfig(solver=RK4(), dt=2e-4, max_steps=100_000)
+
+
+class Trajectory(eqx.Module):
+    """A rollout saved on the grid t = 0, save_dt, ..., t1 (N points).
+
+    t (N,) [s]; q, qd, q_ref (N, n) [rad, rad/s]; u (N, n) applied torque [N m]; v (N, n)
+    commanded torque; z1 = q - q_ref (N, n); z2 (N, n) (NSFTSMC: the sliding variable S);
+    eta (N, n); theta_hat (N,). `success` is False if the solver failed or any saved value is
+    non-finite; `t_reached` is the last saved time with every value finite; `num_steps` counts
+    accepted solver steps.
+    """
+
+    t: Float[Array, " N"]
+    q: Float[Array, "N n"]
+    qd: Float[Array, "N n"]
+    q_ref: Float[Array, "N n"]
+    u: Float[Array, "N n"]
+    v: Float[Array, "N n"]
+    z1: Float[Array, "N n"]
+    z2: Float[Array, "N n"]
+    eta: Float[Array, "N n"]
+    theta_hat: Float[Array, " N"]
+    success: Bool[Array, ""]
+    t_reached: Float[Array, ""]
+    num_steps: Int[Array, ""]
+
+    def arrays(self) -> dict[str, Array]:
+        """The saved signals by name (the fields of trajectory.npz)."""
+        return {k: getattr(self, k) for k in SIGNAL_KEYS}
+
+
+SIGNAL_KEYS = ("t", "q", "qd", "q_ref", "u", "v", "z1", "z2", "eta", "theta_hat")
+
+
+def save_grid(t1: float, save_dt: float = SAVE_DT) -> np.ndarray:
+    """0, save_dt, ..., t1; t1 must be a positive multiple of save_dt."""
+    n = int(round(t1 / save_dt))
+    if n < 1 or abs(n * save_dt - t1) > 1e-9 * max(1.0, t1):
+        raise ValueError(f"t1 = {t1} must be a positive multiple of the save step {save_dt}")
+    return np.arange(n + 1) * save_dt
+
+
+def _vector_field(t, x, loop: ClosedLoop):
+    return loop.vector_field(t, x)
+
+
+def _save_signals(t, x, loop: ClosedLoop):
+    return loop.signals(t, x)
+
+
+def _as_arrays(tree):
+    """Python scalars in a Module become float64 arrays, so jit traces them instead of baking
+    them in (one compile serves every gain value) and grad can see them."""
+    return jax.tree.map(lambda a: jnp.asarray(a, dtype=jnp.float64) if isinstance(a, (int, float)) else a, tree)
+
+
+def simulate(
+    loop: ClosedLoop,
+    x0: Float[Array, " 2n"],
+    t1: float = 10.0,
+    *,
+    solver: SolverConfig = ACCURATE,
+    save_dt: float = SAVE_DT,
+) -> Trajectory:
+    """Integrate `loop` from x0 = [q(0), qd(0)] (theta_hat(0) = eta(0) = 0) over [0, t1].
+
+    Never raises on a failed or diverging solve: check `Trajectory.success` (the CLI does).
+    """
+    ts = save_grid(t1, save_dt)
+    return _simulate(_as_arrays(loop), jnp.asarray(x0, dtype=jnp.float64), ts, solver)
+
+
+@eqx.filter_jit
+def _simulate(loop: ClosedLoop, x0, ts: np.ndarray, solver: SolverConfig) -> Trajectory:
+    ts = jnp.asarray(ts)
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(_vector_field),
+        solver.solver,
+        t0=0.0,
+        t1=ts[-1],
+        dt0=solver.dt,
+        y0=initial_state(x0),
+        args=loop,
+        saveat=diffrax.SaveAt(ts=ts, fn=_save_signals),
+        stepsize_controller=solver.stepsize_controller(),
+        max_steps=solver.max_steps,
+        adjoint=solver.adjoint,
+        throw=False,
+    )
+    ys = sol.ys
+    row_finite = jnp.all(
+        jnp.stack([jnp.all(jnp.isfinite(a.reshape(a.shape[0], -1)), axis=1) for a in jax.tree.leaves(ys)]), axis=0
+    )
+    success = (sol.result == diffrax.RESULTS.successful) & jnp.all(row_finite)
+    t_reached = jnp.max(jnp.where(jnp.cumprod(row_finite).astype(bool), ts, -jnp.inf))
+    return Trajectory(
+        t=ts,
+        **ys,
+        success=success,
+        t_reached=t_reached,
+        num_steps=sol.stats["num_accepted_steps"],
+    )
