@@ -11,7 +11,7 @@ jax.config.update("jax_enable_x64", True)
 from .closed_loop import ClosedLoop, paper_closed_loop  # noqa: E402
 from .controllers import NSFTSMC, SFFTAC, AbstractController  # noqa: E402
 from .disturbance import PaperDisturbance  # noqa: E402
-from .gains import NSFTSMCParams, SFFTACGains, GainsError, load_gains  # noqa: E402
+from .gains import GainsError, NSFTSMCParams, SFFTACGains, load_gains  # noqa: E402
 from .plant import AbstractManipulator, TwoLinkArm  # noqa: E402
 from .reference import PaperReference  # noqa: E402
 from .simulate import ACCURATE, FAST, SolverConfig, Trajectory, simulate  # noqa: E402

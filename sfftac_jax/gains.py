@@ -12,7 +12,7 @@ from dataclasses import fields
 
 import equinox as eqx
 import jax.numpy as jnp
-from jaxtyping import Array, ArrayLike
+from jaxtyping import ArrayLike
 
 
 class GainsError(ValueError):

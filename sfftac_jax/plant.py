@@ -22,12 +22,21 @@ class AbstractManipulator(eqx.Module):
     def gravity(self, q: Float[Array, " n"]) -> Float[Array, " n"]:
         """G(q): (n,) gravity torques [N m]."""
 
+    def solve_mass(self, M: Float[Array, "n n"], b: Float[Array, " n"]) -> Float[Array, " n"]:
+        """M^-1 b for a mass matrix M of this arm. Subclasses may override with a closed form
+        (a batched LAPACK call per 2x2 system dominates a vmapped rollout on a CPU)."""
+        return jnp.linalg.solve(M, b)
+
+    def min_mass_eigenvalue(self, M: Float[Array, "n n"]) -> Float[Array, ""]:
+        """lambda_min(M), so that ||M^-1||_2 = 1 / lambda_min(M) for the SPD M."""
+        return jnp.linalg.eigvalsh(M)[0]
+
     def forward_dynamics(
         self, q: Float[Array, " n"], qd: Float[Array, " n"], tau: Float[Array, " n"]
     ) -> Float[Array, " n"]:
         """qdd = M(q)^-1 (tau - C(q, qd) qd - G(q)), (n,) [rad/s^2]."""
         rhs = tau - self.coriolis(q, qd) @ qd - self.gravity(q)
-        return jnp.linalg.solve(self.mass_matrix(q), rhs)
+        return self.solve_mass(self.mass_matrix(q), rhs)
 
 
 class TwoLinkArm(AbstractManipulator):
@@ -64,6 +73,16 @@ class TwoLinkArm(AbstractManipulator):
         g2 = self.m2 * self.l2 * self.g * jnp.cos(q[0] + q[1])
         g1 = (self.m1 + self.m2) * self.l1 * self.g * jnp.cos(q[0]) + g2
         return jnp.array([g1, g2])
+
+    def solve_mass(self, M, b):
+        # Cramer's rule for the 2x2 system.
+        det = M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]
+        return jnp.array([M[1, 1] * b[0] - M[0, 1] * b[1], M[0, 0] * b[1] - M[1, 0] * b[0]]) / det
+
+    def min_mass_eigenvalue(self, M):
+        # Smaller root of the characteristic polynomial of the symmetric 2x2 M.
+        half_tr = 0.5 * (M[0, 0] + M[1, 1])
+        return half_tr - jnp.sqrt((0.5 * (M[0, 0] - M[1, 1])) ** 2 + M[0, 1] ** 2)
 
     def potential_energy(self, q: Float[Array, " n"]) -> Float[Array, ""]:
         """P(q) with G = dP/dq, for the energy-conservation check."""

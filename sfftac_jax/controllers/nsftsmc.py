@@ -13,7 +13,8 @@ from .base import AbstractController, ControlOutput
 
 
 class NSFTSMC(AbstractController):
-    """tau = -M0 [zeta2 S + (rho + zeta1) S / (||S|| + delta) + F + Gamma2^-1 (1 + Gamma1 |e|^(Gamma1-1)) sig^(2-Gamma2)(ed)]."""
+    """tau = -M0 [zeta2 S + (rho + zeta1) S / (||S|| + delta) + F
+    + Gamma2^-1 (1 + Gamma1 |e|^(Gamma1 - 1)) sig^(2 - Gamma2)(ed)], eq. (58)."""
 
     params: NSFTSMCParams
     nominal: AbstractManipulator
@@ -30,9 +31,9 @@ class NSFTSMC(AbstractController):
         S = e + sig(e, p.Gamma1) + sig(ed, p.Gamma2)
 
         M0 = self.nominal.mass_matrix(q)
-        F = -jnp.linalg.solve(M0, self.nominal.coriolis(q, qd) @ qd + self.nominal.gravity(q)) - qdd_d
+        F = -self.nominal.solve_mass(M0, self.nominal.coriolis(q, qd) @ qd + self.nominal.gravity(q)) - qdd_d
         # ||M0^-1||_2 = 1 / lambda_min(M0) for a symmetric positive definite M0.
-        rho = (p.b0 + p.b1 * jnp.linalg.norm(q) + p.b2 * jnp.sum(qd**2)) / jnp.linalg.eigvalsh(M0)[0]
+        rho = (p.b0 + p.b1 * jnp.linalg.norm(q) + p.b2 * jnp.sum(qd**2)) / self.nominal.min_mass_eigenvalue(M0)
         reaching = (
             p.zeta2 * S
             + (rho + p.zeta1) * S / (jnp.linalg.norm(S) + p.delta)

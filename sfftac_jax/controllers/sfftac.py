@@ -50,7 +50,7 @@ class SFFTAC(AbstractController):
         z2 = qd - alpha - qd_d - eta  # eq. (20)
 
         M0 = self.nominal.mass_matrix(q)
-        F = jnp.linalg.solve(M0, -self.nominal.coriolis(q, qd) @ qd - self.nominal.gravity(q)) - qdd_d
+        F = self.nominal.solve_mass(M0, -self.nominal.coriolis(q, qd) @ qd - self.nominal.gravity(q)) - qdd_d
         Phi = basis(g, jnp.concatenate([q, qd]))
         PhiPhi = Phi @ Phi
         vbar = (  # eq. (37); chi = PhiPhi I since every Phi_i is the same Phi(Z)
@@ -66,7 +66,7 @@ class SFFTAC(AbstractController):
 
         if saturation:
             g_v = g.u_max * jnp.tanh(v / g.u_max)  # eq. (3)
-            eta_dot = -eta + jnp.linalg.solve(M0, g_v - v)  # eq. (39)
+            eta_dot = -eta + self.nominal.solve_mass(M0, g_v - v)  # eq. (39)
         else:
             eta_dot = -eta
         theta_hat_dot = (  # eq. (38); sig keeps the power finite if a step leaves theta_hat < 0
