@@ -67,11 +67,13 @@ def rollouts(gains: SFFTACGains, t1: float) -> dict[tuple[str, int], Trajectory]
     solver = simulate_cmd.SOLVERS["accurate"]
     runs = list(itertools.product(CONTROLLERS, sorted(PAPER_CASES)))
     trajectories = {}
-    for controller, case in tqdm(runs, desc="reproduce", unit="rollout"):
-        loop = paper_closed_loop(controller, gains, disturbance=True, saturation=True)
-        traj = simulate(loop, jnp.array(PAPER_CASES[case]), t1, solver=solver, save_dt=FINE_DT)
-        check_success(traj, f"case {case}, {controller}")
-        trajectories[(controller, case)] = traj
+    # A context manager, so that a failed solve closes the bar before the error line is printed.
+    with tqdm(runs, desc="reproduce", unit="rollout") as bar:
+        for controller, case in bar:
+            loop = paper_closed_loop(controller, gains, disturbance=True, saturation=True)
+            traj = simulate(loop, jnp.array(PAPER_CASES[case]), t1, solver=solver, save_dt=FINE_DT)
+            check_success(traj, f"case {case}, {controller}")
+            trajectories[(controller, case)] = traj
     return trajectories
 
 
