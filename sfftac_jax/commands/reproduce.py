@@ -96,6 +96,7 @@ def rollout_row(traj: Trajectory, t1: float, u_max: float) -> dict:
     steady = t >= t[-1] - STEADY_WINDOW - 1e-9
     du = np.abs(np.diff(u, axis=0))
     row.update(
+        num_steps=int(traj.num_steps),
         err_at_claimed_settling=float(err[round(CLAIMED_SETTLING / FINE_DT)]) if t1 >= CLAIMED_SETTLING else None,
         peak_abs_v=np.max(np.abs(v), axis=0).tolist(),
         saturated_fraction=float(np.mean(np.any(np.abs(u) >= u_max * (1 - 1e-12), axis=1))),
