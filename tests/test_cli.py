@@ -190,3 +190,42 @@ def test_reproduce_writes_every_figure_and_the_comparison(simulated, tmp_path):
     for claim in report["claims"]:
         verdict = "holds" if claim["holds"] else "does not hold"
         assert f"({claim['id']}) {claim['claim']}: {verdict}." in md
+
+
+def synthetic_row(settle, sse, ise, tv, rate, peak_u=30.0, theta_range=1e-4):
+    """A comparison row with the fields the claims read (two joints)."""
+    return dict(
+        settling_time=settle, err_at_claimed_settling=0.01, steady_state_error=sse, ise=ise,
+        peak_abs_u=[peak_u, peak_u / 2], peak_abs_v=[2 * peak_u, peak_u], saturated_fraction=0.1,
+        total_variation_u=[tv, tv], max_abs_du_dt=[rate, rate / 2], max_abs_du_dt_steady=[rate / 10, rate / 20],
+        theta_hat_peak=2.0, theta_hat_final=0.5, theta_hat_range_steady=theta_range,
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    "sfftac, expected",
+    [
+        (dict(settle=1.9, spread=0.8, sse=1e-3, ise=0.5, tv=10.0, rate=100.0), [False, True, True, True]),
+        (dict(settle=2.4, sse=1e-3, ise=0.5, tv=10.0, rate=100.0), [True, True, True, True]),
+        (dict(settle=3.2, sse=1e-3, ise=0.5, tv=10.0, rate=100.0), [False, True, True, True]),
+        (dict(settle=math.inf, sse=1e-3, ise=0.5, tv=10.0, rate=100.0), [False, True, True, True]),
+        (dict(settle=2.4, sse=1e-1, ise=0.5, tv=10.0, rate=100.0), [True, False, True, True]),
+        (dict(settle=2.4, sse=1e-3, ise=5.0, tv=10.0, rate=100.0), [True, False, True, True]),
+        (dict(settle=2.4, sse=1e-3, ise=0.5, tv=99.0, rate=100.0), [True, True, False, True]),
+        (dict(settle=2.4, sse=1e-3, ise=0.5, tv=10.0, rate=1e4), [True, True, False, True]),
+        (dict(settle=2.4, sse=1e-3, ise=0.5, tv=10.0, rate=100.0, peak_u=31.0), [True, True, False, True]),
+        (dict(settle=2.4, sse=1e-3, ise=0.5, tv=10.0, rate=100.0, theta_range=0.1), [True, True, True, False]),
+    ],
+)
+def test_verdicts_follow_the_numbers(sfftac, expected):
+    from sfftac_jax.commands.reproduce import evaluate_claims
+
+    sfftac = dict(sfftac)
+    spread = sfftac.pop("spread", 0.4)  # case 2 settles this much later; "nearly the same" is <= 0.5 s
+    nsftsmc = dict(settle=2.2, sse=1e-2, ise=1.0, tv=50.0, rate=1e3)
+    rows = {}
+    for case in PAPER_CASES:
+        rows[("sfftac", case)] = synthetic_row(**sfftac)
+        rows[("nsftsmc", case)] = synthetic_row(**nsftsmc)
+    rows[("sfftac", 2)]["settling_time"] = sfftac["settle"] + spread
+    assert [c["holds"] for c in evaluate_claims(rows, U_MAX)] == expected

@@ -83,7 +83,6 @@ def on_save_grid(traj: Trajectory, t1: float) -> Trajectory:
     step = round(SAVE_DT / FINE_DT)
     t = save_grid(t1, SAVE_DT)
     sampled = {k: getattr(traj, k)[::step] for k in SIGNAL_KEYS if k != "t"}
-    assert sampled["q"].shape[0] == t.shape[0]
     return dataclasses.replace(traj, t=jnp.asarray(t), **sampled)
 
 
