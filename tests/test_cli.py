@@ -229,3 +229,42 @@ def test_verdicts_follow_the_numbers(sfftac, expected):
         rows[("nsftsmc", case)] = synthetic_row(**nsftsmc)
     rows[("sfftac", 2)]["settling_time"] = sfftac["settle"] + spread
     assert [c["holds"] for c in evaluate_claims(rows, U_MAX)] == expected
+
+
+def test_each_figure_plots_its_rollout_and_quantity():
+    from types import SimpleNamespace
+
+    from sfftac_jax.plots import PAPER_FIGURES, draw
+
+    t = np.linspace(0.0, 1.0, 11)
+
+    def fake(offset):
+        """Distinct values for every (rollout, signal, joint), so a mix-up shows."""
+        sig = {k: offset + j + np.column_stack([t, 2 * t]) for j, k in enumerate(("q", "q_ref", "z1", "z2", "u"))}
+        return SimpleNamespace(t=t, theta_hat=offset + 10 + t, **sig)
+
+    rollouts = {(c, k): fake(100 * i) for i, (c, k) in enumerate([("sfftac", 1), ("sfftac", 2), ("nsftsmc", 1),
+                                                                   ("nsftsmc", 2)])}  # fmt: skip
+    assert {spec.filename for spec in PAPER_FIGURES} == PAPER_FIGURE_FILES
+    for spec in PAPER_FIGURES:
+        number, what, case, controller = re.fullmatch(r"fig(\d+)_(\w+?)_case(\d)_(\w+)\.png", spec.filename).groups()
+        traj = rollouts[(controller, int(case))]
+        fig = draw(spec, traj, U_MAX)
+        ax = fig.axes[0]
+        assert ax.get_title().startswith(f"Fig. {int(number)}. "), ax.get_title()
+        assert f"(Case {case}, {controller.upper()})" in ax.get_title()
+        plotted = [line.get_ydata() for line in ax.get_lines()]
+        if what in ("q1", "q2"):
+            j = int(what[1]) - 1
+            expected = [traj.q[:, j], traj.q_ref[:, j]]
+        elif what == "theta_hat":
+            expected = [traj.theta_hat]
+        else:
+            expected = [getattr(traj, what)[:, 0], getattr(traj, what)[:, 1]]
+        for got, want in zip(plotted, expected, strict=False):
+            np.testing.assert_array_equal(got, want)
+        if what == "u":
+            limits = sorted(line.get_ydata()[0] for line in ax.get_lines()[2:])
+            assert limits == [-U_MAX, U_MAX]
+        else:
+            assert len(plotted) == len(expected)
