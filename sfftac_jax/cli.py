@@ -12,7 +12,7 @@ import sys
 from .gains import GainsError
 from .io import OutputError
 
-COMMANDS = ("simulate", "reproduce")
+COMMANDS = ("simulate", "reproduce", "montecarlo")
 """Submodules of sfftac_jax.commands, in --help order."""
 
 

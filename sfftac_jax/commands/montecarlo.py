@@ -1,0 +1,283 @@
+"""`montecarlo`: settling time, ISE and error envelopes over many initial states (docs/montecarlo.md)."""
+
+import argparse
+import math
+import sys
+
+import jax
+import numpy as np
+
+from ..bounds import bounds_summary
+from ..cli import UsageError, positive_float, positive_int
+from ..closed_loop import paper_closed_loop
+from ..gains import gains_to_dict
+from ..initial_states import Q_RANGE, QD_RANGE, sample_initial_states
+from ..io import prepare_out_dir, save_figure, write_json, write_npz
+from ..metrics import TOL
+from ..montecarlo import (
+    DEFAULT_CHUNK,
+    ENVELOPE_PERCENTILES,
+    batch_statistics,
+    error_envelope,
+    initial_error_norm,
+    run_rollouts,
+)
+from ..reference import PaperReference
+from ..simulate import SAVE_DT, save_grid
+from .simulate import SOLVERS, check_horizon, load_gains_arg
+
+CONTROLLERS = {"sfftac": ("sfftac",), "nsftsmc": ("nsftsmc",), "both": ("sfftac", "nsftsmc")}
+NPZ_FIELDS = ("settle_time", "ise", "final_error", "max_abs_u", "steady_state_error", "success", "t_reached")
+"""Per-rollout metrics stored in montecarlo.npz, each as `<controller>_<field>`."""
+DEFAULT_ZETA = 0.5
+
+
+def finite_float(text: str) -> float:
+    try:
+        x = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(x):
+        raise argparse.ArgumentTypeError(f"must be finite, got {text}")
+    return x
+
+
+def zeta_type(text: str) -> float:
+    x = finite_float(text)
+    if not 0.0 < x < 1.0:
+        raise argparse.ArgumentTypeError(f"zeta must lie in (0, 1), got {text}")
+    return x
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser(
+        "montecarlo",
+        help="settling time over many initial states: montecarlo.npz, summary.json, figures",
+        description=(
+            "Roll out SFFTAC and/or NSFTSMC from many initial states, sharded over every device "
+            "(every CPU core). Initial states: q(0) uniform in --q-range^2, qd(0) uniform in "
+            "--qd-range^2 (default [-pi, pi]^2 x [-1, 1]^2), or the rows [q1, q2, qd1, qd2] of --ics; "
+            "theta_hat(0) = eta(0) = 0. Writes DIR/montecarlo.npz, DIR/summary.json and "
+            "DIR/settle_vs_z1.png, DIR/settle_hist.png, DIR/err_envelope.png (docs/montecarlo.md)."
+        ),
+    )
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--n", type=positive_int, default=None, help="number of sampled initial states (default 4096)")
+    src.add_argument("--ics", metavar="FILE.npy", help="initial states: an (N, 4) array of rows [q1, q2, qd1, qd2]")
+    p.add_argument("--controller", choices=sorted(CONTROLLERS), default="both", help="default: both")
+    p.add_argument("--gains", metavar="FILE.json", help="SFFTAC gains JSON (DESIGN.md format); default: the paper's")
+    p.add_argument("--seed", type=int, default=0, help="PRNG seed of the sampled initial states (default 0)")
+    p.add_argument("--t1", type=positive_float, default=10.0, help="horizon [s], a multiple of 0.01 (default 10)")
+    p.add_argument("--tol", type=positive_float, default=TOL, help="settling band on max_i |z1_i| [rad] (default 0.01)")
+    p.add_argument("--q-range", nargs=2, type=finite_float, default=Q_RANGE, metavar=("LO", "HI"),
+                   help="range of each q_i(0) [rad] (default -pi pi)")
+    p.add_argument("--qd-range", nargs=2, type=finite_float, default=QD_RANGE, metavar=("LO", "HI"),
+                   help="range of each qd_i(0) [rad/s] (default -1 1)")
+    p.add_argument("--no-saturation", action="store_true", help="apply v unclipped (and drop the auxiliary system)")
+    p.add_argument("--no-disturbance", action="store_true", help="switch the paper's d(t) off")
+    p.add_argument("--solver", choices=sorted(SOLVERS), default="accurate",
+                   help="accurate: adaptive Tsit5 1e-8 (default; see docs/montecarlo.md); fast: RK4 dt=2e-4")
+    p.add_argument("--chunk", type=positive_int, default=DEFAULT_CHUNK,
+                   help=f"rollouts per compiled call (default {DEFAULT_CHUNK}), made a multiple of the devices")
+    p.add_argument("--lanes", type=positive_int, default=None,
+                   help="rollouts vmapped together on one device (default: 1 on CPU, the whole block on GPU)")
+    p.add_argument("--zeta", type=zeta_type, default=DEFAULT_ZETA, help="zeta of eq. (53)-(54) for T_max (default 0.5)")
+    p.add_argument("--coordinator", metavar="HOST:PORT",
+                   help="jax.distributed coordinator: run as one of --num-processes processes (all get the same flags)")
+    p.add_argument("--num-processes", type=positive_int, help="with --coordinator: number of processes")
+    p.add_argument("--process-id", type=int, help="with --coordinator: this process's id, 0..num-processes-1")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder (created if missing)")
+    p.set_defaults(run=run)
+
+
+def check_range(name: str, lo_hi) -> tuple[float, float]:
+    lo, hi = (float(v) for v in lo_hi)
+    if lo > hi:
+        raise UsageError(f"{name}: the low end {lo:g} exceeds the high end {hi:g}")
+    return lo, hi
+
+
+def load_ics(path: str) -> np.ndarray:
+    """An (N, 4) array of finite real initial states [q1, q2, qd1, qd2], N >= 1, as float64."""
+    try:
+        x = np.load(path, allow_pickle=False)
+    except FileNotFoundError:
+        raise UsageError(f"--ics: file {path!r} does not exist") from None
+    except IsADirectoryError:
+        raise UsageError(f"--ics: {path!r} is a folder, not a .npy file") from None
+    except (OSError, ValueError) as e:
+        raise UsageError(f"--ics: {path!r} is not a readable .npy array ({e})") from None
+    if not isinstance(x, np.ndarray):
+        raise UsageError(f"--ics: {path!r} holds several arrays (an .npz?); give one (N, 4) .npy array")
+    if x.ndim != 2 or x.shape[1] != 4:
+        raise UsageError(f"--ics: {path!r} has shape {x.shape}; expected (N, 4) rows [q1, q2, qd1, qd2]")
+    if x.shape[0] == 0:
+        raise UsageError(f"--ics: {path!r} is empty (shape {x.shape})")
+    if not (np.issubdtype(x.dtype, np.floating) or np.issubdtype(x.dtype, np.integer)):
+        raise UsageError(f"--ics: {path!r} has dtype {x.dtype}; expected real numbers")
+    x = x.astype(np.float64)
+    bad = np.flatnonzero(~np.all(np.isfinite(x), axis=1))
+    if bad.size:
+        raise UsageError(f"--ics: {path!r} holds NaN or inf ({bad.size} row(s), first row {bad[0]})")
+    return x
+
+
+def check_distributed(args) -> None:
+    given = [args.coordinator is not None, args.num_processes is not None, args.process_id is not None]
+    if any(given) and not all(given):
+        raise UsageError("--coordinator, --num-processes and --process-id go together")
+    if args.coordinator is not None and not 0 <= args.process_id < args.num_processes:
+        raise UsageError(f"--process-id must lie in 0..{args.num_processes - 1}, got {args.process_id}")
+
+
+def start_distributed(args) -> None:
+    """Join the jax.distributed job; must run before JAX touches a device."""
+    # CPU processes exchange results (the final gather) through gloo; GPUs use their own runtime.
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.distributed.initialize(
+        coordinator_address=args.coordinator, num_processes=args.num_processes, process_id=args.process_id
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    gains = load_gains_arg(args.gains)
+    check_horizon(args.t1)
+    q_range = check_range("--q-range", args.q_range)
+    qd_range = check_range("--qd-range", args.qd_range)
+    check_distributed(args)
+    ics = load_ics(args.ics) if args.ics is not None else None
+    if args.coordinator is not None:
+        start_distributed(args)
+    writer = jax.process_index() == 0
+    out = prepare_out_dir(args.out) if writer else None
+
+    if ics is None:
+        n = 4096 if args.n is None else args.n
+        x0s = np.asarray(sample_initial_states(jax.random.PRNGKey(args.seed), n, 2, q_range, qd_range))
+        source = {"source": "uniform", "seed": args.seed, "q_range": list(q_range), "qd_range": list(qd_range)}
+    else:
+        x0s = ics
+        source = {"source": "file", "file": args.ics, "q_range": None, "qd_range": None}
+    q_d0 = np.asarray(PaperReference()(0.0)[0])
+    norm = initial_error_norm(x0s, q_d0)
+    controllers = CONTROLLERS[args.controller]
+
+    arrays = {"x0": x0s, "t": save_grid(args.t1, SAVE_DT), "z1_0_norm": norm,
+              "envelope_percentiles": np.array(ENVELOPE_PERCENTILES)}
+    per_controller, devices = {}, None
+    for name in controllers:
+        loop = paper_closed_loop(name, gains, disturbance=not args.no_disturbance, saturation=not args.no_saturation)
+        mc = run_rollouts(
+            loop, x0s, args.t1, solver=SOLVERS[args.solver], tol=args.tol, chunk=args.chunk, lanes=args.lanes,
+            progress=not args.no_progress, desc=name,
+        )
+        m = mc.metrics
+        devices = {"devices": mc.devices, "n_devices": len(mc.devices), "process_count": jax.process_count(),
+                   "chunk": mc.chunk, "lanes": mc.lanes}
+        for key in NPZ_FIELDS:
+            arrays[f"{name}_{key}"] = m[key]
+        arrays[f"{name}_err_envelope"] = error_envelope(m["err"])
+        stats = batch_statistics(m, x0s, norm, float(gains.u_max))
+        stats["n_in_envelope"] = int(np.sum(np.all(np.isfinite(m["err"]), axis=1)))
+        stats["timing"] = {"compile_s": mc.compile_s, "run_s": mc.run_s, "rollouts_per_s": mc.rollouts_per_s}
+        per_controller[name] = stats
+        if stats["failed"]["count"] and writer:
+            print(f"warning: {name}: {stats['failed']['count']} rollout(s) failed; listed in summary.json",
+                  file=sys.stderr)
+
+    summary = {
+        "n": int(x0s.shape[0]),
+        "controllers": list(controllers),
+        "initial_states": source,
+        "q_range": source["q_range"],
+        "qd_range": source["qd_range"],
+        "x0_min": x0s.min(axis=0),
+        "x0_max": x0s.max(axis=0),
+        "q_d0": q_d0,
+        "z1_0_norm_min": float(norm.min()),
+        "z1_0_norm_max": float(norm.max()),
+        "t1": args.t1,
+        "tol": args.tol,
+        "saturation": not args.no_saturation,
+        "disturbance": not args.no_disturbance,
+        "solver": args.solver,
+        "gains": gains_to_dict(gains),
+        "bounds": bounds_summary(gains, args.zeta),
+        "execution": devices,
+        **per_controller,
+    }
+    if writer:
+        write_npz(out / "montecarlo.npz", **arrays)
+        write_json(out / "summary.json", summary)
+        write_figures(out, arrays, summary)
+        print(f"wrote {out / 'montecarlo.npz'}, {out / 'summary.json'} and 3 figures")
+    if args.coordinator is not None:
+        jax.distributed.shutdown()
+    return 0
+
+
+LABELS = {"sfftac": "SFFTAC", "nsftsmc": "NSFTSMC"}
+COLORS = {"sfftac": "tab:blue", "nsftsmc": "tab:orange"}
+
+
+def write_figures(out, arrays: dict, summary: dict) -> None:
+    """settle_vs_z1.png, settle_hist.png and err_envelope.png (one panel or colour per controller)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    controllers, b, t1 = summary["controllers"], summary["bounds"], summary["t1"]
+    tag = f"N = {summary['n']}, {'with' if summary['saturation'] else 'without'} saturation"
+    norm = arrays["z1_0_norm"]
+
+    fig, axes = plt.subplots(1, len(controllers), figsize=(5.5 * len(controllers), 4.2), squeeze=False, sharey=True)
+    for ax, name in zip(axes[0], controllers, strict=True):
+        st = arrays[f"{name}_settle_time"]
+        ok = np.isfinite(st)
+        ax.scatter(norm[ok], st[ok], s=4, alpha=0.4, color=COLORS[name], label="settled")
+        if (~ok).any():
+            ax.scatter(norm[~ok], np.full((~ok).sum(), t1), s=12, marker="x", color="red",
+                       label=f"not settled by t1 ({(~ok).sum()})")
+        ax.axhline(b["T_max"], color="k", lw=1, label=f"T_max eq. (54), zeta = {b['zeta']:g}: {b['T_max']:.2f} s")
+        ax.axhline(b["T_star"], color="k", lw=1, ls="--", label=f"least bound T*: {b['T_star']:.2f} s")
+        ax.set_xlabel("||z1(0)|| [rad]")
+        ax.set_title(f"{LABELS[name]}, tol {summary['tol']:g} rad")
+        ax.legend(fontsize=7, loc="lower right")
+    axes[0, 0].set_ylabel("settling time [s]")
+    fig.suptitle(f"Settling time against initial error ({tag})", fontsize=10)
+    fig.tight_layout()
+    save_figure(fig, out / "settle_vs_z1.png")
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    finite = [arrays[f"{c}_settle_time"][np.isfinite(arrays[f"{c}_settle_time"])] for c in controllers]
+    values = np.concatenate(finite)
+    bins = np.arange(math.floor(values.min() * 10) / 10, values.max() + 0.2, 0.05) if values.size else 10
+    for name, st in zip(controllers, finite, strict=True):
+        ax.hist(st, bins=bins, alpha=0.6, color=COLORS[name],
+                label=f"{LABELS[name]} ({summary['n'] - st.size} not settled)")
+    ax.axvline(b["T_max"], color="k", lw=1, label=f"T_max (zeta = {b['zeta']:g})")
+    ax.set_xlabel("settling time [s]")
+    ax.set_ylabel("initial states")
+    ax.set_title(f"Settling time at {summary['tol']:g} rad ({tag})", fontsize=10)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    save_figure(fig, out / "settle_hist.png")
+
+    fig, ax = plt.subplots(figsize=(6.5, 4.2))
+    t = arrays["t"]
+    floor = 1e-12  # err can be exactly 0 at t = 0 for a state on the reference; keep the log axis finite
+    for name in controllers:
+        p5, p50, p95, p100 = np.maximum(arrays[f"{name}_err_envelope"], floor)
+        ax.fill_between(t, p5, p95, color=COLORS[name], alpha=0.25, label=f"{LABELS[name]} 5-95 %")
+        ax.plot(t, p50, color=COLORS[name], lw=1.2, label=f"{LABELS[name]} median")
+        ax.plot(t, p100, color=COLORS[name], lw=0.8, ls=":", label=f"{LABELS[name]} max")
+    ax.axhline(summary["tol"], color="k", lw=0.8, ls="--", label=f"tol {summary['tol']:g} rad")
+    ax.set_yscale("log")
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("max_i |z1_i(t)| [rad]")
+    ax.set_title(f"Tracking-error envelope over initial states ({tag})", fontsize=10)
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    save_figure(fig, out / "err_envelope.png")

@@ -1,0 +1,309 @@
+"""Monte-Carlo over initial states: every rollout through one compiled function, sharded over every device.
+
+The batch axis is split over a 1-D mesh of all devices (`jax.devices()`: every CPU core once
+`use_all_cpu_cores` has run, every GPU, and every process's devices under `jax.distributed`). Each
+device maps `batch.rollout_metrics` over its block of initial states with `jax.lax.map`, vmapping
+`lanes` rollouts at a time. Large batches run in chunks of a fixed size (one compile serves every
+chunk; the last chunk is padded to a multiple of the device count), which bounds device memory.
+
+Why `lanes` and not one vmap over the whole block: a vmapped adaptive solve runs in lockstep, every
+lane iterating until the slowest lane is done, and one SFFTAC rollout takes 4.5k..115k Tsit5 steps
+depending on its initial state. On a CPU a lane gains nothing from being vmapped with others, so
+`lanes = 1` (each core integrates its rollouts one after another) wastes no steps; on a GPU lanes
+run in parallel and the whole block is vmapped. See docs/montecarlo.md for the measurements.
+"""
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.experimental import multihost_utils
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from jaxtyping import Array, Float
+from tqdm import tqdm
+
+from .batch import rollout_metrics
+from .closed_loop import ClosedLoop
+from .metrics import TOL
+from .simulate import ACCURATE, SAVE_DT, SolverConfig, _as_arrays, save_grid
+
+AXIS = "rollouts"
+"""The mesh axis the batch is split over."""
+
+DEFAULT_CHUNK = 256
+"""Rollouts per compiled call: bounds memory and sets the progress bar's step."""
+
+ENVELOPE_PERCENTILES = (5.0, 50.0, 95.0, 100.0)
+"""Percentiles of err(t) over the batch stored as the error envelope."""
+
+
+def rollout_mesh(devices=None) -> Mesh:
+    """A 1-D mesh named `AXIS` over `devices` (default: every device of every process)."""
+    devices = jax.devices() if devices is None else list(devices)
+    return Mesh(np.array(devices), (AXIS,))
+
+
+def default_lanes(mesh: Mesh, per_device: int) -> int:
+    """Rollouts vmapped together on one device: 1 on CPUs (no lockstep), the whole block elsewhere."""
+    if all(d.platform == "cpu" for d in mesh.devices.flat):
+        return 1
+    return per_device
+
+
+@dataclass
+class MonteCarloRun:
+    """The metrics of every rollout (host NumPy arrays, leading axis N, see `rollout_metrics`) and
+    how they were computed: compile and run wall seconds, the devices, chunk and lanes used."""
+
+    metrics: dict[str, np.ndarray]
+    compile_s: float
+    run_s: float
+    devices: list[str]
+    chunk: int
+    lanes: int
+    n_padded: int = field(default=0)
+
+    @property
+    def rollouts_per_s(self) -> float:
+        n = len(self.metrics["settle_time"])
+        return n / self.run_s if self.run_s > 0 else math.inf
+
+
+def _replicated(tree, mesh: Mesh):
+    """Every array leaf of `tree` as a global array replicated on `mesh` (works across processes:
+    each process supplies its own copy, which must be the same everywhere)."""
+    sharding = NamedSharding(mesh, PartitionSpec())
+
+    def put(a):
+        a = np.asarray(a)
+        return jax.make_array_from_callback(a.shape, sharding, lambda idx: a[idx])
+
+    return jax.tree.map(put, tree)
+
+
+def _compile(loop: ClosedLoop, mesh: Mesh, chunk: int, n_state: int, t1: float, solver, tol, lanes: int):
+    """Lower and compile the sharded rollout function for a (chunk, n_state) block of initial states."""
+
+    def per_device(loop, x0s):
+        def one(x0):
+            return rollout_metrics(loop, x0, t1, solver=solver, tol=tol)
+
+        return jax.lax.map(one, x0s, batch_size=lanes if lanes > 1 else None)
+
+    fn = jax.jit(
+        jax.shard_map(
+            per_device,
+            mesh=mesh,
+            in_specs=(PartitionSpec(), PartitionSpec(AXIS)),
+            out_specs=PartitionSpec(AXIS),
+            # diffrax's while loops mix per-device and replicated values; the blocks are independent.
+            check_vma=False,
+        )
+    )
+    x0_spec = jax.ShapeDtypeStruct((chunk, n_state), jnp.float64, sharding=NamedSharding(mesh, PartitionSpec(AXIS)))
+    return fn.lower(loop, x0_spec).compile()
+
+
+def _to_host(tree) -> dict[str, np.ndarray]:
+    """Global arrays -> NumPy on every process (a gather across processes under jax.distributed)."""
+    if jax.process_count() > 1:
+        return {k: np.asarray(v) for k, v in multihost_utils.process_allgather(tree, tiled=True).items()}
+    return {k: np.asarray(v) for k, v in jax.device_get(tree).items()}
+
+
+def run_rollouts(
+    loop: ClosedLoop,
+    x0s: Float[Array, "N 2n"],
+    t1: float = 10.0,
+    *,
+    solver: SolverConfig = ACCURATE,
+    tol: float = TOL,
+    chunk: int = DEFAULT_CHUNK,
+    lanes: int | None = None,
+    devices=None,
+    progress: bool = True,
+    desc: str = "rollouts",
+) -> MonteCarloRun:
+    """`rollout_metrics` for every row of x0s (N, 2n), sharded over `devices` in chunks.
+
+    chunk is rounded up to a multiple of the device count (and down to what N needs); lanes
+    defaults to `default_lanes`. Every process of a jax.distributed run must call this with the
+    same arguments; each gets the full result.
+    """
+    x0s = np.asarray(x0s, dtype=np.float64)
+    if x0s.ndim != 2 or x0s.shape[0] < 1:
+        raise ValueError(f"initial states must be an (N, 2n) array with N >= 1, got shape {x0s.shape}")
+    save_grid(t1, SAVE_DT)
+    mesh = rollout_mesh(devices)
+    n_dev = mesh.size
+    n = x0s.shape[0]
+    chunk = n_dev * math.ceil(min(chunk, n) / n_dev)
+    per_device = chunk // n_dev
+    lanes = default_lanes(mesh, per_device) if lanes is None else min(lanes, per_device)
+
+    loop = _replicated(_as_arrays(loop), mesh)
+    x0_sharding = NamedSharding(mesh, PartitionSpec(AXIS))
+    t_start = time.perf_counter()
+    compiled = _compile(loop, mesh, chunk, x0s.shape[1], t1, solver, tol, lanes)
+    compile_s = time.perf_counter() - t_start
+
+    parts = []
+    n_chunks = math.ceil(n / chunk)
+    t_start = time.perf_counter()
+    with tqdm(total=n, desc=desc, unit="rollout", disable=not progress or jax.process_index() != 0) as bar:
+        for i in range(n_chunks):
+            rows = x0s[i * chunk : (i + 1) * chunk]
+            # Padding repeats the last state: a real rollout, so it cannot fail where the batch does not.
+            block = np.concatenate([rows, np.repeat(rows[-1:], chunk - len(rows), axis=0)])
+            x0_global = jax.make_array_from_callback(block.shape, x0_sharding, lambda idx, block=block: block[idx])
+            out = _to_host(compiled(loop, x0_global))
+            parts.append({k: v[: len(rows)] for k, v in out.items()})
+            bar.update(len(rows))
+    run_s = time.perf_counter() - t_start
+
+    metrics = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    return MonteCarloRun(
+        metrics=metrics,
+        compile_s=compile_s,
+        run_s=run_s,
+        devices=[str(d) for d in mesh.devices.flat],
+        chunk=chunk,
+        lanes=lanes,
+        n_padded=n_chunks * chunk - n,
+    )
+
+
+# ---- statistics over a batch (NumPy, on the host) -------------------------------------------------
+
+
+def initial_error_norm(x0s: np.ndarray, q_d0: np.ndarray) -> np.ndarray:
+    """||z1(0)|| = ||q(0) - q_d(0)|| for each row [q, qd] of x0s (N, 2n); q_d0 (n,)."""
+    n = x0s.shape[1] // 2
+    return np.linalg.norm(x0s[:, :n] - np.asarray(q_d0)[None, :], axis=1)
+
+
+def error_envelope(err: np.ndarray, percentiles=ENVELOPE_PERCENTILES) -> np.ndarray:
+    """Percentiles over the batch of err(t) (N, T) at every grid time: (len(percentiles), T).
+
+    Rows with any non-finite value (failed rollouts, listed separately) are left out; all-NaN if
+    no row is finite.
+    """
+    finite = np.all(np.isfinite(err), axis=1)
+    if not finite.any():
+        return np.full((len(percentiles), err.shape[1]), np.nan)
+    return np.percentile(err[finite], percentiles, axis=0)
+
+
+def percentile_inf(x: np.ndarray, q: float) -> float:
+    """np.percentile's linear interpolation for data that may hold +inf (never-settled rollouts):
+    +inf as soon as the upper of the two interpolated order statistics is +inf. NaN is an error."""
+    x = np.sort(np.asarray(x, dtype=np.float64).ravel())
+    if x.size == 0 or np.isnan(x).any():
+        raise ValueError("percentile_inf needs a non-empty array without NaN")
+    h = (x.size - 1) * q / 100.0
+    lo, hi = math.floor(h), math.ceil(h)
+    if np.isinf(x[hi]):
+        return math.inf
+    return float(x[lo] + (h - lo) * (x[hi] - x[lo]))
+
+
+def pearson(x: np.ndarray, y: np.ndarray) -> float:
+    """Pearson's correlation coefficient; NaN for fewer than 2 points or a constant input."""
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    if x.size < 2:
+        return math.nan
+    dx, dy = x - x.mean(), y - y.mean()
+    denom = math.sqrt(float(dx @ dx) * float(dy @ dy))
+    return float(dx @ dy) / denom if denom > 0 else math.nan
+
+
+def average_ranks(x: np.ndarray) -> np.ndarray:
+    """Ranks 1..N with ties given their mean rank (settling times on a 0.01 s grid tie often)."""
+    x = np.asarray(x, float)
+    order = np.argsort(x, kind="stable")
+    sorted_x = x[order]
+    # Each run of equal values shares the mean of the ranks it spans.
+    starts = np.flatnonzero(np.r_[True, sorted_x[1:] != sorted_x[:-1]])
+    ends = np.r_[starts[1:], x.size]
+    mean_rank = (starts + ends + 1) / 2.0
+    ranks = np.empty(x.size)
+    ranks[order] = np.repeat(mean_rank, ends - starts)
+    return ranks
+
+
+def spearman(x: np.ndarray, y: np.ndarray) -> float:
+    """Spearman's rank correlation: Pearson's of the average ranks."""
+    return pearson(average_ranks(x), average_ranks(y))
+
+
+def log_slope(norm: np.ndarray, settle: np.ndarray) -> float:
+    """Least-squares slope d(settle time) / d(log ||z1(0)||) [s per e-fold]; NaN if undetermined."""
+    x = np.log(np.asarray(norm, float))
+    y = np.asarray(settle, float)
+    if x.size < 2 or np.ptp(x) == 0:
+        return math.nan
+    dx = x - x.mean()
+    return float(dx @ (y - y.mean()) / (dx @ dx))
+
+
+def median_by_bins(norm: np.ndarray, settle: np.ndarray, n_bins: int = 5) -> list[dict]:
+    """Median settling time in n_bins equal-count bins of ||z1(0)||, from the smallest norms up.
+
+    Never-settled rollouts count as +inf, so a bin's median is inf (null in JSON) only if at
+    least half of its rollouts never settled.
+    """
+    order = np.argsort(norm, kind="stable")
+    out = []
+    for idx in np.array_split(order, n_bins):
+        if idx.size == 0:
+            continue
+        out.append(
+            {
+                "z1_0_norm_min": float(norm[idx].min()),
+                "z1_0_norm_max": float(norm[idx].max()),
+                "n": int(idx.size),
+                "settle_time_p50": percentile_inf(settle[idx], 50.0),
+            }
+        )
+    return out
+
+
+def batch_statistics(metrics: dict[str, np.ndarray], x0s: np.ndarray, norm: np.ndarray, u_max: float) -> dict:
+    """The per-controller statistics of summary.json (see docs/montecarlo.md for every field).
+
+    Settling-time percentiles are over all N rollouts (never settled = +inf, null in JSON);
+    correlations and the slope are over the settled rollouts; failed rollouts are listed with
+    their initial states and the last time with finite values.
+    """
+    settle = metrics["settle_time"]
+    settled = np.isfinite(settle)
+    failed = np.flatnonzero(~metrics["success"])
+    max_u = metrics["max_abs_u"]
+    return {
+        "settle_time_p50": percentile_inf(settle, 50.0),
+        "settle_time_p95": percentile_inf(settle, 95.0),
+        "settle_time_max": float(np.max(settle)),
+        "settle_time_max_settled": float(np.max(settle[settled])) if settled.any() else math.nan,
+        "fraction_settled": float(np.mean(settled)),
+        "n_settled": int(settled.sum()),
+        "pearson_settle_vs_z1_0_norm": pearson(norm[settled], settle[settled]),
+        "spearman_settle_vs_z1_0_norm": spearman(norm[settled], settle[settled]),
+        "slope_settle_vs_log_z1_0_norm": log_slope(norm[settled], settle[settled]),
+        "settle_time_p50_by_z1_0_norm": median_by_bins(norm, settle),
+        "ise_p50": float(np.median(metrics["ise"])),
+        "ise_p95": float(np.percentile(metrics["ise"], 95.0)),
+        "ise_max": float(np.max(metrics["ise"])),
+        "final_error_max": float(np.max(np.abs(metrics["final_error"]))),
+        "max_abs_u_max": [float(x) for x in np.max(max_u, axis=0)],
+        "fraction_saturated": float(np.mean(np.any(max_u >= u_max * (1.0 - 1e-9), axis=1))),
+        "failed": {
+            "count": int(failed.size),
+            "rollouts": [
+                {"index": int(i), "x0": [float(v) for v in x0s[i]], "t_reached": float(metrics["t_reached"][i])}
+                for i in failed
+            ],
+        },
+    }
