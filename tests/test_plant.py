@@ -1,0 +1,125 @@
+"""The two-link arm: its matrices against the NumPy model, and the structure the proof relies on
+(M symmetric positive definite, Mdot - 2C skew-symmetric, energy conserved when u = d = 0)."""
+
+import diffrax
+import jax
+import jax.numpy as jnp
+import numpy as np
+import numpy_reference as ref
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from sfftac_jax.plant import TwoLinkArm, paper_nominal_arm, paper_true_arm
+
+ARMS = {"true": (paper_true_arm(), ref.TRUE_MASSES), "nominal": (paper_nominal_arm(), ref.NOMINAL_MASSES)}
+
+angles = st.floats(-10.0, 10.0, allow_nan=False)
+rates = st.floats(-20.0, 20.0, allow_nan=False)
+arm_kind = st.sampled_from(sorted(ARMS))
+# Any physical arm, not only the paper's: the structure must not depend on the numbers.
+random_arm = st.builds(
+    TwoLinkArm,
+    l1=st.floats(0.1, 3.0),
+    l2=st.floats(0.1, 3.0),
+    m1=st.floats(0.05, 20.0),
+    m2=st.floats(0.05, 20.0),
+    J1=st.floats(0.0, 10.0),
+    J2=st.floats(0.0, 10.0),
+)
+
+
+def vec(a, b):
+    return np.array([a, b], dtype=np.float64)
+
+
+@settings(max_examples=60, deadline=None)
+@given(kind=arm_kind, q1=angles, q2=angles, qd1=rates, qd2=rates, tau1=rates, tau2=rates)
+def test_matrices_match_numpy_model(kind, q1, q2, qd1, qd2, tau1, tau2):
+    arm, masses = ARMS[kind]
+    q, qd, tau = vec(q1, q2), vec(qd1, qd2), vec(tau1, tau2)
+    M = ref.mass_matrix(q, masses)
+    C = ref.coriolis(q, qd, masses)
+    G = ref.gravity(q, masses)
+    np.testing.assert_allclose(np.asarray(arm.mass_matrix(q)), M, rtol=1e-14, atol=1e-14)
+    np.testing.assert_allclose(np.asarray(arm.coriolis(q, qd)), C, rtol=1e-13, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(arm.gravity(q)), G, rtol=1e-13, atol=1e-12)
+    np.testing.assert_allclose(float(arm.potential_energy(q)), ref.potential_energy(q, masses), rtol=1e-13, atol=1e-12)
+    qdd = np.linalg.solve(M, tau - C @ qd - G)
+    np.testing.assert_allclose(np.asarray(arm.forward_dynamics(q, qd, tau)), qdd, rtol=1e-11, atol=1e-11)
+
+
+@settings(max_examples=60, deadline=None)
+@given(arm=random_arm, q1=angles, q2=angles, b1=rates, b2=rates)
+def test_mass_matrix_symmetric_positive_definite(arm, q1, q2, b1, b2):
+    q = vec(q1, q2)
+    M = np.asarray(arm.mass_matrix(q))
+    np.testing.assert_array_equal(M, M.T)
+    eig = np.linalg.eigvalsh(M)
+    assert eig[0] > 0
+    # The closed forms the package uses for speed: lambda_min and the 2x2 solve.
+    np.testing.assert_allclose(float(arm.min_mass_eigenvalue(jnp.asarray(M))), eig[0], rtol=1e-10)
+    b = vec(b1, b2)
+    np.testing.assert_allclose(
+        np.asarray(arm.solve_mass(jnp.asarray(M), b)), np.linalg.solve(M, b), rtol=1e-10, atol=1e-10
+    )
+
+
+@settings(max_examples=60, deadline=None)
+@given(arm=random_arm, q1=angles, q2=angles, qd1=rates, qd2=rates)
+def test_mdot_minus_2c_is_skew_symmetric(arm, q1, q2, qd1, qd2):
+    q, qd = vec(q1, q2), vec(qd1, qd2)
+    # dM/dt along the motion = directional derivative of M(q) along qd, by forward-mode autodiff.
+    _, Mdot = jax.jvp(arm.mass_matrix, (jnp.asarray(q),), (jnp.asarray(qd),))
+    N = np.asarray(Mdot) - 2 * np.asarray(arm.coriolis(q, qd))
+    scale = 1.0 + np.max(np.abs(np.asarray(Mdot)))
+    np.testing.assert_allclose(N + N.T, 0.0, atol=1e-12 * scale)
+
+
+@settings(max_examples=30, deadline=None)
+@given(arm=random_arm, q1=angles, q2=angles)
+def test_gravity_is_gradient_of_potential_energy(arm, q1, q2):
+    q = jnp.asarray(vec(q1, q2))
+    G = np.asarray(arm.gravity(q))
+    np.testing.assert_allclose(
+        np.asarray(jax.grad(arm.potential_energy)(q)), G, rtol=1e-12, atol=1e-12 * (1 + np.abs(G).max())
+    )
+
+
+FREE_T1 = 2.0
+
+
+def energy(arm, x):
+    q, qd = x[:2], x[2:]
+    return 0.5 * qd @ arm.mass_matrix(q) @ qd + arm.potential_energy(q)
+
+
+@jax.jit
+def energy_along_free_motion(arm, x0):
+    """Energy (51,) on a grid over [0, FREE_T1] of the arm alone with u = d = 0, tight Tsit5."""
+
+    def free(t, x, arm):
+        return jnp.concatenate([x[2:], arm.forward_dynamics(x[:2], x[2:], jnp.zeros(2))])
+
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(free),
+        diffrax.Tsit5(),
+        t0=0.0,
+        t1=FREE_T1,
+        dt0=1e-3,
+        y0=x0,
+        args=arm,
+        saveat=diffrax.SaveAt(ts=jnp.linspace(0.0, FREE_T1, 51)),
+        stepsize_controller=diffrax.PIDController(rtol=1e-12, atol=1e-12),
+        max_steps=100_000,
+    )
+    return jax.vmap(lambda x: energy(arm, x))(sol.ys)
+
+
+@settings(max_examples=8, deadline=None)
+@given(kind=arm_kind, q1=st.floats(-np.pi, np.pi), q2=st.floats(-np.pi, np.pi), qd1=rates, qd2=rates)
+def test_energy_conserved_without_input(kind, q1, q2, qd1, qd2):
+    arm, _ = ARMS[kind]
+    E = np.asarray(energy_along_free_motion(arm, jnp.array([q1, q2, qd1, qd2])))
+    assert np.all(np.isfinite(E))
+    # A wrong Coriolis entry or gravity sign drifts E by O(1) within a fraction of a second.
+    np.testing.assert_allclose(E, E[0], rtol=0, atol=1e-8 * (1.0 + abs(E[0])))
