@@ -79,7 +79,9 @@ def test_virtual_control_inequality(values, z_a, z_b):
     abar = g["k1"] * z1 + g["k2"] * ref.sig(z1, g["gamma1"]) + g["k3"] * ref.sig(z1, g["gamma2"])
     alpha = np.asarray(virtual_control(gains, z1))
     assert z1 @ alpha <= -z1 @ abar + N * g["varpi1"]
-    np.testing.assert_allclose(alpha, -(abar**2) * z1 / np.sqrt(z1**2 * abar**2 + g["varpi1"] ** 2), rtol=1e-12)
+    # atol: XLA on a CPU flushes subnormal results to zero.
+    want = -(abar**2) * z1 / np.sqrt(z1**2 * abar**2 + g["varpi1"] ** 2)
+    np.testing.assert_allclose(alpha, want, rtol=1e-12, atol=1e-300)
 
 
 @settings(max_examples=150, deadline=None)
