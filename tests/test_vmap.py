@@ -34,10 +34,8 @@ def test_vmap_over_initial_states_and_gain_equals_loop():
         np.testing.assert_array_equal(np.asarray(batched.t[b]), np.asarray(single.t))
         np.testing.assert_array_equal(np.asarray(batched.q_ref[b]), np.asarray(single.q_ref))
         for name, atol in ATOL.items():
-            np.testing.assert_allclose(
-                np.asarray(getattr(batched, name)[b]), np.asarray(getattr(single, name)), rtol=0, atol=atol,
-                err_msg=f"{name}, row {b}",
-            )  # fmt: skip
+            got, want = np.asarray(getattr(batched, name)[b]), np.asarray(getattr(single, name))
+            np.testing.assert_allclose(got, want, rtol=0, atol=atol, err_msg=f"{name}, row {b}")
         assert abs(int(batched.num_steps[b]) - int(single.num_steps)) <= 0.02 * int(single.num_steps)
     # Each row saw its own x0 and k1: same x0 with another k1, or another x0, gives another rollout.
     other = rollout(X0S[1], float(K1S[0]))
