@@ -15,7 +15,7 @@ run in parallel and the whole block is vmapped. See docs/montecarlo.md for the m
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp
@@ -56,7 +56,8 @@ def default_lanes(mesh: Mesh, per_device: int) -> int:
 @dataclass
 class MonteCarloRun:
     """The metrics of every rollout (host NumPy arrays, leading axis N, see `rollout_metrics`) and
-    how they were computed: compile and run wall seconds, the devices, chunk and lanes used."""
+    how they were computed: compile and run wall seconds, the devices, chunk and lanes used, and
+    how many padding rollouts the last chunk carried."""
 
     metrics: dict[str, np.ndarray]
     compile_s: float
@@ -64,7 +65,7 @@ class MonteCarloRun:
     devices: list[str]
     chunk: int
     lanes: int
-    n_padded: int = field(default=0)
+    n_padded: int
 
     @property
     def rollouts_per_s(self) -> float:

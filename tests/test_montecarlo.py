@@ -1,0 +1,234 @@
+"""Monte-Carlo: batched = a loop of single rollouts, sharded = unsharded, statistics = NumPy/SciPy, CLI I/O."""
+
+import json
+import math
+
+import jax
+import numpy as np
+import pytest
+from scipy import stats
+
+from sfftac_jax.batch import rollout_metrics
+from sfftac_jax.cli import main
+from sfftac_jax.closed_loop import paper_closed_loop
+from sfftac_jax.montecarlo import (
+    average_ranks,
+    batch_statistics,
+    error_envelope,
+    initial_error_norm,
+    log_slope,
+    median_by_bins,
+    pearson,
+    percentile_inf,
+    run_rollouts,
+    spearman,
+)
+from sfftac_jax.reference import PaperReference
+
+T1 = 0.5
+# An easy, a medium and a hard state (4.5k..115k steps over 10 s) and a paper case.
+X0S = np.array(
+    [
+        [1.0, 0.5, 0.0, 0.0],
+        [2.95, -1.16, -0.84, 0.85],
+        [-0.27, -3.08, -0.17, -0.86],
+        [1.32, 1.55, 0.41, 0.65],
+        [-1.4, -2.39, 0.26, 0.83],
+    ]
+)
+
+
+@pytest.fixture(scope="module")
+def sharded():
+    """SFFTAC over X0S on both test devices, chunks of 2 (3 chunks, the last one padded)."""
+    assert len(jax.devices()) == 2
+    return run_rollouts(paper_closed_loop("sfftac"), X0S, T1, chunk=2, progress=False)
+
+
+def assert_metrics_close(a: dict, b: dict):
+    # Different compilations of the same rollout differ in the last bits, which an adaptive
+    # solver at rtol = 1e-8 turns into differences of order 1e-8 (measured: ISE 2e-8 of ~5).
+    np.testing.assert_array_equal(a["success"], b["success"])
+    np.testing.assert_allclose(a["settle_time"], b["settle_time"], atol=1e-12)
+    for key in ("ise", "final_error", "max_abs_u", "err", "steady_state_error", "t_reached"):
+        np.testing.assert_allclose(a[key], b[key], rtol=1e-6, atol=1e-7, err_msg=key)
+
+
+def test_batched_equals_a_loop_of_single_rollouts(sharded):
+    loop = paper_closed_loop("sfftac")
+    one = jax.jit(lambda x0: rollout_metrics(loop, x0, T1))
+    singles = [jax.device_get(one(x0)) for x0 in X0S]
+    looped = {k: np.stack([s[k] for s in singles]) for k in singles[0]}
+    assert sharded.metrics["err"].shape == (len(X0S), int(round(T1 / 0.01)) + 1)
+    assert_metrics_close(sharded.metrics, looped)
+    assert sharded.chunk == 2 and sharded.n_padded == 1 and sharded.lanes == 1
+    assert sharded.devices == ["cpu:0", "cpu:1"]
+
+
+def test_sharded_equals_unsharded_and_vmapped_lanes(sharded):
+    loop = paper_closed_loop("sfftac")
+    single_device = run_rollouts(loop, X0S, T1, chunk=4, devices=jax.devices()[:1], progress=False)
+    assert single_device.devices == ["cpu:0"]
+    assert_metrics_close(sharded.metrics, single_device.metrics)
+    # Every rollout of a device vmapped together (the GPU default) gives the same numbers.
+    vmapped = run_rollouts(loop, X0S, T1, chunk=6, lanes=3, progress=False)
+    assert vmapped.lanes == 3 and vmapped.chunk == 6
+    assert_metrics_close(sharded.metrics, vmapped.metrics)
+
+
+def test_an_empty_batch_is_an_error():
+    with pytest.raises(ValueError, match="N >= 1"):
+        run_rollouts(paper_closed_loop("nsftsmc"), np.zeros((0, 4)), 0.1, progress=False)
+
+
+# ---- statistics against NumPy / SciPy ---------------------------------------------------------------
+
+
+def test_percentile_inf_is_numpys_on_finite_data_and_inf_beyond_the_settled():
+    rng = np.random.default_rng(1)
+    x = rng.uniform(0, 10, 37)
+    for q in (0, 5, 50, 95, 99.5, 100):
+        assert percentile_inf(x, q) == pytest.approx(np.percentile(x, q), rel=1e-14)
+    x[:4] = np.inf  # 4 of 37 never settled: p50 is finite, p95 (position 34.2 of 0..36) is not
+    finite = np.sort(x)[:33]
+    assert percentile_inf(x, 50) == finite[18]  # position 36 * 0.5
+    assert percentile_inf(x, 89) == math.inf  # position 32.04: the upper neighbour is the first inf
+    assert percentile_inf(x, 95) == math.inf
+    assert percentile_inf(x, 100) == math.inf
+    assert percentile_inf(x, 88) == pytest.approx(finite[31] + 0.68 * (finite[32] - finite[31]), rel=1e-12)
+    with pytest.raises(ValueError):
+        percentile_inf(np.array([1.0, np.nan]), 50)
+
+
+def test_error_envelope_matches_per_time_percentiles_over_finite_rows():
+    rng = np.random.default_rng(2)
+    err = rng.lognormal(size=(40, 7))
+    err[3, 5] = np.nan  # a failed rollout
+    err[8, 2] = np.inf
+    env = error_envelope(err)
+    kept = np.delete(err, [3, 8], axis=0)
+    assert env.shape == (4, 7)
+    for j in range(7):
+        col = np.sort(kept[:, j])
+        np.testing.assert_allclose(env[:, j], [np.percentile(col, q) for q in (5, 50, 95)] + [col[-1]], rtol=1e-14)
+    assert np.isnan(error_envelope(np.full((2, 3), np.nan))).all()
+
+
+def test_ranks_and_correlations_match_scipy():
+    rng = np.random.default_rng(3)
+    x = rng.uniform(0.1, 6, 300)
+    y = np.round(3 + 0.2 * np.log(x) + rng.normal(0, 0.1, 300), 2)  # on a 0.01 grid: many ties
+    np.testing.assert_allclose(average_ranks(y), stats.rankdata(y), rtol=0, atol=0)
+    assert spearman(x, y) == pytest.approx(stats.spearmanr(x, y).statistic, rel=1e-12)
+    assert pearson(x, y) == pytest.approx(stats.pearsonr(x, y).statistic, rel=1e-12)
+    assert log_slope(x, y) == pytest.approx(stats.linregress(np.log(x), y).slope, rel=1e-12)
+    assert math.isnan(pearson(np.ones(5), y[:5])) and math.isnan(log_slope(np.ones(5), y[:5]))
+
+
+def test_median_by_bins_and_batch_statistics():
+    rng = np.random.default_rng(4)
+    n = 23
+    norm = rng.uniform(0.1, 6, n)
+    settle = 3 + norm / 3
+    settle[np.argmax(norm)] = np.inf
+    bins = median_by_bins(norm, settle, n_bins=5)
+    order = np.argsort(norm)
+    assert [b["n"] for b in bins] == [5, 5, 5, 4, 4]
+    assert bins[0]["settle_time_p50"] == pytest.approx(np.median(settle[order[:5]]))
+    assert bins[-1]["z1_0_norm_max"] == norm.max()
+    assert bins[-1]["settle_time_p50"] == pytest.approx(np.median(settle[order[-4:]]))  # 1 inf of 4: finite
+
+    x0s = rng.uniform(-1, 1, (n, 4))
+    success = np.ones(n, bool)
+    success[7] = False
+    metrics = {
+        "settle_time": settle,
+        "ise": rng.uniform(0, 5, n),
+        "final_error": rng.normal(0, 1e-3, (n, 2)),
+        "max_abs_u": np.where(np.arange(n)[:, None] < 6, 30.0, 12.0) * np.ones((n, 2)),
+        "success": success,
+        "t_reached": np.where(success, 10.0, 4.2),
+    }
+    s = batch_statistics(metrics, x0s, norm, u_max=30.0)
+    ok = np.isfinite(settle)
+    assert s["fraction_settled"] == pytest.approx((n - 1) / n) and s["n_settled"] == n - 1
+    assert s["settle_time_max"] == math.inf and s["settle_time_max_settled"] == settle[ok].max()
+    assert s["settle_time_p50"] == pytest.approx(np.median(settle))
+    assert s["spearman_settle_vs_z1_0_norm"] == pytest.approx(1.0)
+    assert s["pearson_settle_vs_z1_0_norm"] == pytest.approx(1.0)
+    assert s["fraction_saturated"] == pytest.approx(6 / n)
+    assert s["failed"]["count"] == 1
+    assert s["failed"]["rollouts"] == [{"index": 7, "x0": list(x0s[7]), "t_reached": 4.2}]
+
+
+def test_initial_error_norm():
+    q_d0 = np.asarray(PaperReference()(0.0)[0])
+    np.testing.assert_allclose(q_d0, [1.25 - 1.4 + 0.35, 1.25 + 1 - 0.25])
+    norm = initial_error_norm(X0S, q_d0)
+    np.testing.assert_allclose(norm, [math.hypot(r[0] - 0.2, r[1] - 2.0) for r in X0S])
+
+
+# ---- the command --------------------------------------------------------------------------------------
+
+
+def test_ics_round_trip_into_x0_and_the_outputs(tmp_path):
+    ics = tmp_path / "ics.npy"
+    np.save(ics, X0S[:3])
+    out = tmp_path / "out"
+    rc = main(["montecarlo", "--ics", str(ics), "--controller", "nsftsmc", "--t1", "0.3", "--no-progress",
+               "--out", str(out)])
+    assert rc == 0
+    data = np.load(out / "montecarlo.npz")
+    np.testing.assert_array_equal(data["x0"], X0S[:3])
+    assert data["nsftsmc_settle_time"].shape == (3,)
+    assert data["nsftsmc_final_error"].shape == (3, 2) and data["nsftsmc_max_abs_u"].shape == (3, 2)
+    assert data["nsftsmc_err_envelope"].shape == (4, 31)
+    assert "sfftac_settle_time" not in data
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["n"] == 3 and summary["controllers"] == ["nsftsmc"]
+    assert summary["initial_states"]["source"] == "file"
+    assert summary["nsftsmc"]["failed"]["count"] == 0
+    assert summary["bounds"]["T_max"] == pytest.approx(2 * (4.5 + 30 / 7))
+    assert summary["execution"]["n_devices"] == 2
+    assert summary["execution"]["chunk"] == 4  # 3 states: the default 256 shrinks to a multiple of 2 devices
+    for name in ("settle_vs_z1.png", "settle_hist.png", "err_envelope.png"):
+        assert (out / name).stat().st_size > 1000
+
+
+def bad_ics(tmp_path, array):
+    path = tmp_path / "bad.npy"
+    np.save(path, array)
+    return ["--ics", str(path)]
+
+
+@pytest.mark.parametrize(
+    "make_args, message",
+    [
+        (lambda p: ["--ics", str(p / "missing.npy")], "does not exist"),
+        (lambda p: bad_ics(p, np.zeros((3, 3))), "expected (N, 4)"),
+        (lambda p: bad_ics(p, np.zeros(4)), "expected (N, 4)"),
+        (lambda p: bad_ics(p, np.zeros((0, 4))), "is empty"),
+        (lambda p: bad_ics(p, np.array([[0.0, 1.0, np.nan, 0.0]])), "NaN or inf"),
+        (lambda p: bad_ics(p, np.array([[0.0, 0, 0, 0], [0.0, np.inf, 0, 0]])), "NaN or inf"),
+        (lambda p: bad_ics(p, np.array([["a", "b", "c", "d"]])), "real numbers"),
+        (lambda p: ["--q-range", "1", "-1"], "--q-range: the low end 1 exceeds the high end -1"),
+        (lambda p: ["--qd-range", "0.5", "0.2"], "--qd-range"),
+        (lambda p: ["--t1", "0.005"], "--t1"),
+    ],
+)
+def test_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, make_args, message):
+    out = tmp_path / "out"
+    rc = main(["montecarlo", *make_args(tmp_path), "--out", str(out)])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("args", [["--n", "0"], ["--n", "-3"], ["--zeta", "1"], ["--n", "4", "--ics", "x.npy"]])
+def test_bad_flags_are_argparse_errors(tmp_path, args):
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit) as e:
+        main(["montecarlo", *args, "--out", str(out)])
+    assert e.value.code == 2
+    assert not out.exists()
