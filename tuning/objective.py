@@ -1,0 +1,164 @@
+"""The tuning cost of one rollout, its forward-mode gradient, and the robust mean over a batch.
+
+Cost of one rollout from x0 over [0, T] (saved grid every 0.01 s, trapezoidal rule):
+
+    J = ISE + w_time * ITAE + w_band * band + w_effort * effort + w_chatter * chatter
+    ISE     = int ||z1||^2 dt                                   [rad^2 s]   (sfftac_jax.metrics.ise)
+    ITAE    = int t err(t) dt,  err = max_i |z1_i|             [rad s^2]   late error weighs more
+    band    = int err^2 / (err^2 + tol^2) dt,  tol = 0.01 rad  [s]         soft time outside the band
+    effort  = int ||u / u_max||^2 dt / n                        [s]
+    chatter = sum_k ||u(t_k+1) - u(t_k)||^2 / (n u_max^2)       [-]        torque chattering
+
+ISE alone is blind to the small errors that decide the settling time and the steady-state error
+(an error of 0.005 rad adds 2.5e-5 rad^2 per second to an ISE of 1..15): `band` is a smooth count
+of the seconds spent outside the settling tolerance, so its gradient pulls the error into the band
+sooner and deeper (an error of tol / 4 still costs 0.06 per second).
+
+The batch cost is the mean of J over the states whose gradient is kept (`robust_mean`).
+Gradients are forward-mode sensitivities (`jax.jacfwd` through diffrax.ForwardMode) of the
+Tsit5 solve at rtol = atol = 1e-8: with ~13 parameters they cost about what reverse mode costs,
+compile in half the time, need no checkpointing memory, and give one gradient per state, which
+the robust mean needs. See docs/tuning.md for why this solver and the varpi2 floor.
+"""
+
+from typing import NamedTuple
+
+import diffrax
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from sfftac_jax.closed_loop import paper_closed_loop
+from sfftac_jax.gains import SFFTACGains
+from sfftac_jax.metrics import TOL, ise, tracking_error
+from sfftac_jax.simulate import SolverConfig, save_grid, simulate
+
+from .params import Reparam
+from .sharding import map_states
+
+TRAIN_SOLVER = SolverConfig(
+    solver=diffrax.Tsit5(), rtol=1e-9, atol=1e-9, dt=1e-4, max_steps=200_000, adjoint=diffrax.ForwardMode()
+)
+"""The training solve, forward-mode differentiable. With varpi2 = 0.03, rtol = atol = 1e-8 still
+let the sensitivities of 2 (paper gains) and 5 (stiffer gains) of 16 random states explode over
+3 s; 1e-9 let none, at 1.3x the wall time (docs/tuning.md)."""
+
+MAX_RELATIVE_SENSITIVITY = 100.0
+"""A state's gradient is dropped when ||dJ/dtheta|| / J exceeds this. theta is a log scale, so
+this is the % change of J per % change of a gain: finite differences of converged solves gave
+0.1..3 on the measured panel, exploded gradients 1e29 and more."""
+
+
+class CostWeights(NamedTuple):
+    """Weights of the optional terms of J (ISE always has weight 1)."""
+
+    time: float = 0.1
+    band: float = 1.0
+    effort: float = 0.0
+    chatter: float = 0.0
+
+
+def band_integrand(err, tol: float = TOL):
+    """err^2 / (err^2 + tol^2): ~1 outside the settling band, ~(err / tol)^2 inside (jnp or NumPy)."""
+    return err**2 / (err**2 + tol**2)
+
+
+def cost_terms(t: Float[Array, " N"], z1: Float[Array, "N n"], u: Float[Array, "N n"], u_max) -> dict[str, Array]:
+    """The five terms of J on a saved trajectory."""
+    n = z1.shape[-1]
+    un = u / u_max
+    err = tracking_error(z1)
+    return {
+        "ise": ise(t, z1),
+        "itae": jnp.trapezoid(t * err, t),
+        "band": jnp.trapezoid(band_integrand(err), t),
+        "effort": jnp.trapezoid(jnp.sum(un**2, axis=-1), t) / n,
+        "chatter": jnp.sum(jnp.diff(un, axis=0) ** 2) / n,
+    }
+
+
+def combine(terms: dict, weights: CostWeights):
+    """J from its terms (works on jnp and NumPy values)."""
+    return (
+        terms["ise"]
+        + weights.time * terms["itae"]
+        + weights.band * terms["band"]
+        + weights.effort * terms["effort"]
+        + weights.chatter * terms["chatter"]
+    )
+
+
+def rollout_cost(gains: SFFTACGains, x0, t1: float, weights: CostWeights, solver: SolverConfig = TRAIN_SOLVER):
+    """(J, success) of one SFFTAC rollout of the paper's loop (disturbance and saturation on)."""
+    traj = simulate(paper_closed_loop("sfftac", gains), x0, t1, solver=solver)
+    J = combine(cost_terms(traj.t, traj.z1, traj.u, gains.u_max), weights)
+    return J, traj.success
+
+
+class StateGradient(NamedTuple):
+    """Per-state J and dJ/dtheta through the tuner's solve; hashable, so its compile is cached."""
+
+    t1: float
+    weights: CostWeights
+    solver: SolverConfig = TRAIN_SOLVER
+
+    def __call__(self, args, x0):
+        theta, reparam = args
+
+        def f(th):
+            J, ok = rollout_cost(reparam.to_gains(th), x0, self.t1, self.weights, self.solver)
+            return J, (J, ok)
+
+        grad, (J, ok) = jax.jacfwd(f, has_aux=True)(theta)
+        return {"cost": J, "grad": grad, "success": ok}
+
+
+class StateCost(NamedTuple):
+    """Per-state J of several candidates theta (K, P) without gradients (CMA-ES)."""
+
+    t1: float
+    weights: CostWeights
+    solver: SolverConfig = TRAIN_SOLVER
+
+    def __call__(self, args, x0):
+        thetas, reparam = args
+        J, ok = jax.vmap(lambda th: rollout_cost(reparam.to_gains(th), x0, self.t1, self.weights, self.solver))(thetas)
+        return {"cost": J, "success": ok}
+
+
+class BatchGradient(NamedTuple):
+    """The robust mean of one batch: cost, gradient (P,), how many states were dropped."""
+
+    cost: float
+    grad: np.ndarray
+    n_dropped: int
+    per_state_cost: np.ndarray
+
+
+def robust_mean(cost: np.ndarray, grad: np.ndarray, success: np.ndarray) -> BatchGradient:
+    """Mean cost and gradient over the states whose rollout succeeded and whose gradient is finite
+    with relative sensitivity <= MAX_RELATIVE_SENSITIVITY; zero gradient and inf cost if none."""
+    cost, grad = np.asarray(cost, np.float64), np.asarray(grad, np.float64)
+    finite = np.isfinite(cost) & np.all(np.isfinite(grad), axis=1) & np.asarray(success, bool)
+    with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
+        rel = np.linalg.norm(np.where(finite[:, None], grad, 0.0), axis=1) / np.abs(np.where(finite, cost, 1.0))
+    keep = finite & (rel <= MAX_RELATIVE_SENSITIVITY)
+    if not keep.any():
+        return BatchGradient(np.inf, np.zeros(grad.shape[1]), int(cost.size), cost)
+    return BatchGradient(float(cost[keep].mean()), grad[keep].mean(axis=0), int((~keep).sum()), cost)
+
+
+def batch_gradient(theta, reparam: Reparam, x0s, t1: float, weights: CostWeights) -> BatchGradient:
+    """Per-state forward-mode gradients over x0s (B, 2n), sharded over every device, robustly averaged."""
+    save_grid(t1)
+    out = map_states(StateGradient(t1, weights), (jnp.asarray(theta), reparam), x0s)
+    return robust_mean(out["cost"], out["grad"], out["success"])
+
+
+def candidate_costs(thetas, reparam: Reparam, x0s, t1: float, weights: CostWeights) -> np.ndarray:
+    """Mean J over x0s for each candidate theta (K, P) -> (K,); inf where any rollout failed."""
+    save_grid(t1)
+    out = map_states(StateCost(t1, weights), (jnp.asarray(thetas), reparam), x0s)
+    cost = np.where(np.asarray(out["success"]), np.asarray(out["cost"]), np.inf)  # (B, K)
+    return np.mean(cost, axis=0)

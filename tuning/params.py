@@ -1,0 +1,149 @@
+"""The one reparametrisation: an unconstrained vector theta (P,) <-> admissible SFFTAC gains.
+
+Every key is mapped by the kind of its admissible range in `sfftac_jax.gains.ADMISSIBLE`, so an
+iterate of any optimiser is admissible by construction:
+
+    (0, inf)       g = exp(theta)                     k2 k3 lambda2 lambda3 c1..c4 varpi2 (above its floor)
+    [lo, inf)      g = lo * exp(|theta|)              k1, lambda1 (lo = 1); varpi2 (lo = the floor)
+    (0, 1)         g = sigmoid(theta)                 gamma1
+    (1, inf)       g = 1 + exp(theta)                 gamma2
+
+Log scales suit gains that range over decades and make one learning rate fit all of them. The
+closed lower bounds use a reflection, |theta|, rather than lo + exp(theta): the paper's k1 = 1
+and lambda1 = 1 lie on the bound, which lo + exp(theta) reaches only at theta = -inf, while the
+reflection starts there at theta = 0 with a unit slope and can move away in one step. theta is
+clipped to [-THETA_MAX, THETA_MAX] so that float64 never rounds sigmoid to 1 or 1 + exp to 1.
+"""
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from sfftac_jax.gains import ADMISSIBLE, GAIN_KEYS, SFFTACGains, as_arrays
+
+TUNABLE: tuple[str, ...] = (
+    "k1",
+    "k2",
+    "k3",
+    "lambda1",
+    "lambda2",
+    "lambda3",
+    "gamma1",
+    "gamma2",
+    "c1",
+    "c2",
+    "c3",
+    "c4",
+    "varpi2",
+)
+"""Gains the tuner may change (all of them by default; `--freeze` holds some at their start value).
+
+varpi1 is held: it sets the steady-state error directly (0.001 -> 0.01 raised it from 2.7e-3 to
+1.2e-2 rad), while varpi2 costs little accuracy and controls the gradient hazard (docs/tuning.md).
+"""
+
+VARPI2_FLOOR = 0.03
+"""Default lower bound on varpi2 while tuning [-]: the smallest value at which every gradient of
+the measured panel was finite and matched finite differences (docs/tuning.md)."""
+
+THETA_MAX = 30.0
+"""|theta| bound: sigmoid(30) = 1 - 9e-14 < 1 and 1 + exp(-30) > 1 in float64."""
+
+
+def _kind(key: str, varpi2_floor: float) -> tuple[str, float]:
+    """('positive' | 'floor' | 'unit' | 'above_one', lower bound) from the admissible range of key."""
+    if key == "varpi2":
+        return "floor", varpi2_floor
+    lo, lo_in, hi, _ = ADMISSIBLE[key]
+    if lo_in:
+        return "floor", lo
+    if lo == 0.0 and hi == 1.0:
+        return "unit", 0.0
+    if lo == 1.0 and math.isinf(hi):
+        return "above_one", 1.0
+    if lo == 0.0 and math.isinf(hi):
+        return "positive", 0.0
+    raise ValueError(f"no reparametrisation for the admissible range of {key!r}")
+
+
+class Reparam(eqx.Module):
+    """theta (P,) over the free keys <-> gains; frozen and untuned keys keep `base`'s values.
+
+    base: the starting gains as float64 arrays, with varpi2 raised to the floor if below it.
+    """
+
+    free: tuple[str, ...] = eqx.field(static=True)
+    varpi2_floor: float = eqx.field(static=True)
+    base: SFFTACGains
+
+    def __init__(self, start: SFFTACGains, free: tuple[str, ...] = TUNABLE, varpi2_floor: float = VARPI2_FLOOR):
+        unknown = [k for k in free if k not in TUNABLE]
+        if unknown:
+            raise ValueError(f"not tunable: {', '.join(unknown)}; tunable keys: {' '.join(TUNABLE)}")
+        self.free = tuple(k for k in TUNABLE if k in free)
+        self.varpi2_floor = float(varpi2_floor)
+        start = eqx.tree_at(lambda g: g.varpi2, start, max(float(start.varpi2), self.varpi2_floor))
+        self.base = as_arrays(start)
+
+    @property
+    def size(self) -> int:
+        return len(self.free)
+
+    def to_gains(self, theta: Float[Array, " P"]) -> SFFTACGains:
+        """Admissible gains for any finite theta (jit-, grad- and vmap-able)."""
+        theta = jnp.clip(jnp.asarray(theta, dtype=jnp.float64), -THETA_MAX, THETA_MAX)
+        values = []
+        for i, key in enumerate(self.free):
+            kind, lo = _kind(key, self.varpi2_floor)
+            th = theta[i]
+            if kind == "positive":
+                values.append(jnp.exp(th))
+            elif kind == "floor":
+                # where(th >= 0, th, -th): |th| with slope +1 at 0, so a start on the bound can move.
+                values.append(lo * jnp.exp(jnp.where(th >= 0, th, -th)))
+            elif kind == "unit":
+                values.append(jax.nn.sigmoid(th))
+            else:
+                values.append(1.0 + jnp.exp(th))
+        return eqx.tree_at(lambda g: [getattr(g, k) for k in self.free], self.base, values)
+
+    def from_gains(self, gains: SFFTACGains) -> np.ndarray:
+        """theta (P,) with to_gains(theta) == gains on the free keys (a value below a floor maps to
+        the floor; the reflection's branch theta >= 0 is taken)."""
+        theta = []
+        for key in self.free:
+            kind, lo = _kind(key, self.varpi2_floor)
+            g = float(getattr(gains, key))
+            if kind == "positive":
+                th = math.log(g)
+            elif kind == "floor":
+                th = math.log(max(g, lo) / lo)
+            elif kind == "unit":
+                th = math.log(g) - math.log1p(-g)
+            else:
+                th = math.log(g - 1.0)
+            theta.append(min(max(th, -THETA_MAX), THETA_MAX))
+        return np.asarray(theta, dtype=np.float64)
+
+    def start(self) -> np.ndarray:
+        """theta of the starting gains (after the varpi2 floor)."""
+        return self.from_gains(self.base)
+
+
+def parse_freeze(text: str | None) -> tuple[str, ...]:
+    """'k1,lambda1' -> the free keys (TUNABLE minus those); ValueError naming any unknown key."""
+    if not text:
+        return TUNABLE
+    frozen = [k.strip() for k in text.split(",") if k.strip()]
+    unknown = [k for k in frozen if k not in TUNABLE]
+    if unknown:
+        hint = " (a gain of the JSON, but not tuned)" if all(k in GAIN_KEYS for k in unknown) else ""
+        raise ValueError(f"--freeze: unknown key(s) {', '.join(unknown)}{hint}; tunable keys: {' '.join(TUNABLE)}")
+    free = tuple(k for k in TUNABLE if k not in frozen)
+    if not free:
+        raise ValueError("--freeze: every tunable key is frozen; nothing left to tune")
+    return free

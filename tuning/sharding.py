@@ -1,0 +1,58 @@
+"""Map a per-state function over a batch of initial states, split over every device.
+
+Like `sfftac_jax.montecarlo.run_rollouts` (shard_map over a 1-D mesh, `lax.map` on each device,
+so no lockstep between rollouts on a CPU), but for any per-state function and with the compiled
+function cached: the tuner calls the same computation every iteration with new gains, and
+run_rollouts compiles afresh on every call (4-6 s each, measured).
+
+Each state is integrated on its own (no vmap across states), so a state's result does not depend
+on the other states of its batch or on the padding (a vmapped solve differs from a lone one by
+round-off, 4e-4 in a gradient on a measured batch), and a resumed run repeats a fresh one exactly.
+"""
+
+import functools
+import math
+from collections.abc import Callable, Hashable
+
+import jax
+import numpy as np
+from jax.sharding import Mesh, PartitionSpec
+
+AXIS = "states"
+
+
+@functools.cache
+def _compiled(kind: type, fn: Callable, n_dev: int, lanes: int | None):
+    # `kind` is in the key because equal NamedTuples of different classes compare equal.
+    mesh = Mesh(np.array(jax.devices()[:n_dev]), (AXIS,))
+
+    def per_device(args, x0s):
+        return jax.lax.map(lambda x0: fn(args, x0), x0s, batch_size=lanes)
+
+    return jax.jit(
+        jax.shard_map(
+            per_device,
+            mesh=mesh,
+            in_specs=(PartitionSpec(), PartitionSpec(AXIS)),
+            out_specs=PartitionSpec(AXIS),
+            # diffrax's while loops mix per-device and replicated values; the blocks are independent.
+            check_vma=False,
+        )
+    )
+
+
+def map_states(fn: Callable[..., dict] | Hashable, args, x0s, lanes: int | None = None) -> dict[str, np.ndarray]:
+    """{key: (B, ...)} = fn(args, x0) for every row x0 of x0s (B, 2n), as host NumPy arrays.
+
+    fn must be hashable by value (a NamedTuple with __call__), so that equal configurations share
+    one compile; args is a pytree of arrays, replicated on every device. The batch is padded to
+    a multiple of the device count by repeating its last row. lanes: states vmapped together on
+    a device (None: one at a time, the right choice for rollouts of very different lengths).
+    """
+    x0s = np.asarray(x0s, dtype=np.float64)
+    n = x0s.shape[0]
+    n_dev = min(len(jax.devices()), n)
+    padded = n_dev * math.ceil(n / n_dev)
+    block = np.concatenate([x0s, np.repeat(x0s[-1:], padded - n, axis=0)])
+    out = _compiled(type(fn), fn, n_dev, lanes)(args, block)
+    return {k: np.asarray(v)[:n] for k, v in out.items()}
