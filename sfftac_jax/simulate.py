@@ -58,8 +58,10 @@ class SolverConfig(eqx.Module):
         return diffrax.ConstantStepSize()
 
 
-# Chosen from benchmarks/accuracy.py: see benchmarks/RESULTS.md ("Accuracy against cost").
-ACCURATE = SolverConfig(solver=diffrax.Tsit5(), rtol=1e-8, atol=1e-8, dt=1e-4)
+# ACCURATE: the cheapest Tsit5 tolerances that keep q within 1e-6 rad of a DOP853 1e-12 solve over the
+# whole 10 s grid for both paper cases and both controllers (tests/test_reference_solution.py; rtol 1e-8
+# misses it by 1.5x, 1e-9 costs ~2% more steps). See benchmarks/RESULTS.md ("Accuracy against cost").
+ACCURATE = SolverConfig(solver=diffrax.Tsit5(), rtol=1e-9, atol=1e-8, dt=1e-4)
 FAST = SolverConfig(solver=RK4(), dt=2e-4, max_steps=100_000)
 
 
