@@ -47,6 +47,9 @@ class SolverConfig(eqx.Module):
     dt: float = eqx.field(static=True, default=1e-3)
     max_steps: int = eqx.field(static=True, default=500_000)
     adjoint: diffrax.AbstractAdjoint = eqx.field(static=True, default=diffrax.RecursiveCheckpointAdjoint())
+    # Step-size controller gains (diffrax.PIDController); the default (0, 1) is the plain I controller.
+    pcoeff: float = eqx.field(static=True, default=0.0)
+    icoeff: float = eqx.field(static=True, default=1.0)
 
     @property
     def adaptive(self) -> bool:
@@ -54,7 +57,7 @@ class SolverConfig(eqx.Module):
 
     def stepsize_controller(self) -> diffrax.AbstractStepSizeController:
         if self.adaptive:
-            return diffrax.PIDController(rtol=self.rtol, atol=self.atol)
+            return diffrax.PIDController(rtol=self.rtol, atol=self.atol, pcoeff=self.pcoeff, icoeff=self.icoeff)
         return diffrax.ConstantStepSize()
 
 

@@ -1,0 +1,162 @@
+"""Final-state error against wall time for every solver and step choice considered, to choose the defaults.
+
+    python -m benchmarks.accuracy [--configs tsit5:1e-8,rk4:1e-5,...] [--hard 3] [--pool 32] [--t1 10]
+                                  [--reference dopri8:1e-12] [--out FILE.json]
+
+A config is SOLVER:VALUE: for the adaptive solvers tsit5, tsit5-pi (Tsit5 with the PI step-size
+controller pcoeff = 0.4, icoeff = 0.3), dopri5, dopri8 and kvaerno5 (implicit) VALUE is rtol = atol;
+for rk4 (fixed step) it is the step dt [s]. States: the paper's two cases and the --hard states that
+took the most ACCURATE steps among --pool draws from the Monte-Carlo default distribution. Each
+config is one `sfftac_jax.simulate` rollout per state (batch 1: timings here are per rollout, not
+vmapped); its error is max_i |q_i(t1) - q_ref,i(t1)| against the --reference solve, and, for
+information, the same maximum over the whole 0.01 s grid. A config is acceptable when its final-state
+error is at most --tol-final (1e-6 rad) on every state; the recommendation is the acceptable config
+with the least total wall time, and, for vmapped batches, the one with the fewest steps on the
+hardest state (a vmapped adaptive solve runs as many iterations as its slowest rollout).
+"""
+
+import argparse
+
+from sfftac_jax.devices import use_all_cpu_cores
+
+use_all_cpu_cores()
+
+import diffrax  # noqa: E402
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+from sfftac_jax import PAPER_CASES  # noqa: E402
+from sfftac_jax.cli import positive_float, positive_int  # noqa: E402
+from sfftac_jax.closed_loop import paper_closed_loop  # noqa: E402
+from sfftac_jax.initial_states import sample_initial_states  # noqa: E402
+from sfftac_jax.simulate import ACCURATE, RK4, SolverConfig, simulate  # noqa: E402
+
+from .common import add_common_args, check_out, save, table, timed  # noqa: E402
+
+ADAPTIVE = {"tsit5": diffrax.Tsit5, "tsit5-pi": diffrax.Tsit5, "dopri5": diffrax.Dopri5, "dopri8": diffrax.Dopri8,
+            "kvaerno5": diffrax.Kvaerno5}
+PI = {"pcoeff": 0.4, "icoeff": 0.3}
+"""PI step-size control (Hairer & Wanner's recommendation for explicit RK near their stability limit)."""
+DEFAULT_CONFIGS = ("tsit5:1e-6,tsit5:1e-7,tsit5:1e-8,tsit5:1e-9,tsit5:1e-10,tsit5-pi:1e-7,tsit5-pi:1e-8,"
+                   "dopri5:1e-8,dopri8:1e-8,dopri8:1e-10,kvaerno5:1e-6,kvaerno5:1e-8,rk4:2e-4,rk4:5e-5,rk4:1e-5")
+
+
+def solver_config(spec: str, t1: float) -> SolverConfig:
+    """'tsit5:1e-8' -> SolverConfig; raises argparse.ArgumentTypeError on a bad spec."""
+    name, _, value = spec.partition(":")
+    try:
+        x = float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"config {spec!r}: expected SOLVER:NUMBER") from None
+    if not (x > 0 and np.isfinite(x)):
+        raise argparse.ArgumentTypeError(f"config {spec!r}: the number must be finite and > 0")
+    if name == "rk4":
+        n = int(round(t1 / x))
+        if n < 1 or abs(n * x - t1) > 1e-9 * t1:
+            raise argparse.ArgumentTypeError(f"config {spec!r}: dt must divide t1 = {t1}")
+        return SolverConfig(solver=RK4(), dt=x, max_steps=n + 10)
+    if name not in ADAPTIVE:
+        raise argparse.ArgumentTypeError(f"config {spec!r}: solver must be one of rk4, {', '.join(ADAPTIVE)}")
+    extra = PI if name.endswith("-pi") else {}
+    return SolverConfig(solver=ADAPTIVE[name](), rtol=x, atol=x, dt=1e-4, max_steps=4_000_000, **extra)
+
+
+def spec_list(text: str) -> list[str]:
+    """'tsit5:1e-8,rk4:1e-5' -> the specs (checked against t1 in main)."""
+    specs = [s.strip() for s in text.split(",") if s.strip()]
+    if not specs:
+        raise argparse.ArgumentTypeError("give at least one SOLVER:VALUE")
+    return specs
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m benchmarks.accuracy", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog=__doc__.split("\n\n", 2)[2])
+    p.add_argument("--configs", type=spec_list, default=DEFAULT_CONFIGS.split(","), metavar="S:V,S:V,...",
+                   help=f"solver configs (default {DEFAULT_CONFIGS})")
+    p.add_argument("--reference", default="dopri8:1e-12", help="the much finer solve (default dopri8:1e-12)")
+    p.add_argument("--t1", type=positive_float, default=10.0, help="horizon [s] (default 10)")
+    p.add_argument("--hard", type=int, default=3, help="hard random states added to the paper cases (default 3)")
+    p.add_argument("--pool", type=positive_int, default=32, help="draws the hard states are chosen from (default 32)")
+    p.add_argument("--tol-final", type=positive_float, default=1e-6, help="acceptable final error [rad] (1e-6)")
+    add_common_args(p, "accuracy")
+    return p
+
+
+def pick_states(loop, seed: int, pool: int, hard: int, t1: float) -> tuple[dict, list[int]]:
+    """{name: x0}: the paper cases and the `hard` draws with the most ACCURATE steps; and the pool's step counts."""
+    states = {f"case{k}": np.array(v) for k, v in PAPER_CASES.items()}
+    if hard <= 0:
+        return states, []
+    draws = np.asarray(sample_initial_states(jax.random.PRNGKey(seed), pool))
+    steps = [int(simulate(loop, x0, t1).num_steps) for x0 in tqdm(draws, desc="choosing hard states", unit="state")]
+    for i in np.argsort(steps)[::-1][:hard]:
+        states[f"draw{int(i)}"] = draws[i]
+    return states, steps
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        configs = {s: solver_config(s, args.t1) for s in args.configs}
+        reference = solver_config(args.reference, args.t1)
+    except argparse.ArgumentTypeError as e:
+        parser.error(str(e))
+    out = check_out(args.out)
+    loop = paper_closed_loop()
+    states, pool_steps = pick_states(loop, args.seed, args.pool, args.hard, args.t1)
+
+    refs = {}
+    for name, x0 in tqdm(states.items(), desc="reference", unit="state"):
+        traj = simulate(loop, x0, args.t1, solver=reference)
+        if not bool(traj.success):
+            raise SystemExit(f"error: the reference solve failed from {name}")
+        refs[name] = np.asarray(traj.q)
+
+    rows = []
+    for spec, cfg in tqdm(configs.items(), desc="configs", unit="config"):
+        for name, x0 in states.items():
+            simulate(loop, x0, args.t1, solver=cfg).q.block_until_ready()  # compile once per config
+            times, traj = timed(lambda cfg=cfg, x0=x0: simulate(loop, x0, args.t1, solver=cfg), args.repeats)
+            q = np.asarray(traj.q)
+            dq = np.abs(q - refs[name]).max(axis=1) if bool(traj.success) else np.full(q.shape[0], np.inf)
+            rows.append({"config": spec, "state": name, "x0": x0, "run_s": times, "best_s": min(times),
+                         "steps": int(traj.num_steps), "success": bool(traj.success),
+                         "final_error": float(dq[-1]), "max_grid_error": float(dq.max())})
+
+    summary = []
+    for spec in configs:
+        mine = [r for r in rows if r["config"] == spec]
+        summary.append({
+            "config": spec, "total_s": sum(r["best_s"] for r in mine), "max_steps": max(r["steps"] for r in mine),
+            "max_final_error": max(r["final_error"] for r in mine),
+            "max_grid_error": max(r["max_grid_error"] for r in mine),
+        })
+        summary[-1]["acceptable"] = summary[-1]["max_final_error"] <= args.tol_final
+    ok = [s for s in summary if s["acceptable"]]
+    recommendation = {
+        "fastest_per_rollout": min(ok, key=lambda s: s["total_s"])["config"] if ok else None,
+        "fewest_steps_on_hardest": min(ok, key=lambda s: s["max_steps"])["config"] if ok else None,
+    }
+
+    print(table(rows, [("config", "config", ""), ("state", "state", ""), ("steps", "steps", "d"),
+                       ("best_s", "s", ".3f"), ("final_error", "|dq(t1)|", ".1e"),
+                       ("max_grid_error", "max |dq(t)|", ".1e")]))
+    print()
+    print(table(summary, [("config", "config", ""), ("total_s", "total s", ".2f"), ("max_steps", "max steps", "d"),
+                          ("max_final_error", "max |dq(t1)|", ".1e"), ("max_grid_error", "max |dq(t)|", ".1e"),
+                          ("acceptable", f"<= {args.tol_final:g}", "")]))
+    print(f"recommended: {recommendation['fastest_per_rollout']} (least wall time per rollout), "
+          f"{recommendation['fewest_steps_on_hardest']} (fewest steps on the hardest state, for vmapped batches); "
+          f"current ACCURATE is Tsit5 rtol=atol={ACCURATE.rtol:g}")
+    config = {k: v for k, v in vars(args).items() if k != "out"}
+    save(out, "accuracy", config, rows, summary=summary, recommendation=recommendation, pool_steps=pool_steps,
+         states={k: v for k, v in states.items()})
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

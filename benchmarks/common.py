@@ -1,0 +1,213 @@
+"""What every benchmark shares: the machine description, timing, the project's batched rollout, tables, JSON.
+
+Each benchmark script calls `sfftac_jax.devices.use_all_cpu_cores()` before it imports JAX (through
+this module), so that `jax.devices()` holds one CPU device per core.
+"""
+
+import argparse
+import datetime
+import os
+import platform
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+from sfftac_jax.devices import use_all_cpu_cores
+
+use_all_cpu_cores()
+
+import equinox as eqx  # noqa: E402
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+from jax.sharding import NamedSharding  # noqa: E402
+from jax.sharding import PartitionSpec as P  # noqa: E402
+
+from sfftac_jax.batch import rollout_metrics  # noqa: E402
+from sfftac_jax.cli import positive_int  # noqa: E402
+from sfftac_jax.closed_loop import ClosedLoop  # noqa: E402
+from sfftac_jax.io import prepare_out_dir, write_json  # noqa: E402
+from sfftac_jax.reference import PaperReference  # noqa: E402
+from sfftac_jax.simulate import ACCURATE, FAST, SolverConfig, _as_arrays  # noqa: E402
+
+RESULTS_DIR = Path(__file__).parent / "results"
+"""Default folder of the JSON files (one per benchmark)."""
+
+SOLVERS = {"accurate": ACCURATE, "fast": FAST}
+
+
+def machine_info() -> dict:
+    """The machine, the core count, JAX's devices, the library versions and the date (for every JSON)."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            names = [line.split(":", 1)[1].strip() for line in f if line.startswith("model name")]
+        cpu = names[0] if names else cpu
+    except OSError:
+        pass
+    versions = {"python": platform.python_version()}
+    for mod in ("jax", "jaxlib", "diffrax", "equinox", "numpy", "scipy", "numba", "optax"):
+        try:
+            versions[mod] = __import__(mod).__version__
+        except ImportError:
+            versions[mod] = None
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return {
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "platform": platform.platform(),
+        "cpu": cpu,
+        "cores": cores,
+        "load_average_at_start": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
+        "jax_backend": jax.default_backend(),
+        "jax_devices": len(jax.devices()),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "versions": versions,
+        "argv": sys.argv,
+    }
+
+
+def block(tree):
+    """Wait for every array in `tree` (JAX dispatches asynchronously)."""
+    return jax.block_until_ready(tree)
+
+
+def timed(fn: Callable[[], object], repeats: int, budget_s: float = float("inf")) -> tuple[list[float], object]:
+    """Wall seconds of `repeats` calls of fn (stopping early, after at least one, once `budget_s` is spent)."""
+    times, out = [], None
+    for _ in range(repeats):
+        start = time.perf_counter()
+        out = block(fn())
+        times.append(time.perf_counter() - start)
+        if sum(times) > budget_s:
+            break
+    return times, out
+
+
+def solver_from_args(name: str, rtol: float | None = None, dt: float | None = None) -> SolverConfig:
+    """ACCURATE or FAST, with its tolerance (adaptive) or step (fixed) optionally overridden."""
+    base = SOLVERS[name]
+    if base.adaptive and rtol is not None:
+        return SolverConfig(solver=base.solver, rtol=rtol, atol=rtol, dt=base.dt, max_steps=base.max_steps)
+    if not base.adaptive and dt is not None:
+        return SolverConfig(solver=base.solver, dt=dt, max_steps=max(base.max_steps, int(20.0 / dt)))
+    return base
+
+
+class ProjectBatch:
+    """The project's Monte-Carlo forward pass: `rollout_metrics` vmapped over initial states, in chunks of
+    `chunk` rollouts per device (lax.map), sharded over `n_devices` CPU devices with shard_map so that every
+    device runs its own solver loop (no cross-device synchronisation per step).
+
+    `compile(x0s)` returns the compile time; `__call__(x0s)` runs the compiled function and returns the
+    metrics dict of `rollout_metrics` with a leading axis B (padding rows removed).
+    """
+
+    def __init__(self, loop: ClosedLoop, t1: float, solver: SolverConfig, n_devices: int, chunk: int | None = None):
+        self.n_devices = n_devices
+        self.chunk = chunk
+        mesh = jax.make_mesh((n_devices,), ("d",), devices=jax.devices()[:n_devices])
+        self._batch_sharding = NamedSharding(mesh, P("d"))
+        self.loop = jax.device_put(_as_arrays(loop), NamedSharding(mesh, P()))
+
+        def per_device(loop, x0s):
+            def one(x0):
+                return rollout_metrics(loop, x0, t1, solver=solver)
+
+            if chunk is None or chunk >= x0s.shape[0]:
+                return jax.vmap(one)(x0s)
+            return jax.lax.map(one, x0s, batch_size=chunk)
+
+        self._fn = eqx.filter_jit(jax.shard_map(per_device, mesh=mesh, in_specs=(P(), P("d")), out_specs=P("d"),
+                                                 check_vma=False))
+        self._compiled = None
+
+    def _pad(self, x0s) -> tuple[jax.Array, int]:
+        """x0s padded (by repeating its last row) to a multiple of the device count, sharded over the devices."""
+        x0s = np.asarray(x0s, dtype=np.float64)
+        n = x0s.shape[0]
+        pad = (-n) % self.n_devices
+        if pad:
+            x0s = np.concatenate([x0s, np.repeat(x0s[-1:], pad, axis=0)])
+        return jax.device_put(x0s, self._batch_sharding), n
+
+    def compile(self, x0s) -> float:
+        """Trace, lower and compile for the shape of x0s; returns the seconds it took."""
+        padded, _ = self._pad(x0s)
+        start = time.perf_counter()
+        self._compiled = self._fn.lower(self.loop, padded).compile()
+        return time.perf_counter() - start
+
+    def __call__(self, x0s) -> dict:
+        padded, n = self._pad(x0s)
+        if self._compiled is None:
+            self.compile(x0s)
+        out = self._compiled(self.loop, padded)
+        return {k: np.asarray(v)[:n] for k, v in out.items()}
+
+
+def final_q(metrics: dict, t1: float) -> np.ndarray:
+    """q(t1) (B, 2) from the metrics' final tracking error z1(t1) = q(t1) - q_d(t1)."""
+    q_d = np.asarray(PaperReference()(jnp.asarray(t1))[0])
+    return np.asarray(metrics["final_error"]) + q_d
+
+
+def float_list(text: str) -> list[float]:
+    """'1e-6,1e-8' -> [1e-06, 1e-08], each > 0."""
+    try:
+        values = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of numbers") from None
+    if not values or not all(v > 0 and np.isfinite(v) for v in values):
+        raise argparse.ArgumentTypeError(f"{text!r}: every value must be a finite number > 0")
+    return values
+
+
+def int_list(text: str) -> list[int]:
+    """'1,64,1024' -> [1, 64, 1024], each >= 1."""
+    try:
+        values = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of integers") from None
+    if not values or min(values) < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: every value must be an integer >= 1")
+    return values
+
+
+def add_common_args(parser: argparse.ArgumentParser, name: str) -> None:
+    parser.add_argument(
+        "--out", type=Path, default=RESULTS_DIR / f"{name}.json", metavar="FILE.json",
+        help=f"where the raw numbers go (default benchmarks/results/{name}.json)",
+    )
+    parser.add_argument("--seed", type=int, default=0, help="seed of the initial states (default 0)")
+    parser.add_argument("--repeats", type=positive_int, default=3, help="timed repeats per configuration (default 3)")
+
+
+def check_out(path: Path) -> Path:
+    """Check the output folder before any work is done (nothing is written on bad input)."""
+    prepare_out_dir(path.parent)
+    return path
+
+
+def save(path: Path, benchmark: str, config: dict, results, **extra) -> None:
+    write_json(path, {"benchmark": benchmark, "machine": machine_info(), "config": config, "results": results, **extra})
+    print(f"wrote {path}")
+
+
+def table(rows: Sequence[dict], columns: Sequence[tuple[str, str, str]]) -> str:
+    """A plain-text table; columns are (key, header, format), e.g. ("ms", "ms/rollout", ".2f")."""
+
+    def cell(row, key, fmt):
+        v = row.get(key)
+        if v is None:
+            return "-"
+        if isinstance(v, str) or not fmt:
+            return str(v)
+        return format(v, fmt)
+
+    body = [[cell(r, k, f) for k, _, f in columns] for r in rows]
+    heads = [h for _, h, _ in columns]
+    widths = [max(len(h), *(len(b[i]) for b in body)) if body else len(h) for i, h in enumerate(heads)]
+    lines = ["  ".join(h.rjust(w) for h, w in zip(heads, widths, strict=True))]
+    lines += ["  ".join(c.rjust(w) for c, w in zip(b, widths, strict=True)) for b in body]
+    return "\n".join(lines)

@@ -1,0 +1,206 @@
+"""Cost of the tuner's value-and-gradient against the forward cost of the same batch, and its memory, per horizon.
+
+    python -m benchmarks.gradient_cost [--horizons 1,2,5,10] [--batch 8] [--solver accurate|fast]
+                                       [--modes forward,reverse,forward_mode,tuner] [--out FILE.json]
+
+The cost is the tuner's core objective, mean ISE over a batch of initial states (the paper's two cases
+first, then draws from the Monte-Carlo default distribution), as a function of the 12 tuned gains.
+Modes: `forward` the value alone; `reverse` jax.value_and_grad through diffrax's
+RecursiveCheckpointAdjoint (reverse mode, checkpointed); `forward_mode` jax.jacfwd through
+diffrax.ForwardMode (one tangent per gain); `tuner` the tuner's own batch value-and-gradient,
+`tuning.objective.batch_gradient` (its cost J, its solve and varpi2 floor, forward-mode, one state
+at a time per device), with `tuner_forward` = `tuning.objective.candidate_costs` of the same batch
+and gains as its forward cost (both only when `tuning` is importable). Memory is XLA's buffer
+assignment for the compiled program (arguments + outputs + temporaries, `Compiled.memory_analysis()`),
+i.e. the program allocates. The fraction of finite gradient entries is reported (DESIGN.md's gradient hazard).
+"""
+
+import argparse
+import time
+
+from sfftac_jax.devices import use_all_cpu_cores
+
+use_all_cpu_cores()
+
+import diffrax  # noqa: E402
+import equinox as eqx  # noqa: E402
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+from sfftac_jax import PAPER_CASES  # noqa: E402
+from sfftac_jax.cli import positive_float, positive_int  # noqa: E402
+from sfftac_jax.closed_loop import paper_closed_loop  # noqa: E402
+from sfftac_jax.initial_states import sample_initial_states  # noqa: E402
+from sfftac_jax.metrics import ise  # noqa: E402
+from sfftac_jax.simulate import SolverConfig, _as_arrays, simulate  # noqa: E402
+
+from .common import SOLVERS, add_common_args, check_out, float_list, save, table, timed  # noqa: E402
+
+TUNED_KEYS = ("k1", "k2", "k3", "lambda1", "lambda2", "lambda3", "gamma1", "gamma2", "c1", "c2", "c3", "c4")
+"""The gains the tuner optimises (issue 4)."""
+
+MODES = ("forward", "reverse", "forward_mode", "tuner")
+TUNER_MODES = ("tuner_forward", "tuner")
+
+
+def mode_list(text: str) -> list[str]:
+    modes = [m.strip() for m in text.split(",") if m.strip()]
+    bad = [m for m in modes if m not in MODES]
+    if bad or not modes:
+        raise argparse.ArgumentTypeError(f"unknown mode(s) {bad}; choose from {','.join(MODES)}")
+    return modes
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m benchmarks.gradient_cost", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog=__doc__.split("\n\n", 2)[2])
+    p.add_argument("--horizons", type=float_list, default=[1.0, 2.0, 5.0, 10.0], metavar="T,T,...",
+                   help="horizons t1 [s], multiples of 0.01 (default 1,2,5,10)")
+    p.add_argument("--batch", type=positive_int, default=8, help="initial states per cost (default 8)")
+    p.add_argument("--solver", choices=sorted(SOLVERS), default="accurate", help="default: accurate")
+    p.add_argument("--modes", type=mode_list, default=list(MODES), metavar="M,M,...",
+                   help=f"any of {','.join(MODES)} (default all; 'tuner' also runs tuner_forward)")
+    p.add_argument("--budget", type=positive_float, default=120.0,
+                   help="stop repeating a configuration once its runs took this many seconds (default 120)")
+    add_common_args(p, "gradient_cost")
+    return p
+
+
+def batch_states(seed: int, n: int) -> np.ndarray:
+    """The paper's two cases, then draws from the default distribution: (n, 4)."""
+    cases = np.array([PAPER_CASES[1], PAPER_CASES[2]])
+    draws = np.asarray(sample_initial_states(jax.random.PRNGKey(seed), max(n - 2, 0)))
+    return np.concatenate([cases, draws])[:n]
+
+
+def make_cost(loop, t1: float, solver: SolverConfig):
+    """theta (12,) in TUNED_KEYS order, x0s (B, 4) -> mean ISE over the batch."""
+
+    def cost(theta, x0s):
+        gains = eqx.tree_at(lambda g: [getattr(g, k) for k in TUNED_KEYS], loop.controller.gains, list(theta))
+        tuned = eqx.tree_at(lambda l: l.controller.gains, loop, gains)
+        def one(x0):
+            # ISE straight from the trajectory: rollout_metrics's settling time does not trace under reverse mode.
+            traj = simulate(tuned, x0, t1, solver=solver)
+            return ise(traj.t, traj.z1)
+
+        return jnp.mean(jax.vmap(one)(x0s))
+
+    return cost
+
+
+def tuner_programs(t1: float, x0s) -> dict:
+    """mode -> zero-argument callable returning (value, grad or None), through `tuning.objective`; {} if absent."""
+    try:
+        from tuning.objective import CostWeights, batch_gradient, candidate_costs
+        from tuning.params import Reparam
+    except ImportError:
+        return {}
+    from sfftac_jax.gains import SFFTACGains
+
+    reparam = Reparam(SFFTACGains())
+    theta = reparam.start()
+    weights = CostWeights()
+
+    def value_and_grad():
+        g = batch_gradient(theta, reparam, x0s, t1, weights)
+        return g.cost, g.grad
+
+    return {"tuner_forward": lambda: (candidate_costs(theta[None], reparam, x0s, t1, weights)[0], None),
+            "tuner": value_and_grad}
+
+
+def programs(loop, t1: float, solver: SolverConfig, modes: list[str]) -> dict:
+    """mode -> jitted function of (theta, x0s)."""
+    cost = make_cost(loop, t1, solver)
+    forward_solver = SolverConfig(solver=solver.solver, rtol=solver.rtol, atol=solver.atol, dt=solver.dt,
+                                  max_steps=solver.max_steps, adjoint=diffrax.ForwardMode())
+    forward_cost = make_cost(loop, t1, forward_solver)
+
+    def value_and_jacfwd(theta, x0s):
+        # has_aux returns the primal value computed alongside the tangents, so the rollout runs once.
+        jac, value = jax.jacfwd(lambda th: (forward_cost(th, x0s),) * 2, has_aux=True)(theta)
+        return value, jac
+
+    fns = {
+        "forward": eqx.filter_jit(cost),
+        "reverse": eqx.filter_jit(jax.value_and_grad(cost)),
+        "forward_mode": eqx.filter_jit(value_and_jacfwd),
+    }
+    return {m: fns[m] for m in modes if m in fns}
+
+
+def memory_bytes(compiled) -> dict:
+    """XLA's buffer sizes of a compiled program: arguments, outputs, temporaries and their sum."""
+    try:
+        m = getattr(compiled, "compiled", compiled).memory_analysis()  # equinox wraps jax's Compiled
+    except (AttributeError, NotImplementedError):
+        return {}
+    if m is None:
+        return {}
+    sizes = {k: int(getattr(m, f"{k}_size_in_bytes", 0)) for k in ("argument", "output", "temp", "generated_code")}
+    sizes["peak"] = sizes["argument"] + sizes["output"] + sizes["temp"]
+    return sizes
+
+
+def _forward_of(mode: str) -> str:
+    """The forward mode a mode's time is divided by."""
+    return "tuner_forward" if mode.startswith("tuner") else "forward"
+
+
+def _row(t1, mode, batch, compile_s, times, value, grad, memory) -> dict:
+    grad = None if grad is None else np.concatenate([np.ravel(g) for g in jax.tree.leaves(grad)])
+    return {
+        "t1": t1, "mode": mode, "batch": batch, "compile_s": compile_s, "run_s": times, "best_s": min(times),
+        "value": float(value), "grad": grad,
+        "finite_fraction": None if grad is None else float(np.mean(np.isfinite(grad))),
+        "memory_bytes": memory, "peak_mib": memory["peak"] / 2**20 if "peak" in memory else None,
+    }
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    out = check_out(args.out)
+    loop = _as_arrays(paper_closed_loop())
+    solver = SOLVERS[args.solver]
+    x0s = jnp.asarray(batch_states(args.seed, args.batch))
+    theta = jnp.array([float(getattr(loop.controller.gains, k)) for k in TUNED_KEYS])
+
+    rows = []
+    for t1 in tqdm(args.horizons, desc="gradient_cost", unit="horizon"):
+        for mode, fn in programs(loop, t1, solver, args.modes).items():
+            start = time.perf_counter()
+            compiled = fn.lower(theta, x0s).compile()
+            compile_s = time.perf_counter() - start
+            times, result = timed(lambda compiled=compiled: compiled(theta, x0s), args.repeats, args.budget)
+            value, grad = (result, None) if mode == "forward" else result
+            rows.append(_row(t1, mode, args.batch, compile_s, times, value, grad, memory_bytes(compiled)))
+        if "tuner" in args.modes:
+            for mode, fn in tuner_programs(t1, np.asarray(x0s)).items():
+                start = time.perf_counter()
+                fn()  # the first call compiles (tuning caches the compiled function)
+                first_s = time.perf_counter() - start
+                times, (value, grad) = timed(fn, args.repeats, args.budget)
+                rows.append(_row(t1, mode, args.batch, first_s - min(times), times, value, grad, {}))
+        for r in rows:
+            base = next((b for b in rows if b["t1"] == r["t1"] and b["mode"] == _forward_of(r["mode"])), None)
+            r["ratio_to_forward"] = r["best_s"] / base["best_s"] if base else None
+
+    print(table(rows, [("t1", "t1 s", "g"), ("mode", "mode", ""), ("compile_s", "compile s", ".1f"),
+                       ("best_s", "run s", ".3f"), ("ratio_to_forward", "x forward", ".2f"),
+                       ("peak_mib", "peak MiB", ".1f"), ("finite_fraction", "finite grad", ".2f")]))
+    if "tuner" in args.modes and not tuner_programs(args.horizons[0], np.asarray(x0s)):
+        print("tuner mode skipped: tuning.objective is not importable")
+    config = {"horizons": args.horizons, "batch": args.batch, "solver": args.solver, "modes": args.modes,
+              "seed": args.seed, "repeats": args.repeats, "tuned_keys": TUNED_KEYS,
+              "cost": "mean ISE over the batch, paper loop, disturbance and saturation on",
+              "x0": np.asarray(x0s)}
+    save(out, "gradient_cost", config, rows)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,95 @@
+"""Forward Monte-Carlo throughput of the paper's closed loop against batch size, on 1 device and on all.
+
+    python -m benchmarks.throughput [--batch-sizes 1,8,64,512,1024,8192] [--t1 10] [--devices 1,all]
+                                    [--solver accurate|fast] [--chunk N] [--repeats 3] [--out FILE.json]
+
+Every rollout is the paper's loop (SFFTAC, paper gains, disturbance and saturation on) from initial
+states of the Monte-Carlo default distribution, reduced to its metrics inside the compiled function
+(`sfftac_jax.batch.rollout_metrics`). Compile time (trace + lower + XLA compile, measured once per
+shape) is reported apart from the run time of the compiled function.
+"""
+
+import argparse
+
+from sfftac_jax.devices import use_all_cpu_cores
+
+use_all_cpu_cores()
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+from sfftac_jax.cli import positive_float, positive_int  # noqa: E402
+from sfftac_jax.closed_loop import paper_closed_loop  # noqa: E402
+from sfftac_jax.initial_states import sample_initial_states  # noqa: E402
+
+from .common import ProjectBatch, add_common_args, check_out, int_list, save, solver_from_args, table, timed  # noqa: E402
+
+
+def device_counts(text: str) -> list[int]:
+    """'1,all' -> [1, len(jax.devices())]."""
+    counts = []
+    for part in text.split(","):
+        part = part.strip()
+        n = len(jax.devices()) if part == "all" else int_list(part)[0]
+        if n > len(jax.devices()):
+            raise argparse.ArgumentTypeError(f"{n} devices requested, {len(jax.devices())} available")
+        if n not in counts:
+            counts.append(n)
+    return counts
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m benchmarks.throughput", description=__doc__.split("\n\n")[0])
+    p.add_argument("--batch-sizes", type=int_list, default=[1, 8, 64, 512, 1024, 8192], metavar="B,B,...",
+                   help="numbers of rollouts per call (default 1,8,64,512,1024,8192)")
+    p.add_argument("--t1", type=positive_float, default=10.0, help="horizon [s] (default 10)")
+    p.add_argument("--devices", type=device_counts, default=None, metavar="N,all",
+                   help="device counts to compare (default 1,all)")
+    p.add_argument("--solver", choices=("accurate", "fast"), default="accurate", help="default: accurate")
+    p.add_argument("--chunk", type=positive_int, default=None,
+                   help="rollouts vmapped together per device (lax.map over chunks); default: the whole shard")
+    p.add_argument("--budget", type=positive_float, default=120.0,
+                   help="stop repeating a configuration once its runs took this many seconds (default 120)")
+    add_common_args(p, "throughput")
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    devices = args.devices or device_counts("1,all")
+    out = check_out(args.out)
+    solver = solver_from_args(args.solver)
+    loop = paper_closed_loop()
+    x0_all = np.asarray(sample_initial_states(jax.random.PRNGKey(args.seed), max(args.batch_sizes)))
+
+    rows = []
+    configs = [(b, d) for b in args.batch_sizes for d in devices]
+    for batch, n_dev in tqdm(configs, desc="throughput", unit="config"):
+        x0s = x0_all[:batch]
+        mc = ProjectBatch(loop, args.t1, solver, n_dev, args.chunk)
+        compile_s = mc.compile(x0s)
+        times, metrics = timed(lambda mc=mc, x0s=x0s: mc(x0s), args.repeats, args.budget)
+        best = min(times)
+        rows.append({
+            "batch": batch,
+            "devices": n_dev,
+            "compile_s": compile_s,
+            "run_s": times,
+            "best_s": best,
+            "rollouts_per_s": batch / best,
+            "ms_per_rollout": 1e3 * best / batch,
+            "all_success": bool(np.all(metrics["success"])),
+        })
+    print(table(rows, [("batch", "batch", "d"), ("devices", "devices", "d"), ("compile_s", "compile s", ".1f"),
+                       ("best_s", "run s (best)", ".3f"), ("rollouts_per_s", "rollouts/s", ".1f"),
+                       ("ms_per_rollout", "ms/rollout", ".2f"), ("all_success", "ok", "")]))
+    config = {"t1": args.t1, "solver": args.solver, "chunk": args.chunk, "seed": args.seed,
+              "repeats": args.repeats, "budget_s": args.budget, "batch_sizes": args.batch_sizes, "devices": devices,
+              "loop": "paper SFFTAC, paper gains, disturbance and saturation on"}
+    save(out, "throughput", config, rows)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

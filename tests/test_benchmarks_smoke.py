@@ -1,0 +1,131 @@
+"""Each benchmark script at a tiny size: it runs, and its JSON holds the fields RESULTS.md is built from.
+
+No test asserts a time. The NumPy and Numba models that the side-by-side benchmark compares with are
+checked against the project's vector field here, since a benchmark against a different system would
+be meaningless.
+"""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from benchmarks import accuracy, gradient_cost, side_by_side, throughput, tuner
+from benchmarks.model_numba import rk4_batch
+from benchmarks.model_numba import vector_field as numba_vector_field
+from benchmarks.model_numpy import loop_parameters
+from benchmarks.model_numpy import vector_field as numpy_vector_field
+from sfftac_jax.closed_loop import paper_closed_loop
+from sfftac_jax.simulate import RK4, SolverConfig, simulate
+
+MACHINE_KEYS = {"date", "cpu", "cores", "jax_devices", "versions", "load_average_at_start"}
+
+
+def run(module, tmp_path, *argv):
+    out = tmp_path / "out.json"
+    rc = module.main([*map(str, argv), "--out", str(out)])
+    data = json.loads(out.read_text())
+    assert MACHINE_KEYS <= set(data["machine"])
+    assert data["machine"]["versions"]["jax"] == jax.__version__
+    return rc, data
+
+
+@pytest.mark.parametrize("module", [throughput, side_by_side, gradient_cost, accuracy, tuner])
+def test_help(module, capsys):
+    with pytest.raises(SystemExit) as e:
+        module.main(["--help"])
+    assert e.value.code == 0
+    assert "usage:" in capsys.readouterr().out
+
+
+def test_models_match_the_project_vector_field():
+    loop = paper_closed_loop()
+    P = loop_parameters(loop)
+    rng = np.random.default_rng(1)
+    out = np.empty(7)
+    for _ in range(20):
+        x = rng.uniform(-2, 2, 7)
+        x[4] = abs(x[4])
+        t = rng.uniform(0, 10)
+        expected = np.asarray(loop.vector_field(jnp.asarray(t), jnp.asarray(x)))
+        numba_vector_field(t, x, P, out)
+        np.testing.assert_allclose(numpy_vector_field(t, x, P), expected, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(out, expected, rtol=1e-12, atol=1e-12)
+
+
+def test_numba_rk4_matches_the_project_rk4():
+    loop = paper_closed_loop()
+    x0 = np.array([1.0, 0.5, 0.0, 0.0])
+    traj = simulate(loop, x0, 0.1, solver=SolverConfig(solver=RK4(), dt=1e-3))
+    y = rk4_batch(np.concatenate([x0, np.zeros(3)])[None], loop_parameters(loop), 0.1, 100)
+    np.testing.assert_allclose(y[0, :2], np.asarray(traj.q[-1]), rtol=0, atol=1e-12)
+
+
+def test_throughput(tmp_path):
+    # 3 rollouts over 2 devices: the padding path (one compile; a 1-device run is the same code).
+    rc, data = run(throughput, tmp_path, "--batch-sizes", "3", "--devices", "all", "--t1", 0.05, "--repeats", 2)
+    assert rc == 0
+    rows = data["results"]
+    assert [(r["batch"], r["devices"]) for r in rows] == [(3, len(jax.devices()))]
+    for r in rows:
+        assert len(r["run_s"]) == 2 and r["best_s"] == min(r["run_s"])
+        assert r["compile_s"] > 0 and r["all_success"]
+        assert r["rollouts_per_s"] == pytest.approx(3 / r["best_s"])
+
+
+def test_side_by_side(tmp_path):
+    # RK4 at dt = 5e-3 is far too coarse for the boundary layer of rho: the accuracy check must catch it.
+    rc, data = run(side_by_side, tmp_path, "--n", 3, "--t1", 0.05, "--scipy-subset", 1, "--numba-dt", 5e-3,
+                   "--repeats", 1, "--tol-final", 1e-8)
+    rows = {r["method"].split()[0]: r for r in data["results"]}
+    assert set(rows) == {"project", "numba", "scipy"}
+    assert rc == 1 and not data["accuracy_met"]
+    assert rows["project"]["accurate"] and rows["scipy"]["accurate"] and not rows["numba"]["accurate"]
+    assert rows["scipy"]["states_run"] == 1 and rows["numba"]["states_run"] == 3
+    for r in rows.values():
+        assert len(r["final_errors"]) == r["states_run"] and r["max_final_error"] == max(r["final_errors"])
+        assert r["extrapolated_s"] == pytest.approx(r["best_s"] * 3 / r["states_run"])
+    assert rows["project"]["max_final_error"] <= 1e-8 < rows["numba"]["max_final_error"]
+    assert rows["project"]["project_speedup"] == 1.0
+    assert len(data["x0"]) == 3
+
+
+def test_gradient_cost(tmp_path):
+    rc, data = run(gradient_cost, tmp_path, "--horizons", 0.05, "--batch", 1, "--modes", "forward,reverse",
+                   "--solver", "fast", "--repeats", 1)
+    assert rc == 0
+    fwd, rev = data["results"]
+    assert (fwd["mode"], rev["mode"]) == ("forward", "reverse")
+    assert fwd["ratio_to_forward"] == 1.0 and rev["ratio_to_forward"] == pytest.approx(rev["best_s"] / fwd["best_s"])
+    assert rev["value"] == pytest.approx(fwd["value"], rel=1e-12)
+    assert len(rev["grad"]) == len(gradient_cost.TUNED_KEYS) and rev["finite_fraction"] == 1.0
+    assert rev["memory_bytes"]["peak"] > 0
+
+
+def test_accuracy(tmp_path):
+    rc, data = run(accuracy, tmp_path, "--configs", "tsit5:1e-6", "--reference", "tsit5:1e-9", "--hard", 0,
+                   "--t1", 0.05, "--repeats", 1, "--tol-final", 1e-3)
+    assert rc == 0
+    assert {r["state"] for r in data["results"]} == {"case1", "case2"}
+    (summary,) = data["summary"]
+    assert summary["acceptable"] and summary["max_final_error"] <= 1e-3
+    assert data["recommendation"]["fastest_per_rollout"] == "tsit5:1e-6"
+
+
+def test_tuner_reads_histories(tmp_path):
+    work = tmp_path / "work"
+    histories = {"adam": [(0, 2.0, 10), (1, None, 20), (2, 1.0, 30)], "cmaes": [(0, 3.0, 40), (1, 1.5, 80)]}
+    for method, rows in histories.items():
+        (work / method).mkdir(parents=True)
+        lines = ["iteration,train_cost,heldout_cost,grad_norm,wall_s,rollouts"]
+        lines += [f"{i},1.0,{'' if h is None else h},0.1,{i + 1.0},{r}" for i, h, r in rows]
+        (work / method / "history.csv").write_text("\n".join(lines) + "\n")
+    rc, data = run(tuner, tmp_path, "--work", work, "--no-run")
+    assert rc == 0
+    adam, cmaes = data["results"]
+    assert (adam["best_held_out"], cmaes["best_held_out"]) == (1.0, 1.5)
+    assert adam["rollouts_to_reach_common_best"] == 30 and cmaes["rollouts_to_reach_common_best"] == 80
+    assert adam["curve"]["rollouts"] == [10.0, 30.0]
+    assert (work / "tuner.png").is_file()
