@@ -1,0 +1,325 @@
+"""The gain tuner: reparametrisation, gradients against finite differences of a converged solve,
+the command end to end, resume, interrupt, and bad input.
+
+Horizons are 1-2 s and batches 1-3 states so that the whole file runs in about a minute; the
+runs share one compile of each function (same horizon, weights and batch shape).
+"""
+
+import json
+import math
+import shutil
+import sys
+
+import diffrax
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from sfftac_jax import PAPER_CASES
+from sfftac_jax.gains import ADMISSIBLE, SFFTACGains, check_admissible, load_gains
+from sfftac_jax.simulate import SolverConfig
+from tuning import compare, optimize_gains
+from tuning.objective import CostWeights, batch_gradient, robust_mean, rollout_cost
+from tuning.params import THETA_MAX, TUNABLE, Reparam, parse_freeze
+
+HORIZON = 1.0
+# Small enough for a quick test, long enough that these states' gradients explode without the
+# tuner's measures (varpi2 floor + rtol 1e-9): at varpi2 = 0.03 and rtol = 1e-8 the first two
+# had |dJ/dtheta| = 1.7e28 and 1.2e22 over 1 s (measured; finite differences: 0.58).
+HARD_STATES = np.array(
+    [[-0.11770696, -2.72801467, 0.79532595, -0.05610045], [1.79190195, -1.99889523, 0.45649133, -0.85281861]]
+)
+FINE = SolverConfig(solver=diffrax.Tsit5(), rtol=1e-12, atol=1e-12, dt=1e-5, max_steps=2_000_000)
+
+QUICK = ["--iters", "2", "--batch", "1", "--horizon", str(HORIZON), "--heldout", "2", "--heldout-t1", "2",
+         "--eval-every", "1", "--checkpoint-every", "1"]  # fmt: skip
+
+
+# ---- reparametrisation ---------------------------------------------------------------------------
+
+thetas = st.lists(st.floats(-2 * THETA_MAX, 2 * THETA_MAX), min_size=len(TUNABLE), max_size=len(TUNABLE))
+
+
+@settings(max_examples=40, deadline=None)
+@given(thetas, st.floats(1e-4, 1.0))
+def test_every_theta_gives_admissible_gains(theta, floor):
+    rp = Reparam(SFFTACGains(), varpi2_floor=floor)
+    g = check_admissible(rp.to_gains(np.array(theta)))
+    assert float(g.varpi2) >= floor * (1 - 1e-15)
+    assert float(g.k1) >= 1.0 and float(g.lambda1) >= 1.0
+
+
+def admissible_value(key, x):
+    """A value in key's admissible range from x in (0.01, 0.99): over six decades above the bound,
+    and exactly on a closed bound (k1 = lambda1 = 1) for x < 0.1."""
+    lo, lo_in, hi, _ = ADMISSIBLE[key]
+    if hi == 1.0:
+        return x
+    if lo_in and x < 0.1:
+        return lo
+    return lo + 10 ** (-3 + 6 * x)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.floats(0.01, 0.99), min_size=len(TUNABLE), max_size=len(TUNABLE)))
+def test_gains_round_trip(xs):
+    values = {k: admissible_value(k, x) for k, x in zip(TUNABLE, xs, strict=True)}
+    values["varpi2"] = max(values["varpi2"], 0.03)
+    gains = check_admissible(SFFTACGains(**values))
+    back = Reparam(gains).to_gains(Reparam(gains).from_gains(gains))
+    for k in TUNABLE:
+        assert float(getattr(back, k)) == pytest.approx(values[k], rel=1e-12)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.floats(-THETA_MAX, THETA_MAX), min_size=len(TUNABLE), max_size=len(TUNABLE)))
+def test_theta_round_trip(theta):
+    theta = np.array(theta)
+    rp = Reparam(SFFTACGains())
+    back = rp.from_gains(rp.to_gains(theta))
+    reflected = {"k1", "lambda1", "varpi2"}  # lo * exp(|theta|): the branch theta >= 0 comes back
+    expect = np.array([abs(t) if k in reflected else t for k, t in zip(TUNABLE, theta, strict=True)])
+    # sigmoid and 1 + exp lose digits far out; compare where float64 still resolves them
+    ok = np.abs(theta) < 15
+    np.testing.assert_allclose(back[ok], expect[ok], rtol=1e-9, atol=1e-9)
+
+
+def test_freeze_holds_keys_and_starts_on_the_paper_gains():
+    free = parse_freeze("k1,lambda1")
+    rp = Reparam(SFFTACGains(k2=3.0), free)
+    assert "k1" not in rp.free and rp.size == len(TUNABLE) - 2
+    g = rp.to_gains(np.full(rp.size, 0.7))
+    assert float(g.k1) == 1.0 and float(g.lambda1) == 1.0 and float(g.k2) == pytest.approx(math.exp(0.7))
+    start = rp.to_gains(rp.start())
+    assert float(start.k2) == pytest.approx(3.0) and float(start.varpi2) == pytest.approx(0.03)  # floor
+    with pytest.raises(ValueError, match="varpi1"):
+        parse_freeze("varpi1")
+    with pytest.raises(ValueError, match="nothing left"):
+        parse_freeze(",".join(TUNABLE))
+
+
+def test_robust_mean_drops_failed_and_exploded_states():
+    cost = np.array([2.0, 4.0, 3.0, np.inf, 1.0])
+    grad = np.array([[1.0, 0.0], [0.0, 2.0], [1e30, 0.0], [0.0, 0.0], [np.nan, 1.0]])
+    ok = np.array([True, True, True, True, True])
+    bg = robust_mean(cost, grad, ok)
+    assert bg.n_dropped == 3 and bg.cost == 3.0
+    np.testing.assert_array_equal(bg.grad, [0.5, 1.0])
+    none = robust_mean(cost, grad, np.zeros(5, bool))
+    assert none.n_dropped == 5 and none.cost == math.inf and not none.grad.any()
+
+
+# ---- the gradient the tuner uses against finite differences of a converged solve -------------------
+
+
+def test_tuner_gradient_matches_fine_finite_differences():
+    """On two hard states and paper case 1, at an interior point (off the reflection's kink, where
+    central differences see |theta|), the tuner's robust-mean forward-mode gradient of the default
+    cost matches central differences of the same cost evaluated with Tsit5 at rtol = atol = 1e-12,
+    along random directions and along k2 and lambda3."""
+    start = SFFTACGains(k1=1.3, lambda1=1.2, varpi2=0.05, k3=1.0)
+    rp = Reparam(start)
+    theta = rp.start()
+    panel = np.vstack([HARD_STATES, [PAPER_CASES[1]]])
+    weights = CostWeights()
+    bg = batch_gradient(theta, rp, panel, HORIZON, weights)
+    assert bg.n_dropped == 0
+
+    fine_cost = jax.jit(
+        lambda th: jnp.mean(jax.vmap(lambda x0: rollout_cost(rp.to_gains(th), x0, HORIZON, weights, FINE)[0])(panel))
+    )
+    rng = np.random.default_rng(0)
+    directions = [d / np.linalg.norm(d) for d in rng.normal(size=(2, rp.size))]
+    directions += [np.eye(rp.size)[TUNABLE.index(k)] for k in ("k2", "lambda3")]
+    h = 1e-4
+    # The sensitivities converge only to first order where the saturation clip switches inside a
+    # step: measured |error| <= 8e-4 per state (0.2 % of ||grad||), the same at rtol 1e-11. A
+    # gradient of the discretisation (RK4 at dt = 1e-3: 30 % off) or an exploded one fails this.
+    tol = 5e-3 * np.linalg.norm(bg.grad)
+    for d in directions:
+        fd = (float(fine_cost(theta + h * d)) - float(fine_cost(theta - h * d))) / (2 * h)
+        assert float(bg.grad @ d) == pytest.approx(fd, abs=tol)
+    assert float(fine_cost(theta)) == pytest.approx(bg.cost, rel=1e-6)
+
+
+# ---- the command ---------------------------------------------------------------------------------
+
+
+def strict_json(path):
+    def reject(token):
+        raise AssertionError(f"{path}: {token} in JSON")
+
+    with open(path) as f:
+        return json.load(f, parse_constant=reject)
+
+
+def assert_no_nan(folder):
+    for name in ("gains.json", "report.json", "history.csv"):
+        text = (folder / name).read_text()
+        assert "nan" not in text.lower() and "infinity" not in text.lower(), name
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("tuned")
+    assert optimize_gains.main(QUICK + ["--out", str(out)]) == 0
+    return out
+
+
+def test_quick_run_writes_every_output(quick_run):
+    out = quick_run
+    for name in ("gains.json", "history.csv", "report.json", "checkpoint.pkl", *optimize_gains.figures.FILENAMES):
+        assert (out / name).is_file(), name
+    for name in optimize_gains.figures.FILENAMES:
+        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    gains = load_gains(out / "gains.json")  # the loader `simulate --gains` uses
+    check_admissible(gains)
+    strict_json(out / "gains.json")
+    report = strict_json(out / "report.json")
+    for part in ("before", "after", "nsftsmc"):
+        for key in ("mean_ise", "settle_time_p50", "settle_time_p95", "steady_state_error", "peak_abs_u"):
+            assert key in report[part]
+    assert max(report["after"]["peak_abs_u"]) <= 30.0
+    assert set(report["targets"]) == {
+        "mean_ise_reduction_at_least_25pct",
+        "steady_state_error_lower",
+        "peak_abs_u_within_u_max",
+        "settle_time_p95_no_worse_than_nsftsmc",
+    }
+    # report.json's "after" is the best held-out point, and gains.json holds its gains
+    assert report["after"]["gains"] == strict_json(out / "gains.json")
+    history = compare.load_history(out)
+    assert history["iteration"].tolist() == [0, 1, 2]
+    assert history["rollouts"].tolist() == [0, 3, 6]  # batch 1 + the 2 paper cases per iteration
+    assert np.all(np.isfinite(history["heldout_cost"]))  # --eval-every 1
+    assert report["after"]["heldout_cost"] == pytest.approx(np.min(history["best_heldout_cost"]))
+    assert_no_nan(out)
+
+
+def test_resume_continues_exactly(quick_run, tmp_path):
+    resumed = tmp_path / "resumed"
+    shutil.copytree(quick_run, resumed)
+    args3 = ["--iters", "3"] + QUICK[2:]
+    assert optimize_gains.main(args3 + ["--resume", str(resumed)]) == 0
+    fresh = tmp_path / "fresh"
+    assert optimize_gains.main(args3 + ["--out", str(fresh)]) == 0
+    a, b = compare.load_history(resumed), compare.load_history(fresh)
+    for col in optimize_gains.HISTORY_COLUMNS:
+        if col != "wall_s":
+            np.testing.assert_array_equal(a[col], b[col], err_msg=col)
+    assert strict_json(resumed / "gains.json") == strict_json(fresh / "gains.json")
+    ra, rb = strict_json(resumed / "report.json"), strict_json(fresh / "report.json")
+    assert ra["after"] == rb["after"] and ra["targets"] == rb["targets"]
+
+
+def test_interrupt_leaves_best_gains_and_a_resumable_checkpoint(tmp_path, monkeypatch):
+    out = tmp_path / "interrupted"
+    real_batch = optimize_gains.training_batch
+
+    def interrupt_at_2(seed, k, n):
+        if k == 2:
+            raise KeyboardInterrupt
+        return real_batch(seed, k, n)
+
+    monkeypatch.setattr(optimize_gains, "training_batch", interrupt_at_2)
+    assert optimize_gains.main(QUICK + ["--out", str(out)]) == 130
+    check_admissible(load_gains(out / "gains.json"))
+    assert compare.load_history(out)["iteration"].tolist() == [0, 1]
+    assert not (out / "report.json").exists()
+    monkeypatch.setattr(optimize_gains, "training_batch", real_batch)
+    assert optimize_gains.main(QUICK + ["--resume", str(out)]) == 0
+    assert compare.load_history(out)["iteration"].tolist() == [0, 1, 2]
+    assert_no_nan(out)
+
+
+def test_cmaes_runs_on_the_same_objective(tmp_path):
+    pytest.importorskip("cma")
+    out = tmp_path / "cmaes"
+    assert optimize_gains.main(["--iters", "1"] + QUICK[2:] + ["--method", "cmaes", "--out", str(out)]) == 0
+    history = compare.load_history(out)
+    popsize = 4 + int(3 * math.log(len(TUNABLE)))  # cma's default
+    assert history["rollouts"].tolist() == [0, (popsize + 1) * 3]  # candidates + the mean, 3 states each
+    assert np.isnan(history["grad_norm"]).all()  # empty fields: no gradient
+    check_admissible(load_gains(out / "gains.json"))
+    assert_no_nan(out)
+
+
+def test_compare_reads_both_histories(quick_run, tmp_path):
+    assert compare.main(["--run", f"a={quick_run}", "--run", f"b={quick_run}", "--out", str(tmp_path)]) == 0
+    summary = strict_json(tmp_path / "compare.json")
+    assert summary["a"]["total_rollouts"] == 6 and summary["a"] == summary["b"]
+    assert summary["a"]["iteration"] == [0, 1, 2]
+
+
+# ---- bad input: exit 2, one line, nothing written ---------------------------------------------------
+
+
+def snapshot(folder):
+    return {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in folder.iterdir()}
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--init", "{bad}"], "not valid JSON"),
+        (["--init", '{"gamma1": 1.5}'], "'gamma1' = 1.5 is outside its admissible range (0, 1)"),
+        (["--init", '{"k9": 1}'], "unknown key"),
+        (["--freeze", "k1,bogus"], "unknown key(s) bogus"),
+        (["--horizon", "0.005"], "--horizon"),
+    ],
+)
+def test_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, extra, message):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "gains.json").write_text("{}\n")
+    before = snapshot(out)
+    if extra[0] == "--init":
+        path = tmp_path / "init.json"
+        path.write_text(extra[1])
+        extra = ["--init", str(path)]
+    assert optimize_gains.main(extra + ["--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
+    assert snapshot(out) == before
+
+
+@pytest.mark.parametrize("flag", ["--iters", "--batch"])
+def test_zero_iterations_or_batch_is_a_usage_error(tmp_path, capsys, flag):
+    with pytest.raises(SystemExit) as e:
+        optimize_gains.main([flag, "0", "--out", str(tmp_path / "out")])
+    assert e.value.code == 2 and "must be an integer >= 1" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+def test_resume_of_a_folder_that_is_not_a_checkpoint(tmp_path, capsys):
+    (tmp_path / "checkpoint.pkl").write_bytes(b"not a pickle")
+    before = snapshot(tmp_path)
+    assert optimize_gains.main(["--resume", str(tmp_path)]) == 2
+    assert "cannot be read" in capsys.readouterr().err
+    assert optimize_gains.main(["--resume", str(tmp_path / "missing")]) == 2
+    assert "not a tuning checkpoint" in capsys.readouterr().err
+    assert snapshot(tmp_path) == before
+
+
+def test_resume_of_another_configuration(quick_run, capsys):
+    before = snapshot(quick_run)
+    assert optimize_gains.main(QUICK[:2] + ["--batch", "4"] + QUICK[4:] + ["--resume", str(quick_run)]) == 2
+    err = capsys.readouterr().err
+    assert "belongs to another configuration" in err and "batch: checkpoint 1, now 4" in err
+    assert snapshot(quick_run) == before
+
+
+def test_cmaes_without_cma_says_how_to_install(tmp_path, capsys, monkeypatch):
+    monkeypatch.setitem(sys.modules, "cma", None)  # import cma -> ImportError
+    assert optimize_gains.main(["--method", "cmaes", "--out", str(tmp_path / "out")]) == 2
+    assert "pip install -e .[bench]" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+def test_help_runs():
+    with pytest.raises(SystemExit) as e:
+        optimize_gains.main(["--help"])
+    assert e.value.code == 0
