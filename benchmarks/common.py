@@ -17,19 +17,15 @@ from sfftac_jax.devices import use_all_cpu_cores
 
 use_all_cpu_cores()
 
-import equinox as eqx  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from jax.sharding import NamedSharding  # noqa: E402
-from jax.sharding import PartitionSpec as P  # noqa: E402
 
-from sfftac_jax.batch import rollout_metrics  # noqa: E402
 from sfftac_jax.cli import positive_int  # noqa: E402
 from sfftac_jax.closed_loop import ClosedLoop  # noqa: E402
 from sfftac_jax.io import prepare_out_dir, write_json  # noqa: E402
 from sfftac_jax.reference import PaperReference  # noqa: E402
-from sfftac_jax.simulate import ACCURATE, FAST, SolverConfig, _as_arrays  # noqa: E402
+from sfftac_jax.simulate import ACCURATE, FAST, SolverConfig  # noqa: E402
 
 RESULTS_DIR = Path(__file__).parent / "results"
 """Default folder of the JSON files (one per benchmark)."""
@@ -94,56 +90,15 @@ def solver_from_args(name: str, rtol: float | None = None, dt: float | None = No
     return base
 
 
-class ProjectBatch:
-    """The project's Monte-Carlo forward pass: `rollout_metrics` vmapped over initial states, in chunks of
-    `chunk` rollouts per device (lax.map), sharded over `n_devices` CPU devices with shard_map so that every
-    device runs its own solver loop (no cross-device synchronisation per step).
+def project_rollouts(loop: ClosedLoop, x0s, t1: float, solver: SolverConfig, n_devices: int,
+                     chunk: int | None = None, lanes: int | None = None, desc: str = "project"):
+    """The project's Monte-Carlo forward pass, `sfftac_jax.montecarlo.run_rollouts`, on the first n_devices
+    devices (one compile, then every chunk). chunk None: the whole batch in one call."""
+    from sfftac_jax.montecarlo import run_rollouts
 
-    `compile(x0s)` returns the compile time; `__call__(x0s)` runs the compiled function and returns the
-    metrics dict of `rollout_metrics` with a leading axis B (padding rows removed).
-    """
-
-    def __init__(self, loop: ClosedLoop, t1: float, solver: SolverConfig, n_devices: int, chunk: int | None = None):
-        self.n_devices = n_devices
-        self.chunk = chunk
-        mesh = jax.make_mesh((n_devices,), ("d",), devices=jax.devices()[:n_devices])
-        self._batch_sharding = NamedSharding(mesh, P("d"))
-        self.loop = jax.device_put(_as_arrays(loop), NamedSharding(mesh, P()))
-
-        def per_device(loop, x0s):
-            def one(x0):
-                return rollout_metrics(loop, x0, t1, solver=solver)
-
-            if chunk is None or chunk >= x0s.shape[0]:
-                return jax.vmap(one)(x0s)
-            return jax.lax.map(one, x0s, batch_size=chunk)
-
-        self._fn = eqx.filter_jit(jax.shard_map(per_device, mesh=mesh, in_specs=(P(), P("d")), out_specs=P("d"),
-                                                 check_vma=False))
-        self._compiled = None
-
-    def _pad(self, x0s) -> tuple[jax.Array, int]:
-        """x0s padded (by repeating its last row) to a multiple of the device count, sharded over the devices."""
-        x0s = np.asarray(x0s, dtype=np.float64)
-        n = x0s.shape[0]
-        pad = (-n) % self.n_devices
-        if pad:
-            x0s = np.concatenate([x0s, np.repeat(x0s[-1:], pad, axis=0)])
-        return jax.device_put(x0s, self._batch_sharding), n
-
-    def compile(self, x0s) -> float:
-        """Trace, lower and compile for the shape of x0s; returns the seconds it took."""
-        padded, _ = self._pad(x0s)
-        start = time.perf_counter()
-        self._compiled = self._fn.lower(self.loop, padded).compile()
-        return time.perf_counter() - start
-
-    def __call__(self, x0s) -> dict:
-        padded, n = self._pad(x0s)
-        if self._compiled is None:
-            self.compile(x0s)
-        out = self._compiled(self.loop, padded)
-        return {k: np.asarray(v)[:n] for k, v in out.items()}
+    x0s = np.asarray(x0s, dtype=np.float64)
+    return run_rollouts(loop, x0s, t1, solver=solver, chunk=chunk or len(x0s), lanes=lanes,
+                        devices=jax.devices()[:n_devices], desc=desc)
 
 
 def final_q(metrics: dict, t1: float) -> np.ndarray:

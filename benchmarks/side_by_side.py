@@ -3,8 +3,9 @@
     python -m benchmarks.side_by_side [--n 1024] [--t1 10] [--scipy-subset 8] [--scipy-method RK45]
                                       [--numba-dt 1e-5] [--numba-subset N] [--out FILE.json]
 
-(a) the project: `rollout_metrics` vmapped and sharded over every CPU device (benchmarks.common.ProjectBatch),
-    with the default accurate solve; it computes the metrics on the 0.01 s grid, the others only final states;
+(a) the project: its Monte-Carlo function `sfftac_jax.montecarlo.run_rollouts` (sharded over every CPU
+    device) with the default accurate solve; it computes the metrics on the 0.01 s grid, the others only
+    final states;
 (b) SciPy: `solve_ivp` over the states one at a time, NumPy vector field (benchmarks/model_numpy.py);
 (c) Numba: fixed-step classic RK4, `prange` over the states on every core (benchmarks/model_numba.py).
 
@@ -31,7 +32,7 @@ from sfftac_jax.closed_loop import paper_closed_loop  # noqa: E402
 from sfftac_jax.initial_states import sample_initial_states  # noqa: E402
 from sfftac_jax.simulate import SolverConfig  # noqa: E402
 
-from .common import ProjectBatch, add_common_args, check_out, final_q, save, solver_from_args, table, timed  # noqa: E402
+from .common import add_common_args, check_out, final_q, project_rollouts, save, solver_from_args, table, timed  # noqa: E402
 from .model_numba import rk4_batch  # noqa: E402
 from .model_numpy import loop_parameters, solve_ivp_final_states  # noqa: E402
 
@@ -44,8 +45,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--n", type=positive_int, default=1024, help="initial states (default 1024)")
     p.add_argument("--t1", type=positive_float, default=10.0, help="horizon [s] (default 10)")
     p.add_argument("--project-rtol", type=positive_float, default=None,
-                   help="rtol = atol of the project's adaptive solve (default: ACCURATE's, 1e-8)")
-    p.add_argument("--chunk", type=positive_int, default=None, help="rollouts vmapped together per device")
+                   help="rtol = atol of the project's adaptive solve (default: ACCURATE's tolerances)")
+    p.add_argument("--chunk", type=positive_int, default=None, help="rollouts per compiled call (default: all n)")
+    p.add_argument("--lanes", type=positive_int, default=None,
+                   help="rollouts vmapped together per device (default: run_rollouts' choice, 1 on a CPU)")
     p.add_argument("--reference-rtol", type=positive_float, default=1e-11,
                    help="rtol = atol of the reference Tsit5 solve (default 1e-11)")
     p.add_argument("--scipy-subset", type=positive_int, default=8, help="states run through SciPy (default 8)")
@@ -73,21 +76,20 @@ def main(argv=None) -> int:
     rows = []
 
     project_solver = solver_from_args("accurate", rtol=args.project_rtol)
-    project = ProjectBatch(loop, args.t1, project_solver, n_dev, args.chunk)
-    compile_s = project.compile(x0s)
-    times, metrics = timed(lambda: project(x0s), args.repeats)
-    q_project = final_q(metrics, args.t1)
-    rows.append(_row("project (jax, vmap+shard_map)", f"Tsit5 rtol=atol={project_solver.rtol:g}, {n_dev} devices",
-                     args.n, args.n, times, compile_s))
+    runs = [project_rollouts(loop, x0s, args.t1, project_solver, n_dev, args.chunk, args.lanes)
+            for _ in range(args.repeats)]
+    q_project = final_q(runs[0].metrics, args.t1)
+    rows.append(_row("project (montecarlo.run_rollouts)",
+                     f"Tsit5 rtol={project_solver.rtol:g} atol={project_solver.atol:g}, {n_dev} devices, "
+                     f"lanes={runs[0].lanes}", args.n, args.n, [r.run_s for r in runs], min(r.compile_s for r in runs)))
 
     reference_solver = SolverConfig(diffrax.Tsit5(), rtol=args.reference_rtol, atol=args.reference_rtol, dt=1e-4,
-                                    max_steps=2_000_000)
-    reference = ProjectBatch(loop, args.t1, reference_solver, n_dev, args.chunk)
-    start = time.perf_counter()
-    ref_metrics = reference(x0s)
-    reference_s = time.perf_counter() - start
-    q_ref = final_q(ref_metrics, args.t1)
-    if not (np.all(ref_metrics["success"]) and np.all(metrics["success"])):
+                                    max_steps=4_000_000)
+    reference = project_rollouts(loop, x0s, args.t1, reference_solver, n_dev, args.chunk, args.lanes,
+                                 desc="reference")
+    reference_s = reference.run_s
+    q_ref = final_q(reference.metrics, args.t1)
+    if not (np.all(reference.metrics["success"]) and np.all(runs[0].metrics["success"])):
         raise SystemExit("error: a project or reference rollout failed; see the success flags")
 
     P = loop_parameters(loop)

@@ -1,12 +1,15 @@
 """Forward Monte-Carlo throughput of the paper's closed loop against batch size, on 1 device and on all.
 
     python -m benchmarks.throughput [--batch-sizes 1,8,64,512,1024,8192] [--t1 10] [--devices 1,all]
-                                    [--solver accurate|fast] [--chunk N] [--repeats 3] [--out FILE.json]
+                                    [--solver accurate|fast] [--lanes L,L] [--chunk N] [--repeats 3]
+                                    [--out FILE.json]
 
 Every rollout is the paper's loop (SFFTAC, paper gains, disturbance and saturation on) from initial
-states of the Monte-Carlo default distribution, reduced to its metrics inside the compiled function
-(`sfftac_jax.batch.rollout_metrics`). Compile time (trace + lower + XLA compile, measured once per
-shape) is reported apart from the run time of the compiled function.
+states of the Monte-Carlo default distribution, through the project's Monte-Carlo function
+`sfftac_jax.montecarlo.run_rollouts` (rollouts reduced to their metrics inside the compiled
+function, sharded over the devices). Compile time (trace + lower + XLA compile, once per call) is
+reported apart from the run time. --lanes sets how many rollouts each device vmaps together
+(run_rollouts' default on a CPU: 1, i.e. one after another).
 """
 
 import argparse
@@ -23,7 +26,7 @@ from sfftac_jax.cli import positive_float, positive_int  # noqa: E402
 from sfftac_jax.closed_loop import paper_closed_loop  # noqa: E402
 from sfftac_jax.initial_states import sample_initial_states  # noqa: E402
 
-from .common import ProjectBatch, add_common_args, check_out, int_list, save, solver_from_args, table, timed  # noqa: E402
+from .common import add_common_args, check_out, int_list, project_rollouts, save, solver_from_args, table  # noqa: E402
 
 
 def device_counts(text: str) -> list[int]:
@@ -48,7 +51,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="device counts to compare (default 1,all)")
     p.add_argument("--solver", choices=("accurate", "fast"), default="accurate", help="default: accurate")
     p.add_argument("--chunk", type=positive_int, default=None,
-                   help="rollouts vmapped together per device (lax.map over chunks); default: the whole shard")
+                   help="rollouts per compiled call, over all devices (default: the whole batch)")
+    p.add_argument("--lanes", type=str, default="default", metavar="L,L",
+                   help="rollouts vmapped together per device, a list; 'default' = run_rollouts' choice")
     p.add_argument("--budget", type=positive_float, default=120.0,
                    help="stop repeating a configuration once its runs took this many seconds (default 120)")
     add_common_args(p, "throughput")
@@ -63,28 +68,35 @@ def main(argv=None) -> int:
     loop = paper_closed_loop()
     x0_all = np.asarray(sample_initial_states(jax.random.PRNGKey(args.seed), max(args.batch_sizes)))
 
+    lanes_list = [None if v == "default" else int_list(v)[0] for v in args.lanes.split(",")]
     rows = []
-    configs = [(b, d) for b in args.batch_sizes for d in devices]
-    for batch, n_dev in tqdm(configs, desc="throughput", unit="config"):
+    configs = [(b, d, la) for b in args.batch_sizes for d in devices for la in lanes_list]
+    for batch, n_dev, lanes in tqdm(configs, desc="throughput", unit="config"):
         x0s = x0_all[:batch]
-        mc = ProjectBatch(loop, args.t1, solver, n_dev, args.chunk)
-        compile_s = mc.compile(x0s)
-        times, metrics = timed(lambda mc=mc, x0s=x0s: mc(x0s), args.repeats, args.budget)
+        runs, spent = [], 0.0
+        while len(runs) < args.repeats and (not runs or spent < args.budget):
+            runs.append(project_rollouts(loop, x0s, args.t1, solver, n_dev, args.chunk, lanes, desc=f"B={batch}"))
+            spent += runs[-1].run_s
+        times = [r.run_s for r in runs]
         best = min(times)
         rows.append({
             "batch": batch,
             "devices": n_dev,
-            "compile_s": compile_s,
+            "lanes": runs[0].lanes,
+            "chunk": runs[0].chunk,
+            "compile_s": [r.compile_s for r in runs],
+            "min_compile_s": min(r.compile_s for r in runs),
             "run_s": times,
             "best_s": best,
             "rollouts_per_s": batch / best,
             "ms_per_rollout": 1e3 * best / batch,
-            "all_success": bool(np.all(metrics["success"])),
+            "all_success": bool(np.all(runs[0].metrics["success"])),
         })
-    print(table(rows, [("batch", "batch", "d"), ("devices", "devices", "d"), ("compile_s", "compile s", ".1f"),
+    print(table(rows, [("batch", "batch", "d"), ("devices", "devices", "d"), ("lanes", "lanes", "d"),
+                       ("min_compile_s", "compile s", ".1f"),
                        ("best_s", "run s (best)", ".3f"), ("rollouts_per_s", "rollouts/s", ".1f"),
                        ("ms_per_rollout", "ms/rollout", ".2f"), ("all_success", "ok", "")]))
-    config = {"t1": args.t1, "solver": args.solver, "chunk": args.chunk, "seed": args.seed,
+    config = {"t1": args.t1, "solver": args.solver, "chunk": args.chunk, "lanes": args.lanes, "seed": args.seed,
               "repeats": args.repeats, "budget_s": args.budget, "batch_sizes": args.batch_sizes, "devices": devices,
               "loop": "paper SFFTAC, paper gains, disturbance and saturation on"}
     save(out, "throughput", config, rows)

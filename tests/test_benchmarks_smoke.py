@@ -64,14 +64,14 @@ def test_numba_rk4_matches_the_project_rk4():
 
 
 def test_throughput(tmp_path):
-    # 3 rollouts over 2 devices: the padding path (one compile; a 1-device run is the same code).
+    # 3 rollouts over 2 devices: the padding path (one compile per repeat; 1 device is the same code).
     rc, data = run(throughput, tmp_path, "--batch-sizes", "3", "--devices", "all", "--t1", 0.05, "--repeats", 2)
     assert rc == 0
     rows = data["results"]
     assert [(r["batch"], r["devices"]) for r in rows] == [(3, len(jax.devices()))]
     for r in rows:
         assert len(r["run_s"]) == 2 and r["best_s"] == min(r["run_s"])
-        assert r["compile_s"] > 0 and r["all_success"]
+        assert len(r["compile_s"]) == 2 and r["min_compile_s"] > 0 and r["all_success"]
         assert r["rollouts_per_s"] == pytest.approx(3 / r["best_s"])
 
 
