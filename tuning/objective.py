@@ -16,9 +16,10 @@ sooner and deeper (an error of tol / 4 still costs 0.06 per second).
 
 The batch cost is the mean of J over the states whose gradient is kept (`robust_mean`).
 Gradients are forward-mode sensitivities (`jax.jacfwd` through diffrax.ForwardMode) of the
-Tsit5 solve at rtol = atol = 1e-8: with ~13 parameters they cost about what reverse mode costs,
-compile in half the time, need no checkpointing memory, and give one gradient per state, which
-the robust mean needs. See docs/tuning.md for why this solver and the varpi2 floor.
+Tsit5 solve at rtol = atol = 1e-9: with 13 parameters they took 1.25x the wall time of reverse
+mode (RecursiveCheckpointAdjoint) on a measured batch but compiled in half the time (23 s against
+41 s), need no checkpointing memory, and give one gradient per state, which the robust mean
+needs. See docs/tuning.md for why this solver and the varpi2 floor.
 """
 
 from typing import NamedTuple

@@ -77,9 +77,9 @@ def build_parser() -> argparse.ArgumentParser:
         ),
     )
     p.add_argument("--out", metavar="DIR", help="output folder (created if missing; with --resume: that one)")
-    p.add_argument("--iters", type=positive_int, default=30, help="iterations in total (default 30)")
+    p.add_argument("--iters", type=positive_int, default=40, help="iterations in total (default 40)")
     p.add_argument("--batch", type=positive_int, default=6, help="random states per iteration, plus the 2 paper cases")
-    p.add_argument("--lr", type=positive_float, default=0.1, help="Adam step size on the log-scale theta (default 0.1)")
+    p.add_argument("--lr", type=positive_float, default=0.15, help="Adam step size on the log-scale theta (0.15)")
     p.add_argument("--method", choices=("adam", "cmaes"), default="adam", help="default adam; cmaes needs [bench]")
     p.add_argument("--sigma0", type=positive_float, default=0.3, help="CMA-ES initial step in theta (default 0.3)")
     p.add_argument("--seed", type=int, default=0, help="seed of the training batches (default 0)")
