@@ -21,14 +21,14 @@ def _finite_points(rows: list[dict], key: str) -> tuple[np.ndarray, np.ndarray]:
     return np.array([p[0] for p in pts], float), np.array([p[1] for p in pts], float)
 
 
-def cost_curves(history: list[dict], before_cost: float) -> Figure:
+def cost_curves(history: list[dict], before_cost: float, horizon: float, heldout_t1: float) -> Figure:
     """history rows (see optimize_gains.HISTORY_COLUMNS); before_cost: held-out cost of --init's gains."""
     fig = Figure(figsize=(7, 4), layout="constrained")
     ax = fig.add_subplot()
     it, c = _finite_points(history, "train_cost")
-    ax.plot(it, c, color="C0", lw=1, label="train batch (horizon of --horizon)")
+    ax.plot(it, c, color="C0", lw=1, label=f"train batch ({horizon:g} s)")
     it, c = _finite_points(history, "heldout_cost")
-    ax.plot(it, c, "o-", color="C3", ms=4, label="held-out (ACCURATE, full horizon)")
+    ax.plot(it, c, "o-", color="C3", ms=4, label=f"held-out (ACCURATE, {heldout_t1:g} s)")
     if np.isfinite(before_cost):
         ax.axhline(before_cost, color="0.4", ls="--", lw=1, label="held-out, starting gains as given")
     ax.set_xlabel("iteration")

@@ -115,16 +115,20 @@ class StateGradient(NamedTuple):
         return {"cost": J, "grad": grad, "success": ok}
 
 
-class StateCost(NamedTuple):
-    """Per-state J of several candidates theta (K, P) without gradients (CMA-ES)."""
+class CandidateCost(NamedTuple):
+    """J of one (candidate, state) pair, a row [theta (P), x0 (2n)], without gradients (CMA-ES).
+
+    Pairs rather than a vmap over candidates: a vmapped solve runs in lockstep until its stiffest
+    lane is done, and CMA-ES samples stiff gains (one measured generation took 2 min that way).
+    """
 
     t1: float
     weights: CostWeights
     solver: SolverConfig = TRAIN_SOLVER
 
-    def __call__(self, args, x0):
-        thetas, reparam = args
-        J, ok = jax.vmap(lambda th: rollout_cost(reparam.to_gains(th), x0, self.t1, self.weights, self.solver))(thetas)
+    def __call__(self, reparam, row):
+        theta, x0 = row[: reparam.size], row[reparam.size :]
+        J, ok = rollout_cost(reparam.to_gains(theta), x0, self.t1, self.weights, self.solver)
         return {"cost": J, "success": ok}
 
 
@@ -160,6 +164,9 @@ def batch_gradient(theta, reparam: Reparam, x0s, t1: float, weights: CostWeights
 def candidate_costs(thetas, reparam: Reparam, x0s, t1: float, weights: CostWeights) -> np.ndarray:
     """Mean J over x0s for each candidate theta (K, P) -> (K,); inf where any rollout failed."""
     save_grid(t1)
-    out = map_states(StateCost(t1, weights), (jnp.asarray(thetas), reparam), x0s)
-    cost = np.where(np.asarray(out["success"]), np.asarray(out["cost"]), np.inf)  # (B, K)
-    return np.mean(cost, axis=0)
+    thetas, x0s = np.asarray(thetas, np.float64), np.asarray(x0s, np.float64)
+    k, b = len(thetas), len(x0s)
+    rows = np.concatenate([np.repeat(thetas, b, axis=0), np.tile(x0s, (k, 1))], axis=1)  # candidate-major
+    out = map_states(CandidateCost(t1, weights), reparam, rows)
+    cost = np.where(out["success"], out["cost"], np.inf).reshape(k, b)
+    return np.mean(cost, axis=1)

@@ -320,7 +320,8 @@ def write_outputs(out: Path, args, state: dict, nsftsmc: dict, t: np.ndarray, u_
     }
     write_json(out / "report.json", report)
     history = state["history"]
-    save_figure(figures.cost_curves(history, before["cost"]), out / figures.FILENAMES[0])
+    fig = figures.cost_curves(history, before["cost"], args.horizon, args.heldout_t1)
+    save_figure(fig, out / figures.FILENAMES[0])
     traces = {"before": before["traces"], "after": best["traces"], "nsftsmc": nsftsmc["traces"]}
     save_figure(figures.tracking(t, traces, TOL), out / figures.FILENAMES[1])
     settle = {"before": before["settle"], "after": best["settle"], "nsftsmc": nsftsmc["settle"]}

@@ -42,7 +42,7 @@ def _compiled(kind: type, fn: Callable, n_dev: int, lanes: int | None):
 
 
 def map_states(fn: Callable[..., dict] | Hashable, args, x0s, lanes: int | None = None) -> dict[str, np.ndarray]:
-    """{key: (B, ...)} = fn(args, x0) for every row x0 of x0s (B, 2n), as host NumPy arrays.
+    """{key: (B, ...)} = fn(args, x0) for every row x0 of x0s (B, d), as host NumPy arrays.
 
     fn must be hashable by value (a NamedTuple with __call__), so that equal configurations share
     one compile; args is a pytree of arrays, replicated on every device. The batch is padded to
