@@ -13,8 +13,9 @@ import pytest
 from sfftac_jax.closed_loop import paper_closed_loop
 from sfftac_jax.montecarlo import run_rollouts
 
-X0S = np.array([[1.0, 0.5, 0.0, 0.0], [2.95, -1.16, -0.84, 0.85], [-1.4, -2.39, 0.26, 0.83]])
+X0S = np.array([[1.0, 0.5, 0.0, 0.0], [2.95, -1.16, -0.84, 0.85], [1.32, 1.55, 0.41, 0.65]])
 T1 = 0.5
+TOL = 1.0  # a band two of these states enter within T1, so that settling times are compared
 
 
 def free_port() -> int:
@@ -31,7 +32,7 @@ def test_two_processes_on_localhost_match_one_process(tmp_path):
     procs = [
         subprocess.Popen(
             [sys.executable, "-m", "sfftac_jax", "montecarlo", "--ics", str(ics), "--controller", "sfftac",
-             "--t1", str(T1), "--chunk", "2", "--no-progress", "--out", str(tmp_path / f"out{i}"),
+             "--t1", str(T1), "--tol", str(TOL), "--chunk", "2", "--no-progress", "--out", str(tmp_path / f"out{i}"),
              "--coordinator", f"localhost:{port}", "--num-processes", "2", "--process-id", str(i)],
             env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
         )
@@ -54,8 +55,10 @@ def test_two_processes_on_localhost_match_one_process(tmp_path):
     data = np.load(tmp_path / "out0" / "montecarlo.npz")
     np.testing.assert_array_equal(data["x0"], X0S)
 
-    here = run_rollouts(paper_closed_loop("sfftac"), X0S, T1, chunk=2, progress=False).metrics
+    here = run_rollouts(paper_closed_loop("sfftac"), X0S, T1, chunk=2, tol=TOL, progress=False).metrics
+    assert np.isfinite(here["settle_time"]).sum() == 2
     np.testing.assert_array_equal(data["sfftac_success"], here["success"])
     np.testing.assert_allclose(data["sfftac_settle_time"], here["settle_time"], atol=1e-12)
     for key in ("ise", "final_error", "max_abs_u", "steady_state_error"):
-        np.testing.assert_allclose(data[f"sfftac_{key}"], here[key], rtol=1e-6, atol=1e-7, err_msg=key)
+        # Up to the solver's accuracy: see assert_metrics_close in test_montecarlo.py.
+        np.testing.assert_allclose(data[f"sfftac_{key}"], here[key], rtol=1e-4, atol=1e-5, err_msg=key)

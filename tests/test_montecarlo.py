@@ -26,6 +26,7 @@ from sfftac_jax.montecarlo import (
 from sfftac_jax.reference import PaperReference
 
 T1 = 0.5
+TOL = 1.0  # a band that some of these states enter within T1, so that settling times are compared
 # An easy, a medium and a hard state (4.5k..115k steps over 10 s) and a paper case.
 X0S = np.array(
     [
@@ -42,21 +43,24 @@ X0S = np.array(
 def sharded():
     """SFFTAC over X0S on both test devices, chunks of 2 (3 chunks, the last one padded)."""
     assert len(jax.devices()) == 2
-    return run_rollouts(paper_closed_loop("sfftac"), X0S, T1, chunk=2, progress=False)
+    return run_rollouts(paper_closed_loop("sfftac"), X0S, T1, chunk=2, tol=TOL, progress=False)
 
 
 def assert_metrics_close(a: dict, b: dict):
-    # Different compilations of the same rollout differ in the last bits, which an adaptive
-    # solver at rtol = 1e-8 turns into differences of order 1e-8 (measured: ISE 2e-8 of ~5).
+    # Different compilations of the same rollout differ in the last bits, which the adaptive
+    # solver amplifies up to its own accuracy: measured 1.5e-5 rad in z1(T1) of the hard state
+    # (X0S[2]), whose stiff boundary layer ACCURATE resolves to ~2e-5 rad. Rows of different
+    # states differ by > 0.1, so a mixed-up or padded row still fails.
     np.testing.assert_array_equal(a["success"], b["success"])
+    assert np.isfinite(a["settle_time"]).sum() >= 2
     np.testing.assert_allclose(a["settle_time"], b["settle_time"], atol=1e-12)
     for key in ("ise", "final_error", "max_abs_u", "err", "steady_state_error", "t_reached"):
-        np.testing.assert_allclose(a[key], b[key], rtol=1e-6, atol=1e-7, err_msg=key)
+        np.testing.assert_allclose(a[key], b[key], rtol=1e-4, atol=1e-5, err_msg=key)
 
 
 def test_batched_equals_a_loop_of_single_rollouts(sharded):
     loop = paper_closed_loop("sfftac")
-    one = jax.jit(lambda x0: rollout_metrics(loop, x0, T1))
+    one = jax.jit(lambda x0: rollout_metrics(loop, x0, T1, tol=TOL))
     singles = [jax.device_get(one(x0)) for x0 in X0S]
     looped = {k: np.stack([s[k] for s in singles]) for k in singles[0]}
     assert sharded.metrics["err"].shape == (len(X0S), int(round(T1 / 0.01)) + 1)
@@ -67,11 +71,11 @@ def test_batched_equals_a_loop_of_single_rollouts(sharded):
 
 def test_sharded_equals_unsharded_and_vmapped_lanes(sharded):
     loop = paper_closed_loop("sfftac")
-    single_device = run_rollouts(loop, X0S, T1, chunk=4, devices=jax.devices()[:1], progress=False)
+    single_device = run_rollouts(loop, X0S, T1, chunk=4, tol=TOL, devices=jax.devices()[:1], progress=False)
     assert single_device.devices == ["cpu:0"]
     assert_metrics_close(sharded.metrics, single_device.metrics)
     # Every rollout of a device vmapped together (the GPU default) gives the same numbers.
-    vmapped = run_rollouts(loop, X0S, T1, chunk=6, lanes=3, progress=False)
+    vmapped = run_rollouts(loop, X0S, T1, chunk=6, lanes=3, tol=TOL, progress=False)
     assert vmapped.lanes == 3 and vmapped.chunk == 6
     assert_metrics_close(sharded.metrics, vmapped.metrics)
 

@@ -236,15 +236,23 @@ def write_figures(out, arrays: dict, summary: dict) -> None:
     for ax, name in zip(axes[0], controllers, strict=True):
         st = arrays[f"{name}_settle_time"]
         ok = np.isfinite(st)
+        failed = ~arrays[f"{name}_success"]
+        unsettled = ~ok & ~failed
         ax.scatter(norm[ok], st[ok], s=4, alpha=0.4, color=COLORS[name], label="settled")
-        if (~ok).any():
-            ax.scatter(norm[~ok], np.full((~ok).sum(), t1), s=12, marker="x", color="red",
-                       label=f"not settled by t1 ({(~ok).sum()})")
+        if unsettled.any():
+            ax.scatter(norm[unsettled], np.full(unsettled.sum(), t1), s=12, marker="x", color="red",
+                       label=f"not settled by t1 ({unsettled.sum()})")
+        if failed.any():
+            ax.scatter(norm[failed], np.full(failed.sum(), t1), s=12, marker="v", color="black",
+                       label=f"solve failed, at t1 ({failed.sum()})")
         ax.axhline(b["T_max"], color="k", lw=1, label=f"T_max eq. (54), zeta = {b['zeta']:g}: {b['T_max']:.2f} s")
-        ax.axhline(b["T_star"], color="k", lw=1, ls="--", label=f"least bound T*: {b['T_star']:.2f} s")
+        ax.axhline(b["T_max_zeta_to_1"], color="k", lw=1, ls="-.",
+                   label=f"T_max as zeta -> 1: {b['T_max_zeta_to_1']:.2f} s")
+        ax.axhline(b["T_star_zeta_to_1"], color="k", lw=1, ls="--",
+                   label=f"least bound T* as zeta -> 1: {b['T_star_zeta_to_1']:.2f} s")
         ax.set_xlabel("||z1(0)|| [rad]")
         ax.set_title(f"{LABELS[name]}, tol {summary['tol']:g} rad")
-        ax.legend(fontsize=7, loc="lower right")
+        ax.legend(fontsize=7, loc="upper left")
     axes[0, 0].set_ylabel("settling time [s]")
     fig.suptitle(f"Settling time against initial error ({tag})", fontsize=10)
     fig.tight_layout()
