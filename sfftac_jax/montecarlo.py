@@ -100,7 +100,8 @@ def _compile(loop: ClosedLoop, mesh: Mesh, chunk: int, n_state: int, t1: float, 
             mesh=mesh,
             in_specs=(PartitionSpec(), PartitionSpec(AXIS)),
             out_specs=PartitionSpec(AXIS),
-            # diffrax's while loops mix per-device and replicated values; the blocks are independent.
+            # diffrax's while loops start from replicated constants and carry per-device values, which
+            # the varying-axis check rejects; the blocks never communicate, so the check has nothing to guard.
             check_vma=False,
         )
     )
