@@ -22,6 +22,14 @@ class AbstractManipulator(eqx.Module):
     def gravity(self, q: Float[Array, " n"]) -> Float[Array, " n"]:
         """G(q): (n,) gravity torques [N m]."""
 
+    def bias(self, q: Float[Array, " n"], qd: Float[Array, " n"]) -> Float[Array, " n"]:
+        """C(q, qd) qd + G(q), (n,) [N m]. Subclasses may override with a closed form."""
+        return self.coriolis(q, qd) @ qd + self.gravity(q)
+
+    def mass_times(self, M: Float[Array, "n n"], x: Float[Array, " n"]) -> Float[Array, " n"]:
+        """M x for a mass matrix M of this arm. Subclasses may override with a closed form."""
+        return M @ x
+
     def solve_mass(self, M: Float[Array, "n n"], b: Float[Array, " n"]) -> Float[Array, " n"]:
         """M^-1 b for a mass matrix M of this arm. Subclasses may override with a closed form
         (a batched LAPACK call per 2x2 system dominates a vmapped rollout on a CPU)."""
@@ -35,8 +43,7 @@ class AbstractManipulator(eqx.Module):
         self, q: Float[Array, " n"], qd: Float[Array, " n"], tau: Float[Array, " n"]
     ) -> Float[Array, " n"]:
         """qdd = M(q)^-1 (tau - C(q, qd) qd - G(q)), (n,) [rad/s^2]."""
-        rhs = tau - self.coriolis(q, qd) @ qd - self.gravity(q)
-        return self.solve_mass(self.mass_matrix(q), rhs)
+        return self.solve_mass(self.mass_matrix(q), tau - self.bias(q, qd))
 
 
 class TwoLinkArm(AbstractManipulator):
@@ -73,6 +80,15 @@ class TwoLinkArm(AbstractManipulator):
         g2 = self.m2 * self.l2 * self.g * jnp.cos(q[0] + q[1])
         g1 = (self.m1 + self.m2) * self.l1 * self.g * jnp.cos(q[0]) + g2
         return jnp.array([g1, g2])
+
+    def bias(self, q, qd):
+        # C qd written out: a 2x2 matrix-vector product is a separate (slow) dot kernel per call in XLA on a CPU.
+        h = self.m2 * self.l1 * self.l2 * jnp.sin(q[1])
+        cqd = jnp.array([-h * qd[1] * qd[0] - h * (qd[0] + qd[1]) * qd[1], h * qd[0] * qd[0]])
+        return cqd + self.gravity(q)
+
+    def mass_times(self, M, x):
+        return jnp.array([M[0, 0] * x[0] + M[0, 1] * x[1], M[1, 0] * x[0] + M[1, 1] * x[1]])
 
     def solve_mass(self, M, b):
         # Cramer's rule for the 2x2 system.

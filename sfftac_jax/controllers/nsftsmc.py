@@ -31,7 +31,7 @@ class NSFTSMC(AbstractController):
         S = e + sig(e, p.Gamma1) + sig(ed, p.Gamma2)
 
         M0 = self.nominal.mass_matrix(q)
-        F = -self.nominal.solve_mass(M0, self.nominal.coriolis(q, qd) @ qd + self.nominal.gravity(q)) - qdd_d
+        F = -self.nominal.solve_mass(M0, self.nominal.bias(q, qd)) - qdd_d
         # ||M0^-1||_2 = 1 / lambda_min(M0) for a symmetric positive definite M0.
         rho = (p.b0 + p.b1 * jnp.linalg.norm(q) + p.b2 * jnp.sum(qd**2)) / self.nominal.min_mass_eigenvalue(M0)
         reaching = (
@@ -40,7 +40,7 @@ class NSFTSMC(AbstractController):
             + F
             + (1.0 + p.Gamma1 * jnp.abs(e) ** (p.Gamma1 - 1.0)) * sig(ed, 2.0 - p.Gamma2) / p.Gamma2
         )
-        v = -M0 @ reaching
+        v = -self.nominal.mass_times(M0, reaching)
         return ControlOutput(
             v=v, theta_hat_dot=jnp.zeros_like(theta_hat), eta_dot=jnp.zeros_like(eta), z2=S
         )

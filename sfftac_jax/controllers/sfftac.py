@@ -50,9 +50,9 @@ class SFFTAC(AbstractController):
         z2 = qd - alpha - qd_d - eta  # eq. (20)
 
         M0 = self.nominal.mass_matrix(q)
-        F = self.nominal.solve_mass(M0, -self.nominal.coriolis(q, qd) @ qd - self.nominal.gravity(q)) - qdd_d
+        F = self.nominal.solve_mass(M0, -self.nominal.bias(q, qd)) - qdd_d
         Phi = basis(g, jnp.concatenate([q, qd]))
-        PhiPhi = Phi @ Phi
+        PhiPhi = jnp.sum(Phi**2)
         vbar = (  # eq. (37); chi = PhiPhi I since every Phi_i is the same Phi(Z)
             g.lambda1 * z2
             + g.lambda2 * sig(z2, g.gamma1)
@@ -62,7 +62,7 @@ class SFFTAC(AbstractController):
             + eta
         )
         rho = quadratic_fraction(z2, vbar, g.varpi2)  # eq. (36), sign corrected
-        v = -M0 @ rho  # eq. (35)
+        v = -self.nominal.mass_times(M0, rho)  # eq. (35)
 
         if saturation:
             g_v = g.u_max * jnp.tanh(v / g.u_max)  # eq. (3)
