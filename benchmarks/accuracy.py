@@ -11,8 +11,9 @@ config is one `sfftac_jax.simulate` rollout per state (batch 1: timings here are
 vmapped); its error is max_i |q_i(t1) - q_ref,i(t1)| against the --reference solve, and, for
 information, the same maximum over the whole 0.01 s grid. A config is acceptable when its final-state
 error is at most --tol-final (1e-6 rad) on every state; the recommendation is the acceptable config
-with the least total wall time, and, for vmapped batches, the one with the fewest steps on the
-hardest state (a vmapped adaptive solve runs as many iterations as its slowest rollout).
+with the least total wall time, and, for vmapped batches, the one with the least "lockstep" time
+(max steps x states x seconds per step: a vmapped adaptive solve runs as many iterations as its
+slowest rollout); and the fastest one whose error stays within the tolerance on the whole grid.
 """
 
 import argparse
@@ -130,16 +131,26 @@ def main(argv=None) -> int:
     summary = []
     for spec in configs:
         mine = [r for r in rows if r["config"] == spec]
+        total_s = sum(r["best_s"] for r in mine)
+        steps = [r["steps"] for r in mine]
         summary.append({
-            "config": spec, "total_s": sum(r["best_s"] for r in mine), "max_steps": max(r["steps"] for r in mine),
+            "config": spec, "total_s": total_s, "max_steps": max(steps),
+            # A vmapped adaptive batch runs max_steps iterations for every lane, at this config's cost per step.
+            "lockstep_s": max(steps) * len(steps) * total_s / sum(steps),
             "max_final_error": max(r["final_error"] for r in mine),
             "max_grid_error": max(r["max_grid_error"] for r in mine),
         })
         summary[-1]["acceptable"] = summary[-1]["max_final_error"] <= args.tol_final
-    ok = [s for s in summary if s["acceptable"]]
+        summary[-1]["acceptable_on_grid"] = summary[-1]["max_grid_error"] <= args.tol_final
+
+    def fastest(key, criterion):
+        ok = [s for s in summary if s[criterion]]
+        return min(ok, key=lambda s: s[key])["config"] if ok else None
+
     recommendation = {
-        "fastest_per_rollout": min(ok, key=lambda s: s["total_s"])["config"] if ok else None,
-        "fewest_steps_on_hardest": min(ok, key=lambda s: s["max_steps"])["config"] if ok else None,
+        "fastest_per_rollout": fastest("total_s", "acceptable"),
+        "fastest_in_lockstep": fastest("lockstep_s", "acceptable"),
+        "fastest_per_rollout_on_grid": fastest("total_s", "acceptable_on_grid"),
     }
 
     print(table(rows, [("config", "config", ""), ("state", "state", ""), ("steps", "steps", "d"),
@@ -147,11 +158,13 @@ def main(argv=None) -> int:
                        ("max_grid_error", "max |dq(t)|", ".1e")]))
     print()
     print(table(summary, [("config", "config", ""), ("total_s", "total s", ".2f"), ("max_steps", "max steps", "d"),
-                          ("max_final_error", "max |dq(t1)|", ".1e"), ("max_grid_error", "max |dq(t)|", ".1e"),
-                          ("acceptable", f"<= {args.tol_final:g}", "")]))
-    print(f"recommended: {recommendation['fastest_per_rollout']} (least wall time per rollout), "
-          f"{recommendation['fewest_steps_on_hardest']} (fewest steps on the hardest state, for vmapped batches); "
-          f"current ACCURATE is Tsit5 rtol=atol={ACCURATE.rtol:g}")
+                          ("lockstep_s", "lockstep s", ".2f"), ("max_final_error", "max |dq(t1)|", ".1e"),
+                          ("max_grid_error", "max |dq(t)|", ".1e"), ("acceptable", f"t1 <= {args.tol_final:g}", ""),
+                          ("acceptable_on_grid", "grid <=", "")]))
+    print(f"fastest with |dq(t1)| <= {args.tol_final:g}: {recommendation['fastest_per_rollout']} per rollout, "
+          f"{recommendation['fastest_in_lockstep']} in a vmapped batch; with |dq(t)| <= {args.tol_final:g} on the "
+          f"whole grid: {recommendation['fastest_per_rollout_on_grid']}. Current ACCURATE: "
+          f"{type(ACCURATE.solver).__name__} rtol={ACCURATE.rtol:g} atol={ACCURATE.atol:g}")
     config = {k: v for k, v in vars(args).items() if k != "out"}
     save(out, "accuracy", config, rows, summary=summary, recommendation=recommendation, pool_steps=pool_steps,
          states={k: v for k, v in states.items()})

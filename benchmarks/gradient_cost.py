@@ -10,13 +10,17 @@ RecursiveCheckpointAdjoint (reverse mode, checkpointed); `forward_mode` jax.jacf
 diffrax.ForwardMode (one tangent per gain); `tuner` the tuner's own batch value-and-gradient,
 `tuning.objective.batch_gradient` (its cost J, its solve and varpi2 floor, forward-mode, one state
 at a time per device), with `tuner_forward` = `tuning.objective.candidate_costs` of the same batch
-and gains as its forward cost (both only when `tuning` is importable). Memory is XLA's buffer
+and gains as its forward cost, and `tuner_reverse` the same per-state cost and robust mean with
+reverse-mode gradients (all three only when `tuning` is importable). Memory is XLA's buffer
 assignment for the compiled program (arguments + outputs + temporaries, `Compiled.memory_analysis()`),
 i.e. the program allocates. The fraction of finite gradient entries is reported (DESIGN.md's gradient hazard).
 """
 
 import argparse
+import dataclasses
+import functools
 import time
+from typing import NamedTuple
 
 from sfftac_jax.devices import use_all_cpu_cores
 
@@ -92,10 +96,48 @@ def make_cost(loop, t1: float, solver: SolverConfig):
     return cost
 
 
+class _ReverseStateGradient(NamedTuple):
+    """The tuner's per-state cost and gradient, but by reverse mode (RecursiveCheckpointAdjoint)."""
+
+    t1: float
+    weights: object
+    solver: SolverConfig
+
+    def __call__(self, args, x0):
+        from tuning.objective import rollout_cost
+
+        theta, reparam = args
+        (J, ok), grad = jax.value_and_grad(
+            lambda th: rollout_cost(reparam.to_gains(th), x0, self.t1, self.weights, self.solver), has_aux=True
+        )(theta)
+        return {"cost": J, "grad": grad, "success": ok}
+
+
+@functools.cache
+def _mapped(fn):
+    return jax.jit(lambda args, xs: jax.lax.map(lambda x0: fn(args, x0), xs))
+
+
+def map_states_per_device(fn, args, x0s) -> dict:
+    """Like tuning.sharding.map_states (one state at a time on each device), but with one jitted call per
+    device dispatched asynchronously instead of shard_map: diffrax's reverse mode (equinox's
+    closure_convert in the checkpointed loop) fails inside shard_map with check_vma=False."""
+    devices = jax.devices()
+    blocks = np.array_split(np.asarray(x0s, dtype=np.float64), len(devices))
+    mapped = _mapped(fn)
+    outs = [mapped(jax.device_put(args, d), jax.device_put(b, d)) for b, d in zip(blocks, devices, strict=True)
+            if len(b)]
+    return {k: np.concatenate([np.asarray(o[k]) for o in outs]) for k in outs[0]}
+
+
 def tuner_programs(t1: float, x0s) -> dict:
-    """mode -> zero-argument callable returning (value, grad or None), through `tuning.objective`; {} if absent."""
+    """mode -> zero-argument callable returning (value, grad or None), through `tuning`; {} if it is absent.
+
+    tuner_forward: `candidate_costs` of the starting gains; tuner: `batch_gradient` (forward mode);
+    tuner_reverse: the same per-state cost, solve and robust mean, with reverse-mode gradients.
+    """
     try:
-        from tuning.objective import CostWeights, batch_gradient, candidate_costs
+        from tuning.objective import TRAIN_SOLVER, CostWeights, batch_gradient, candidate_costs, robust_mean
         from tuning.params import Reparam
     except ImportError:
         return {}
@@ -104,13 +146,20 @@ def tuner_programs(t1: float, x0s) -> dict:
     reparam = Reparam(SFFTACGains())
     theta = reparam.start()
     weights = CostWeights()
+    reverse_solver = dataclasses.replace(TRAIN_SOLVER, adjoint=diffrax.RecursiveCheckpointAdjoint())
 
-    def value_and_grad():
+    def forward_mode():
         g = batch_gradient(theta, reparam, x0s, t1, weights)
         return g.cost, g.grad
 
+    def reverse_mode():
+        fn = _ReverseStateGradient(t1, weights, reverse_solver)
+        out = map_states_per_device(fn, (jnp.asarray(theta), reparam), x0s)
+        g = robust_mean(out["cost"], out["grad"], out["success"])
+        return g.cost, g.grad
+
     return {"tuner_forward": lambda: (candidate_costs(theta[None], reparam, x0s, t1, weights)[0], None),
-            "tuner": value_and_grad}
+            "tuner": forward_mode, "tuner_reverse": reverse_mode}
 
 
 def programs(loop, t1: float, solver: SolverConfig, modes: list[str]) -> dict:
@@ -151,6 +200,16 @@ def _forward_of(mode: str) -> str:
     return "tuner_forward" if mode.startswith("tuner") else "forward"
 
 
+def _compare_gradients(rows: list[dict]) -> None:
+    """Reverse against forward mode of the same cost: the max relative difference of the gradients."""
+    by_mode = {r["mode"]: r for r in rows}
+    for a, b in (("reverse", "forward_mode"), ("tuner_reverse", "tuner")):
+        if a in by_mode and b in by_mode:
+            ga, gb = np.asarray(by_mode[a]["grad"]), np.asarray(by_mode[b]["grad"])
+            with np.errstate(invalid="ignore"):
+                by_mode[a]["grad_rel_diff_to_" + b] = float(np.max(np.abs(ga - gb)) / np.max(np.abs(gb)))
+
+
 def _row(t1, mode, batch, compile_s, times, value, grad, memory) -> dict:
     grad = None if grad is None else np.concatenate([np.ravel(g) for g in jax.tree.leaves(grad)])
     return {
@@ -188,6 +247,7 @@ def main(argv=None) -> int:
         for r in rows:
             base = next((b for b in rows if b["t1"] == r["t1"] and b["mode"] == _forward_of(r["mode"])), None)
             r["ratio_to_forward"] = r["best_s"] / base["best_s"] if base else None
+        _compare_gradients([r for r in rows if r["t1"] == t1])
 
     print(table(rows, [("t1", "t1 s", "g"), ("mode", "mode", ""), ("compile_s", "compile s", ".1f"),
                        ("best_s", "run s", ".3f"), ("ratio_to_forward", "x forward", ".2f"),

@@ -112,6 +112,9 @@ def test_accuracy(tmp_path):
     (summary,) = data["summary"]
     assert summary["acceptable"] and summary["max_final_error"] <= 1e-3
     assert data["recommendation"]["fastest_per_rollout"] == "tsit5:1e-6"
+    steps = [r["steps"] for r in data["results"]]
+    assert summary["total_s"] == pytest.approx(sum(r["best_s"] for r in data["results"]))
+    assert summary["lockstep_s"] == pytest.approx(max(steps) * 2 * summary["total_s"] / sum(steps))
 
 
 def test_tuner_reads_histories(tmp_path):
