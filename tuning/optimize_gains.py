@@ -32,7 +32,7 @@ from sfftac_jax.gains import GainsError, SFFTACGains, gains_to_dict, load_gains 
 from sfftac_jax.initial_states import sample_initial_states  # noqa: E402
 from sfftac_jax.io import OutputError, prepare_out_dir, save_figure, write_json, write_text  # noqa: E402
 from sfftac_jax.metrics import TOL  # noqa: E402
-from sfftac_jax.simulate import SAVE_DT, save_grid  # noqa: E402
+from sfftac_jax.simulate import ACCURATE, SAVE_DT, save_grid  # noqa: E402
 
 from . import checkpoint, figures, heldout  # noqa: E402
 from .methods import make_method  # noqa: E402
@@ -310,7 +310,7 @@ def write_outputs(out: Path, args, state: dict, nsftsmc: dict, t: np.ndarray, u_
             "seed": args.heldout_seed,
             "t1": args.heldout_t1,
             "tol": TOL,
-            "solver": "ACCURATE (Tsit5, rtol = atol = 1e-8)",
+            "solver": f"ACCURATE ({type(ACCURATE.solver).__name__}, rtol {ACCURATE.rtol:g}, atol {ACCURATE.atol:g})",
             "distribution": "q(0) uniform in [-pi, pi]^2, qd(0) uniform in [-1, 1]^2",
         },
         "before": {"gains": dict(state["config"]["init"]), **before["stats"]},

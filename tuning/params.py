@@ -42,8 +42,9 @@ TUNABLE: tuple[str, ...] = (
 )
 """Gains the tuner may change (all of them by default; `--freeze` holds some at their start value).
 
-varpi1 is held: it sets the steady-state error directly (0.001 -> 0.01 raised it from 2.7e-3 to
-1.2e-2 rad), while varpi2 costs little accuracy and controls the gradient hazard (docs/tuning.md).
+varpi1 is held: it sets the steady-state error directly (at the paper gains with varpi2 = 0.03,
+varpi1 0.001 -> 0.01 raised it from 4.3e-3 to 1.2e-2 rad), while varpi2 costs little accuracy
+and controls the gradient hazard (docs/tuning.md).
 """
 
 VARPI2_FLOOR = 0.03
