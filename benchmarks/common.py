@@ -101,6 +101,35 @@ def project_rollouts(loop: ClosedLoop, x0s, t1: float, solver: SolverConfig, n_d
                         devices=jax.devices()[:n_devices], desc=desc)
 
 
+class QueueRun:
+    """`benchmarks.work_queue.queue_metrics` timed like montecarlo's MonteCarloRun (metrics, compile_s, run_s,
+    lanes, chunk): compile_s is the first call's time less the second's (the compile is cached by shape)."""
+
+    def __init__(self, loop, x0s, t1, solver, n_devices, lanes):
+        from .work_queue import queue_metrics
+
+        def call():
+            return queue_metrics(loop, x0s, t1, solver, lanes=lanes, n_devices=n_devices)
+
+        start = time.perf_counter()
+        call()
+        first = time.perf_counter() - start
+        start = time.perf_counter()
+        self.metrics = call()
+        self.run_s = time.perf_counter() - start
+        self.compile_s = max(first - self.run_s, 0.0)
+        self.lanes = lanes
+        self.chunk = len(x0s)
+
+
+def rollouts(engine: str, loop, x0s, t1, solver, n_devices, chunk=None, lanes=None, desc="project"):
+    """The project's forward pass by `engine`: 'montecarlo' (sfftac_jax.montecarlo.run_rollouts) or 'queue'
+    (the benchmarks.work_queue prototype, `lanes` rollouts in flight per device, default 32)."""
+    if engine == "queue":
+        return QueueRun(loop, x0s, t1, solver, n_devices, lanes or 32)
+    return project_rollouts(loop, x0s, t1, solver, n_devices, chunk, lanes, desc)
+
+
 def final_q(metrics: dict, t1: float) -> np.ndarray:
     """q(t1) (B, 2) from the metrics' final tracking error z1(t1) = q(t1) - q_d(t1)."""
     q_d = np.asarray(PaperReference()(jnp.asarray(t1))[0])

@@ -32,9 +32,11 @@ from sfftac_jax.closed_loop import paper_closed_loop  # noqa: E402
 from sfftac_jax.initial_states import sample_initial_states  # noqa: E402
 from sfftac_jax.simulate import SolverConfig  # noqa: E402
 
-from .common import add_common_args, check_out, final_q, project_rollouts, save, solver_from_args, table, timed  # noqa: E402
+from .common import add_common_args, check_out, final_q, rollouts, save, solver_from_args, table, timed  # noqa: E402
 from .model_numba import rk4_batch  # noqa: E402
 from .model_numpy import loop_parameters, solve_ivp_final_states  # noqa: E402
+
+ENGINES = {"montecarlo": "montecarlo.run_rollouts", "queue": "benchmarks.work_queue"}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -47,6 +49,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--project-rtol", type=positive_float, default=None,
                    help="rtol = atol of the project's adaptive solve (default: ACCURATE's tolerances)")
     p.add_argument("--chunk", type=positive_int, default=None, help="rollouts per compiled call (default: all n)")
+    p.add_argument("--engine", choices=sorted(ENGINES), default="montecarlo",
+                   help="the project's forward pass: montecarlo.run_rollouts (default) or the work-queue prototype")
     p.add_argument("--lanes", type=positive_int, default=None,
                    help="rollouts vmapped together per device (default: run_rollouts' choice, 1 on a CPU)")
     p.add_argument("--reference-rtol", type=positive_float, default=1e-11,
@@ -76,17 +80,17 @@ def main(argv=None) -> int:
     rows = []
 
     project_solver = solver_from_args("accurate", rtol=args.project_rtol)
-    runs = [project_rollouts(loop, x0s, args.t1, project_solver, n_dev, args.chunk, args.lanes)
+    runs = [rollouts(args.engine, loop, x0s, args.t1, project_solver, n_dev, args.chunk, args.lanes)
             for _ in range(args.repeats)]
     q_project = final_q(runs[0].metrics, args.t1)
-    rows.append(_row("project (montecarlo.run_rollouts)",
+    rows.append(_row(f"project ({ENGINES[args.engine]})",
                      f"Tsit5 rtol={project_solver.rtol:g} atol={project_solver.atol:g}, {n_dev} devices, "
                      f"lanes={runs[0].lanes}", args.n, args.n, [r.run_s for r in runs], min(r.compile_s for r in runs)))
 
     reference_solver = SolverConfig(diffrax.Tsit5(), rtol=args.reference_rtol, atol=args.reference_rtol, dt=1e-4,
                                     max_steps=4_000_000)
-    reference = project_rollouts(loop, x0s, args.t1, reference_solver, n_dev, args.chunk, args.lanes,
-                                 desc="reference")
+    reference = rollouts(args.engine, loop, x0s, args.t1, reference_solver, n_dev, args.chunk, args.lanes,
+                         desc="reference")
     reference_s = reference.run_s
     q_ref = final_q(reference.metrics, args.t1)
     if not (np.all(reference.metrics["success"]) and np.all(runs[0].metrics["success"])):

@@ -1,7 +1,8 @@
 """Forward Monte-Carlo throughput of the paper's closed loop against batch size, on 1 device and on all.
 
     python -m benchmarks.throughput [--batch-sizes 1,8,64,512,1024,8192] [--t1 10] [--devices 1,all]
-                                    [--solver accurate|fast] [--lanes L,L] [--chunk N] [--repeats 3]
+                                    [--solver accurate|fast] [--engine montecarlo|queue] [--lanes L,L]
+                                    [--chunk N] [--repeats 3]
                                     [--out FILE.json]
 
 Every rollout is the paper's loop (SFFTAC, paper gains, disturbance and saturation on) from initial
@@ -9,7 +10,8 @@ states of the Monte-Carlo default distribution, through the project's Monte-Carl
 `sfftac_jax.montecarlo.run_rollouts` (rollouts reduced to their metrics inside the compiled
 function, sharded over the devices). Compile time (trace + lower + XLA compile, once per call) is
 reported apart from the run time. --lanes sets how many rollouts each device vmaps together
-(run_rollouts' default on a CPU: 1, i.e. one after another).
+(run_rollouts' default on a CPU: 1, i.e. one after another). --engine queue times the prototype in
+benchmarks/work_queue.py instead (lanes rollouts in flight per device, refilled from a queue).
 """
 
 import argparse
@@ -26,7 +28,7 @@ from sfftac_jax.cli import positive_float, positive_int  # noqa: E402
 from sfftac_jax.closed_loop import paper_closed_loop  # noqa: E402
 from sfftac_jax.initial_states import sample_initial_states  # noqa: E402
 
-from .common import add_common_args, check_out, int_list, project_rollouts, save, solver_from_args, table  # noqa: E402
+from .common import add_common_args, check_out, int_list, rollouts, save, solver_from_args, table  # noqa: E402
 
 
 def device_counts(text: str) -> list[int]:
@@ -52,6 +54,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--solver", choices=("accurate", "fast"), default="accurate", help="default: accurate")
     p.add_argument("--chunk", type=positive_int, default=None,
                    help="rollouts per compiled call, over all devices (default: the whole batch)")
+    p.add_argument("--engine", choices=("montecarlo", "queue"), default="montecarlo",
+                   help="montecarlo: sfftac_jax.montecarlo.run_rollouts (default); queue: the benchmarks.work_queue "
+                        "prototype (no lockstep waste)")
     p.add_argument("--lanes", type=str, default="default", metavar="L,L",
                    help="rollouts vmapped together per device, a list; 'default' = run_rollouts' choice")
     p.add_argument("--budget", type=positive_float, default=120.0,
@@ -75,7 +80,7 @@ def main(argv=None) -> int:
         x0s = x0_all[:batch]
         runs, spent = [], 0.0
         while len(runs) < args.repeats and (not runs or spent < args.budget):
-            runs.append(project_rollouts(loop, x0s, args.t1, solver, n_dev, args.chunk, lanes, desc=f"B={batch}"))
+            runs.append(rollouts(args.engine, loop, x0s, args.t1, solver, n_dev, args.chunk, lanes, desc=f"B={batch}"))
             spent += runs[-1].run_s
         times = [r.run_s for r in runs]
         best = min(times)
@@ -96,7 +101,8 @@ def main(argv=None) -> int:
                        ("min_compile_s", "compile s", ".1f"),
                        ("best_s", "run s (best)", ".3f"), ("rollouts_per_s", "rollouts/s", ".1f"),
                        ("ms_per_rollout", "ms/rollout", ".2f"), ("all_success", "ok", "")]))
-    config = {"t1": args.t1, "solver": args.solver, "chunk": args.chunk, "lanes": args.lanes, "seed": args.seed,
+    config = {"t1": args.t1, "solver": args.solver, "engine": args.engine, "chunk": args.chunk, "lanes": args.lanes,
+              "seed": args.seed,
               "repeats": args.repeats, "budget_s": args.budget, "batch_sizes": args.batch_sizes, "devices": devices,
               "loop": "paper SFFTAC, paper gains, disturbance and saturation on"}
     save(out, "throughput", config, rows)
