@@ -3,8 +3,10 @@
     python -m benchmarks.accuracy [--configs tsit5:1e-8,rk4:1e-5,...] [--hard 3] [--pool 32] [--t1 10]
                                   [--reference dopri8:1e-12] [--out FILE.json]
 
-A config is SOLVER:VALUE: for the adaptive solvers tsit5, tsit5-pi (Tsit5 with the PI step-size
-controller pcoeff = 0.4, icoeff = 0.3), dopri5, dopri8 and kvaerno5 (implicit) VALUE is rtol = atol;
+A config is SOLVER:VALUE: for the adaptive solvers tsit5, dopri5, dopri8, bosh3 and kvaerno5
+(implicit), and tsit5-pi, bosh3-pi (with the PI step-size controller pcoeff = 0.4, icoeff = 0.3),
+VALUE is rtol = atol; 'accurate' and 'fast' are the library's ACCURATE and FAST, 'accurate-pi'
+ACCURATE with the PI controller;
 for rk4 (fixed step) it is the step dt [s]. States: the paper's two cases and the --hard states that
 took the most ACCURATE steps among --pool draws from the Monte-Carlo default distribution. Each
 config is one `sfftac_jax.simulate` rollout per state (batch 1: timings here are per rollout, not
@@ -17,6 +19,7 @@ slowest rollout); and the fastest one whose error stays within the tolerance on 
 """
 
 import argparse
+import dataclasses
 
 from sfftac_jax.devices import use_all_cpu_cores
 
@@ -31,20 +34,23 @@ from sfftac_jax import PAPER_CASES  # noqa: E402
 from sfftac_jax.cli import positive_float, positive_int  # noqa: E402
 from sfftac_jax.closed_loop import paper_closed_loop  # noqa: E402
 from sfftac_jax.initial_states import sample_initial_states  # noqa: E402
-from sfftac_jax.simulate import ACCURATE, RK4, SolverConfig, simulate  # noqa: E402
+from sfftac_jax.simulate import ACCURATE, FAST, RK4, SolverConfig, simulate  # noqa: E402
 
-from .common import add_common_args, check_out, save, table, timed  # noqa: E402
+from .common import PI, add_common_args, check_out, save, table, timed  # noqa: E402
 
 ADAPTIVE = {"tsit5": diffrax.Tsit5, "tsit5-pi": diffrax.Tsit5, "dopri5": diffrax.Dopri5, "dopri8": diffrax.Dopri8,
-            "kvaerno5": diffrax.Kvaerno5}
-PI = {"pcoeff": 0.4, "icoeff": 0.3}
-"""PI step-size control (Hairer & Wanner's recommendation for explicit RK near their stability limit)."""
-DEFAULT_CONFIGS = ("tsit5:1e-6,tsit5:1e-7,tsit5:1e-8,tsit5:1e-9,tsit5:1e-10,tsit5-pi:1e-7,tsit5-pi:1e-8,"
-                   "dopri5:1e-8,dopri8:1e-8,dopri8:1e-10,kvaerno5:1e-6,kvaerno5:1e-8,rk4:2e-4,rk4:5e-5,rk4:1e-5")
+            "bosh3": diffrax.Bosh3, "bosh3-pi": diffrax.Bosh3, "kvaerno5": diffrax.Kvaerno5}
+DEFAULT_CONFIGS = ("accurate,accurate-pi,fast,tsit5:1e-6,tsit5:1e-7,tsit5:1e-8,tsit5:1e-9,tsit5:1e-10,tsit5-pi:1e-8,"
+                   "tsit5-pi:1e-9,dopri5:1e-9,dopri8:1e-9,bosh3-pi:1e-7,kvaerno5:1e-6,kvaerno5:1e-8,rk4:1e-5,rk4:5e-6")
 
 
 def solver_config(spec: str, t1: float) -> SolverConfig:
-    """'tsit5:1e-8' -> SolverConfig; raises argparse.ArgumentTypeError on a bad spec."""
+    """'tsit5:1e-8' (or 'accurate', 'accurate-pi', 'fast': the library's configs) -> SolverConfig; raises
+    argparse.ArgumentTypeError on a bad spec."""
+    if spec in ("accurate", "accurate-pi"):
+        return dataclasses.replace(ACCURATE, **(PI if spec.endswith("-pi") else {}))
+    if spec == "fast":
+        return FAST
     name, _, value = spec.partition(":")
     try:
         x = float(value)

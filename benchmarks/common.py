@@ -5,6 +5,7 @@ this module), so that `jax.devices()` holds one CPU device per core.
 """
 
 import argparse
+import dataclasses
 import datetime
 import os
 import platform
@@ -80,12 +81,19 @@ def timed(fn: Callable[[], object], repeats: int, budget_s: float = float("inf")
     return times, out
 
 
-def solver_from_args(name: str, rtol: float | None = None, dt: float | None = None) -> SolverConfig:
-    """ACCURATE or FAST, with its tolerance (adaptive) or step (fixed) optionally overridden."""
+PI = {"pcoeff": 0.4, "icoeff": 0.3}
+"""PI step-size control (diffrax's suggestion for mildly stiff problems): measured to cut the rejected
+Tsit5 steps of a rollout from ~20% to ~4% at the same tolerances (benchmarks/RESULTS.md)."""
+
+
+def solver_from_args(name: str, rtol: float | None = None, dt: float | None = None, pi: bool = False) -> SolverConfig:
+    """ACCURATE or FAST, with its tolerance (adaptive: rtol = atol) or step (fixed) optionally overridden, and
+    optionally the PI step-size controller instead of the I controller."""
     base = SOLVERS[name]
-    if base.adaptive and rtol is not None:
-        return SolverConfig(solver=base.solver, rtol=rtol, atol=rtol, dt=base.dt, max_steps=base.max_steps)
-    if not base.adaptive and dt is not None:
+    if base.adaptive:
+        tol = {} if rtol is None else {"rtol": rtol, "atol": rtol}
+        return dataclasses.replace(base, **tol, **(PI if pi else {}))
+    if dt is not None:
         return SolverConfig(solver=base.solver, dt=dt, max_steps=max(base.max_steps, int(20.0 / dt)))
     return base
 

@@ -49,6 +49,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--project-rtol", type=positive_float, default=None,
                    help="rtol = atol of the project's adaptive solve (default: ACCURATE's tolerances)")
     p.add_argument("--chunk", type=positive_int, default=None, help="rollouts per compiled call (default: all n)")
+    p.add_argument("--pi", action="store_true",
+                   help="PI step-size control (pcoeff 0.4, icoeff 0.3) instead of ACCURATE's I control")
     p.add_argument("--engine", choices=sorted(ENGINES), default="montecarlo",
                    help="the project's forward pass: montecarlo.run_rollouts (default) or the work-queue prototype")
     p.add_argument("--lanes", type=positive_int, default=None,
@@ -79,12 +81,13 @@ def main(argv=None) -> int:
     n_dev = len(jax.devices())
     rows = []
 
-    project_solver = solver_from_args("accurate", rtol=args.project_rtol)
+    project_solver = solver_from_args("accurate", rtol=args.project_rtol, pi=args.pi)
     runs = [rollouts(args.engine, loop, x0s, args.t1, project_solver, n_dev, args.chunk, args.lanes)
             for _ in range(args.repeats)]
     q_project = final_q(runs[0].metrics, args.t1)
     rows.append(_row(f"project ({ENGINES[args.engine]})",
-                     f"Tsit5 rtol={project_solver.rtol:g} atol={project_solver.atol:g}, {n_dev} devices, "
+                     f"Tsit5 rtol={project_solver.rtol:g} atol={project_solver.atol:g}{' PI' if args.pi else ''}, "
+                     f"{n_dev} devices, "
                      f"lanes={runs[0].lanes}", args.n, args.n, [r.run_s for r in runs], min(r.compile_s for r in runs)))
 
     reference_solver = SolverConfig(diffrax.Tsit5(), rtol=args.reference_rtol, atol=args.reference_rtol, dt=1e-4,

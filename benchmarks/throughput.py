@@ -54,6 +54,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--solver", choices=("accurate", "fast"), default="accurate", help="default: accurate")
     p.add_argument("--chunk", type=positive_int, default=None,
                    help="rollouts per compiled call, over all devices (default: the whole batch)")
+    p.add_argument("--pi", action="store_true",
+                   help="PI step-size control (pcoeff 0.4, icoeff 0.3) instead of ACCURATE's I control")
     p.add_argument("--engine", choices=("montecarlo", "queue"), default="montecarlo",
                    help="montecarlo: sfftac_jax.montecarlo.run_rollouts (default); queue: the benchmarks.work_queue "
                         "prototype (no lockstep waste)")
@@ -69,7 +71,7 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     devices = args.devices or device_counts("1,all")
     out = check_out(args.out)
-    solver = solver_from_args(args.solver)
+    solver = solver_from_args(args.solver, pi=args.pi)
     loop = paper_closed_loop()
     x0_all = np.asarray(sample_initial_states(jax.random.PRNGKey(args.seed), max(args.batch_sizes)))
 
@@ -101,8 +103,8 @@ def main(argv=None) -> int:
                        ("min_compile_s", "compile s", ".1f"),
                        ("best_s", "run s (best)", ".3f"), ("rollouts_per_s", "rollouts/s", ".1f"),
                        ("ms_per_rollout", "ms/rollout", ".2f"), ("all_success", "ok", "")]))
-    config = {"t1": args.t1, "solver": args.solver, "engine": args.engine, "chunk": args.chunk, "lanes": args.lanes,
-              "seed": args.seed,
+    config = {"t1": args.t1, "solver": args.solver, "pi": args.pi, "engine": args.engine, "chunk": args.chunk,
+              "lanes": args.lanes, "seed": args.seed,
               "repeats": args.repeats, "budget_s": args.budget, "batch_sizes": args.batch_sizes, "devices": devices,
               "loop": "paper SFFTAC, paper gains, disturbance and saturation on"}
     save(out, "throughput", config, rows)

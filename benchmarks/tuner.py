@@ -29,11 +29,14 @@ METHODS = ("adam", "cmaes")
 COLUMNS = {
     "iteration": ("iteration", "iter", "step"),
     "train": ("train",),
+    "best_held_out": ("best",),
     "held_out": ("held", "val", "test"),
     "wall_s": ("wall", "time", "seconds"),
     "rollouts": ("rollout",),
 }
-"""history.csv column -> name fragments it may be spelled with (the first header containing one wins)."""
+"""history.csv column -> name fragments it may be spelled with (the first header containing one wins, among
+the headers not taken by an earlier key). train and best_held_out are optional."""
+OPTIONAL = ("train", "best_held_out")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -68,17 +71,21 @@ def read_history(path: Path) -> dict[str, np.ndarray]:
         rows = list(reader)
     found = {}
     for key, fragments in COLUMNS.items():
-        match = next((h for h in headers if any(frag in h.lower() for frag in fragments)), None)
-        if match is None and key != "train":
+        free = [h for h in headers if h not in found.values()]
+        match = next((h for h in free if any(frag in h.lower() for frag in fragments)), None)
+        if match is None and key not in OPTIONAL:
             raise OutputError(f"{str(path)!r}: no column for {key} among {headers}")
         found[key] = match
     return {key: np.array([_float(r[h]) if h else math.nan for r in rows]) for key, h in found.items()}
 
 
 def curve_summary(method: str, h: dict[str, np.ndarray]) -> dict:
-    """Best held-out cost so far, against rollouts and wall time, at the evaluated iterations."""
+    """Best held-out cost so far (the tuner's own column if it writes one, which counts the starting gains;
+    else the running minimum of the held-out cost), against rollouts and wall time, at the evaluated iterations."""
     evaluated = np.isfinite(h["held_out"])
     best = np.fmin.accumulate(np.where(evaluated, h["held_out"], np.inf))
+    if np.isfinite(h["best_held_out"]).any():
+        best = np.where(np.isfinite(h["best_held_out"]), h["best_held_out"], best)
     last = len(h["iteration"]) - 1
     return {
         "method": method,
@@ -115,7 +122,6 @@ def plot(summaries: list[dict], path: Path) -> None:
     for ax, xlabel in zip(axes, ("rollouts used", "wall time [s]"), strict=True):
         ax.set_xlabel(xlabel)
         ax.set_ylabel("best held-out cost so far")
-        ax.set_yscale("log")
         ax.grid(True, alpha=0.3)
         ax.legend()
     fig.suptitle("tuning.optimize_gains: gradient (adam) against CMA-ES")

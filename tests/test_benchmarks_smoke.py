@@ -137,16 +137,20 @@ def test_accuracy(tmp_path):
 
 def test_tuner_reads_histories(tmp_path):
     work = tmp_path / "work"
-    histories = {"adam": [(0, 2.0, 10), (1, None, 20), (2, 1.0, 30)], "cmaes": [(0, 3.0, 40), (1, 1.5, 80)]}
-    for method, rows in histories.items():
-        (work / method).mkdir(parents=True)
-        lines = ["iteration,train_cost,heldout_cost,grad_norm,wall_s,rollouts"]
-        lines += [f"{i},1.0,{'' if h is None else h},0.1,{i + 1.0},{r}" for i, h, r in rows]
-        (work / method / "history.csv").write_text("\n".join(lines) + "\n")
+    (work / "adam").mkdir(parents=True)
+    (work / "cmaes").mkdir(parents=True)
+    (work / "adam" / "history.csv").write_text(
+        "iteration,train_cost,heldout_cost,grad_norm,wall_s,rollouts\n"
+        "0,1.0,2.0,0.1,1.0,10\n1,1.0,,0.1,2.0,20\n2,1.0,1.0,0.1,3.0,30\n")
+    # The tuner's own best-so-far column counts the starting gains (2.5, better than its first iterate).
+    (work / "cmaes" / "history.csv").write_text(
+        "iteration,train_cost,heldout_cost,best_heldout_cost,grad_norm,rollouts,wall_s\n"
+        "0,,3.0,2.5,,40,1.5\n1,0.9,1.5,1.5,,80,3.0\n")
     rc, data = run(tuner, tmp_path, "--work", work, "--no-run")
     assert rc == 0
     adam, cmaes = data["results"]
     assert (adam["best_held_out"], cmaes["best_held_out"]) == (1.0, 1.5)
+    assert adam["curve"]["rollouts"] == [10.0, 30.0] and adam["curve"]["best_held_out"] == [2.0, 1.0]
+    assert cmaes["curve"]["wall_s"] == [1.5, 3.0] and cmaes["curve"]["best_held_out"] == [2.5, 1.5]
     assert adam["rollouts_to_reach_common_best"] == 30 and cmaes["rollouts_to_reach_common_best"] == 80
-    assert adam["curve"]["rollouts"] == [10.0, 30.0]
     assert (work / "tuner.png").is_file()
