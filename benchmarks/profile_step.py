@@ -1,0 +1,126 @@
+"""Where the time of one solver step goes: the vector field alone, diffrax's own overhead, saving, vmapping.
+
+    python -m benchmarks.profile_step [--evals 20000] [--steps-t1 1.0] [--widths 1,32,256,1024]
+                                      [--trace DIR] [--out FILE.json]
+
+Measured (CPU seconds of this process, best of --repeats, so that other load on the machine matters less):
+- the closed loop's vector field at batch 1 and vmapped over W states, inside a fori_loop (no dispatch),
+  per call and state;
+- the compiled HLO of the vector field: its top-level kernels (fusions, dots) and transcendental op counts;
+- one Tsit5 solve (rtol = atol = 1e-9) from a hard initial state, per step, with and without the
+  SaveAt(ts, fn) grid, and the same solve of a trivial linear vector field of the same size, whose
+  per-step time is diffrax's own overhead.
+--trace DIR also writes a jax.profiler trace of one rollout (open it with TensorBoard or Perfetto).
+"""
+
+import argparse
+import collections
+import re
+import time
+
+from sfftac_jax.devices import use_all_cpu_cores
+
+use_all_cpu_cores()
+
+import diffrax  # noqa: E402
+import equinox as eqx  # noqa: E402
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from sfftac_jax.cli import positive_float, positive_int  # noqa: E402
+from sfftac_jax.closed_loop import paper_closed_loop  # noqa: E402
+from sfftac_jax.simulate import _as_arrays, save_grid, simulate  # noqa: E402
+
+from .common import add_common_args, check_out, int_list, save, table  # noqa: E402
+
+HARD_STATE = (2.95, -1.16, -0.84, 0.85, 0.0, 0.0, 0.0)
+"""An initial state of ~30k ACCURATE steps over 10 s (draw 0 of the default distribution, seed 0)."""
+TRANSCENDENTAL = ("exponential", "log", "sine", "cosine", "tanh", "rsqrt", "sqrt", "power", "divide")
+
+
+def cpu_best(fn, repeats: int) -> float:
+    """Least CPU seconds of this process over `repeats` calls of fn (after one warm-up call)."""
+    jax.block_until_ready(fn())
+    best = np.inf
+    for _ in range(repeats):
+        start = time.process_time()
+        jax.block_until_ready(fn())
+        best = min(best, time.process_time() - start)
+    return best
+
+
+def hlo_counts(fn, *args) -> dict:
+    """Top-level kernels of the compiled ENTRY computation and transcendental ops anywhere in it."""
+    hlo = jax.jit(fn).lower(*args).compile().as_text()
+    entry = hlo[hlo.index("ENTRY"):]
+    top = collections.Counter(re.findall(r"= \S+ (\w+)\(", entry))
+    ops = collections.Counter(re.findall(r"= \S+ (\w+)\(", hlo))
+    return {"entry_kernels": {k: v for k, v in top.items() if k not in ("parameter", "constant", "bitcast")},
+            "transcendental_ops": {k: ops[k] for k in TRANSCENDENTAL if ops[k]}}
+
+
+@eqx.filter_jit
+def _solve(vf, y0, ts, loop, grid: bool):
+    saveat = diffrax.SaveAt(ts=ts, fn=lambda t, y, a: a.signals(t, y)) if grid else diffrax.SaveAt(t1=True)
+    sol = diffrax.diffeqsolve(diffrax.ODETerm(vf), diffrax.Tsit5(), 0.0, ts[-1], 1e-4, y0, args=loop,
+                              stepsize_controller=diffrax.PIDController(rtol=1e-9, atol=1e-9), saveat=saveat,
+                              max_steps=2_000_000, throw=False)
+    return sol.stats["num_steps"], sol.ys
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m benchmarks.profile_step", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog=__doc__.split("\n\n", 2)[2])
+    p.add_argument("--evals", type=positive_int, default=20000, help="vector-field calls per timing (20000)")
+    p.add_argument("--widths", type=int_list, default=[1, 32, 256, 1024], help="vmap widths (default 1,32,256,1024)")
+    p.add_argument("--steps-t1", type=positive_float, default=1.0, help="horizon of the timed solves [s] (1)")
+    p.add_argument("--trace", metavar="DIR", help="write a jax.profiler trace of one 10 s rollout here")
+    add_common_args(p, "profile_step")
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    out = check_out(args.out)
+    loop = _as_arrays(paper_closed_loop())
+    y = jnp.asarray(HARD_STATE)
+    rows = []
+
+    n = args.evals
+    loop_rhs = jax.jit(lambda y: jax.lax.fori_loop(0, n, lambda i, y: y + 1e-12 * loop.vector_field(i * 1e-4, y), y))
+    rows.append({"what": "vector field, batch 1", "us": 1e6 * cpu_best(lambda: loop_rhs(y), args.repeats) / n})
+    for w in args.widths:
+        X = jnp.tile(y, (w, 1))
+        T = jnp.linspace(0.0, 1.0, w)
+        reps = max(10, n // w)
+        f = jax.jit(lambda X, T=T, reps=reps: jax.lax.fori_loop(
+            0, reps, lambda i, X: X + 1e-12 * jax.vmap(loop.vector_field)(T + i * 1e-4, X), X))
+        rows.append({"what": f"vector field, vmap width {w}",
+                     "us": 1e6 * cpu_best(lambda f=f, X=X: f(X), args.repeats) / (reps * w)})
+
+    ts = jnp.asarray(save_grid(args.steps_t1))
+    linear = lambda t, y, a: -1e5 * (1.0 + 0.5 * jnp.sin(t)) * y  # noqa: E731  (stiff enough to take many steps)
+    sfftac = lambda t, y, a: a.vector_field(t, y)  # noqa: E731
+    for name, vf, grid in [("diffrax overhead (linear field)", linear, False), ("  + saving on the grid", linear, True),
+                           ("SFFTAC solve, no grid", sfftac, False), ("SFFTAC solve with the grid", sfftac, True)]:
+        steps = int(_solve(vf, y, ts, loop, grid)[0])
+        seconds = cpu_best(lambda vf=vf, grid=grid: _solve(vf, y, ts, loop, grid), args.repeats)
+        rows.append({"what": f"Tsit5 step: {name}", "steps": steps, "us": 1e6 * seconds / steps})
+
+    print(table(rows, [("what", "what", ""), ("us", "us (CPU) per call, step or element", ".3f"),
+                       ("steps", "steps", "d")]))
+    counts = hlo_counts(lambda t, y: loop.vector_field(t, y), jnp.asarray(0.3), y)
+    print("vector field HLO:", counts)
+    if args.trace:
+        with jax.profiler.trace(args.trace):
+            jax.block_until_ready(simulate(paper_closed_loop(), y[:4], 10.0).q)
+        print(f"wrote a jax.profiler trace to {args.trace}")
+    config = {k: v for k, v in vars(args).items() if k != "out"}
+    save(out, "profile_step", config, rows, vector_field_hlo=counts)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
