@@ -98,44 +98,15 @@ def solver_from_args(name: str, rtol: float | None = None, dt: float | None = No
     return base
 
 
-def project_rollouts(loop: ClosedLoop, x0s, t1: float, solver: SolverConfig, n_devices: int,
-                     chunk: int | None = None, lanes: int | None = None, desc: str = "project"):
-    """The project's Monte-Carlo forward pass, `sfftac_jax.montecarlo.run_rollouts`, on the first n_devices
-    devices (one compile, then every chunk). chunk None: the whole batch in one call."""
+def rollouts(engine: str, loop: ClosedLoop, x0s, t1: float, solver: SolverConfig, n_devices: int,
+             chunk: int | None = None, lanes: int | None = None, desc: str = "project"):
+    """The project's Monte-Carlo forward pass, `sfftac_jax.montecarlo.run_rollouts` with `engine` ('queue' or
+    'map'), on the first n_devices devices (one compile, then every chunk). chunk None: the whole batch in one call."""
     from sfftac_jax.montecarlo import run_rollouts
 
     x0s = np.asarray(x0s, dtype=np.float64)
-    return run_rollouts(loop, x0s, t1, solver=solver, chunk=chunk or len(x0s), lanes=lanes,
+    return run_rollouts(loop, x0s, t1, solver=solver, chunk=chunk or len(x0s), lanes=lanes, engine=engine,
                         devices=jax.devices()[:n_devices], desc=desc)
-
-
-class QueueRun:
-    """`benchmarks.work_queue.queue_metrics` timed like montecarlo's MonteCarloRun (metrics, compile_s, run_s,
-    lanes, chunk): compile_s is the first call's time less the second's (the compile is cached by shape)."""
-
-    def __init__(self, loop, x0s, t1, solver, n_devices, lanes):
-        from .work_queue import queue_metrics
-
-        def call():
-            return queue_metrics(loop, x0s, t1, solver, lanes=lanes, n_devices=n_devices)
-
-        start = time.perf_counter()
-        call()
-        first = time.perf_counter() - start
-        start = time.perf_counter()
-        self.metrics = call()
-        self.run_s = time.perf_counter() - start
-        self.compile_s = max(first - self.run_s, 0.0)
-        self.lanes = lanes
-        self.chunk = len(x0s)
-
-
-def rollouts(engine: str, loop, x0s, t1, solver, n_devices, chunk=None, lanes=None, desc="project"):
-    """The project's forward pass by `engine`: 'montecarlo' (sfftac_jax.montecarlo.run_rollouts) or 'queue'
-    (the benchmarks.work_queue prototype, `lanes` rollouts in flight per device, default 32)."""
-    if engine == "queue":
-        return QueueRun(loop, x0s, t1, solver, n_devices, lanes or 32)
-    return project_rollouts(loop, x0s, t1, solver, n_devices, chunk, lanes, desc)
 
 
 def final_q(metrics: dict, t1: float) -> np.ndarray:

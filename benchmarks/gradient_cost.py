@@ -1,7 +1,8 @@
 """Cost of the tuner's value-and-gradient against the forward cost of the same batch, and its memory, per horizon.
 
     python -m benchmarks.gradient_cost [--horizons 1,2,5,10] [--batch 8] [--solver accurate|fast]
-                                       [--modes forward,reverse,forward_mode,tuner] [--out FILE.json]
+                                       [--modes forward,reverse,forward_mode,tuner] [--checkpoints N]
+                                       [--out FILE.json]
 
 The cost is the tuner's core objective, mean ISE over a batch of initial states (the paper's two cases
 first, then draws from the Monte-Carlo default distribution), as a function of the 12 tuned gains.
@@ -14,6 +15,9 @@ and gains as its forward cost, and `tuner_reverse` the same per-state cost and r
 reverse-mode gradients (all three only when `tuning` is importable). Memory is XLA's buffer
 assignment for the compiled program (arguments + outputs + temporaries, `Compiled.memory_analysis()`),
 i.e. the program allocates. The fraction of finite gradient entries is reported (DESIGN.md's gradient hazard).
+--checkpoints sets RecursiveCheckpointAdjoint's checkpoint count for the reverse modes (default diffrax's,
+about log2(max_steps), which re-runs steps in the backward pass; more checkpoints trade memory for fewer
+re-runs).
 """
 
 import argparse
@@ -67,6 +71,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--solver", choices=sorted(SOLVERS), default="accurate", help="default: accurate")
     p.add_argument("--modes", type=mode_list, default=list(MODES), metavar="M,M,...",
                    help=f"any of {','.join(MODES)} (default all; 'tuner' also runs tuner_forward)")
+    p.add_argument("--checkpoints", type=positive_int, default=None,
+                   help="checkpoints of the reverse modes' RecursiveCheckpointAdjoint (default: diffrax's)")
     p.add_argument("--budget", type=positive_float, default=120.0,
                    help="stop repeating a configuration once its runs took this many seconds (default 120)")
     add_common_args(p, "gradient_cost")
@@ -130,7 +136,7 @@ def map_states_per_device(fn, args, x0s) -> dict:
     return {k: np.concatenate([np.asarray(o[k]) for o in outs]) for k in outs[0]}
 
 
-def tuner_programs(t1: float, x0s) -> dict:
+def tuner_programs(t1: float, x0s, checkpoints: int | None = None) -> dict:
     """mode -> zero-argument callable returning (value, grad or None), through `tuning`; {} if it is absent.
 
     tuner_forward: `candidate_costs` of the starting gains; tuner: `batch_gradient` (forward mode);
@@ -146,7 +152,7 @@ def tuner_programs(t1: float, x0s) -> dict:
     reparam = Reparam(SFFTACGains())
     theta = reparam.start()
     weights = CostWeights()
-    reverse_solver = dataclasses.replace(TRAIN_SOLVER, adjoint=diffrax.RecursiveCheckpointAdjoint())
+    reverse_solver = dataclasses.replace(TRAIN_SOLVER, adjoint=diffrax.RecursiveCheckpointAdjoint(checkpoints))
 
     def forward_mode():
         g = batch_gradient(theta, reparam, x0s, t1, weights)
@@ -162,9 +168,11 @@ def tuner_programs(t1: float, x0s) -> dict:
             "tuner": forward_mode, "tuner_reverse": reverse_mode}
 
 
-def programs(loop, t1: float, solver: SolverConfig, modes: list[str]) -> dict:
+def programs(loop, t1: float, solver: SolverConfig, modes: list[str], checkpoints: int | None = None) -> dict:
     """mode -> jitted function of (theta, x0s)."""
+    reverse_solver = dataclasses.replace(solver, adjoint=diffrax.RecursiveCheckpointAdjoint(checkpoints))
     cost = make_cost(loop, t1, solver)
+    reverse_cost = make_cost(loop, t1, reverse_solver)
     forward_solver = SolverConfig(solver=solver.solver, rtol=solver.rtol, atol=solver.atol, dt=solver.dt,
                                   max_steps=solver.max_steps, adjoint=diffrax.ForwardMode())
     forward_cost = make_cost(loop, t1, forward_solver)
@@ -176,7 +184,7 @@ def programs(loop, t1: float, solver: SolverConfig, modes: list[str]) -> dict:
 
     fns = {
         "forward": eqx.filter_jit(cost),
-        "reverse": eqx.filter_jit(jax.value_and_grad(cost)),
+        "reverse": eqx.filter_jit(jax.value_and_grad(reverse_cost)),
         "forward_mode": eqx.filter_jit(value_and_jacfwd),
     }
     return {m: fns[m] for m in modes if m in fns}
@@ -230,7 +238,7 @@ def main(argv=None) -> int:
 
     rows = []
     for t1 in tqdm(args.horizons, desc="gradient_cost", unit="horizon"):
-        for mode, fn in programs(loop, t1, solver, args.modes).items():
+        for mode, fn in programs(loop, t1, solver, args.modes, args.checkpoints).items():
             start = time.perf_counter()
             compiled = fn.lower(theta, x0s).compile()
             compile_s = time.perf_counter() - start
@@ -238,7 +246,7 @@ def main(argv=None) -> int:
             value, grad = (result, None) if mode == "forward" else result
             rows.append(_row(t1, mode, args.batch, compile_s, times, value, grad, memory_bytes(compiled)))
         if "tuner" in args.modes:
-            for mode, fn in tuner_programs(t1, np.asarray(x0s)).items():
+            for mode, fn in tuner_programs(t1, np.asarray(x0s), args.checkpoints).items():
                 start = time.perf_counter()
                 fn()  # the first call compiles (tuning caches the compiled function)
                 first_s = time.perf_counter() - start
@@ -255,7 +263,7 @@ def main(argv=None) -> int:
     if "tuner" in args.modes and not tuner_programs(args.horizons[0], np.asarray(x0s)):
         print("tuner mode skipped: tuning.objective is not importable")
     config = {"horizons": args.horizons, "batch": args.batch, "solver": args.solver, "modes": args.modes,
-              "seed": args.seed, "repeats": args.repeats, "tuned_keys": TUNED_KEYS,
+              "checkpoints": args.checkpoints, "seed": args.seed, "repeats": args.repeats, "tuned_keys": TUNED_KEYS,
               "cost": "mean ISE over the batch, paper loop, disturbance and saturation on",
               "x0": np.asarray(x0s)}
     save(out, "gradient_cost", config, rows)

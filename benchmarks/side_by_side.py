@@ -36,7 +36,7 @@ from .common import add_common_args, check_out, final_q, rollouts, save, solver_
 from .model_numba import rk4_batch  # noqa: E402
 from .model_numpy import loop_parameters, solve_ivp_final_states  # noqa: E402
 
-ENGINES = {"montecarlo": "montecarlo.run_rollouts", "queue": "benchmarks.work_queue"}
+ENGINES = ("queue", "map")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -51,10 +51,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--chunk", type=positive_int, default=None, help="rollouts per compiled call (default: all n)")
     p.add_argument("--pi", action="store_true",
                    help="PI step-size control (pcoeff 0.4, icoeff 0.3) instead of ACCURATE's I control")
-    p.add_argument("--engine", choices=sorted(ENGINES), default="montecarlo",
-                   help="the project's forward pass: montecarlo.run_rollouts (default) or the work-queue prototype")
+    p.add_argument("--engine", choices=ENGINES, default="queue",
+                   help="run_rollouts' engine: queue (default) or map (sfftac_jax/montecarlo.py)")
     p.add_argument("--lanes", type=positive_int, default=None,
-                   help="rollouts vmapped together per device (default: run_rollouts' choice, 1 on a CPU)")
+                   help="rollouts vmapped together per device (default: run_rollouts' choice)")
     p.add_argument("--reference-rtol", type=positive_float, default=1e-11,
                    help="rtol = atol of the reference Tsit5 solve (default 1e-11)")
     p.add_argument("--scipy-subset", type=positive_int, default=8, help="states run through SciPy (default 8)")
@@ -85,7 +85,7 @@ def main(argv=None) -> int:
     runs = [rollouts(args.engine, loop, x0s, args.t1, project_solver, n_dev, args.chunk, args.lanes)
             for _ in range(args.repeats)]
     q_project = final_q(runs[0].metrics, args.t1)
-    rows.append(_row(f"project ({ENGINES[args.engine]})",
+    rows.append(_row(f"project (montecarlo.run_rollouts, engine {args.engine})",
                      f"Tsit5 rtol={project_solver.rtol:g} atol={project_solver.atol:g}{' PI' if args.pi else ''}, "
                      f"{n_dev} devices, "
                      f"lanes={runs[0].lanes}", args.n, args.n, [r.run_s for r in runs], min(r.compile_s for r in runs)))

@@ -1,7 +1,7 @@
 """Forward Monte-Carlo throughput of the paper's closed loop against batch size, on 1 device and on all.
 
     python -m benchmarks.throughput [--batch-sizes 1,8,64,512,1024,8192] [--t1 10] [--devices 1,all]
-                                    [--solver accurate|fast] [--engine montecarlo|queue] [--lanes L,L]
+                                    [--solver accurate|fast] [--engine queue|map] [--lanes L,L]
                                     [--chunk N] [--repeats 3]
                                     [--out FILE.json]
 
@@ -9,9 +9,10 @@ Every rollout is the paper's loop (SFFTAC, paper gains, disturbance and saturati
 states of the Monte-Carlo default distribution, through the project's Monte-Carlo function
 `sfftac_jax.montecarlo.run_rollouts` (rollouts reduced to their metrics inside the compiled
 function, sharded over the devices). Compile time (trace + lower + XLA compile, once per call) is
-reported apart from the run time. --lanes sets how many rollouts each device vmaps together
-(run_rollouts' default on a CPU: 1, i.e. one after another). --engine queue times the prototype in
-benchmarks/work_queue.py instead (lanes rollouts in flight per device, refilled from a queue).
+reported apart from the run time. --engine picks run_rollouts' engine: queue (the default: lanes
+rollouts in flight per device, refilled as they end) or map (lax.map of diffrax's own solve, lanes
+vmapped at a time). --lanes sets how many rollouts each device vmaps together (default: run_rollouts'
+choice, 32 for the queue and 1 for map on a CPU).
 """
 
 import argparse
@@ -56,9 +57,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="rollouts per compiled call, over all devices (default: the whole batch)")
     p.add_argument("--pi", action="store_true",
                    help="PI step-size control (pcoeff 0.4, icoeff 0.3) instead of ACCURATE's I control")
-    p.add_argument("--engine", choices=("montecarlo", "queue"), default="montecarlo",
-                   help="montecarlo: sfftac_jax.montecarlo.run_rollouts (default); queue: the benchmarks.work_queue "
-                        "prototype (no lockstep waste)")
+    p.add_argument("--engine", choices=("queue", "map"), default="queue",
+                   help="run_rollouts' engine: queue (default, lanes refilled as rollouts end) or map (lax.map)")
     p.add_argument("--lanes", type=str, default="default", metavar="L,L",
                    help="rollouts vmapped together per device, a list; 'default' = run_rollouts' choice")
     p.add_argument("--budget", type=positive_float, default=120.0,

@@ -1,16 +1,22 @@
 """Monte-Carlo over initial states: every rollout through one compiled function, sharded over every device.
 
 The batch axis is split over a 1-D mesh of all devices (`jax.devices()`: every CPU core once
-`use_all_cpu_cores` has run, every GPU, and every process's devices under `jax.distributed`). Each
-device maps `batch.rollout_metrics` over its block of initial states with `jax.lax.map`, vmapping
-`lanes` rollouts at a time. Large batches run in chunks of a fixed size (one compile serves every
-chunk; the last chunk is padded to a multiple of the device count), which bounds device memory.
+`use_all_cpu_cores` has run, every GPU, and every process's devices under `jax.distributed`).
+Large batches run in chunks of a fixed size (one compile serves every chunk; the last chunk is
+padded with a copy of a real state), which bounds device memory and paces the progress bar.
 
-Why `lanes` and not one vmap over the whole block: a vmapped adaptive solve runs in lockstep, every
-lane iterating until the slowest lane is done, and one SFFTAC rollout takes 4.5k..115k Tsit5 steps
-depending on its initial state. On a CPU a lane gains nothing from being vmapped with others, so
-`lanes = 1` (each core integrates its rollouts one after another) wastes no steps; on a GPU lanes
-run in parallel and the whole block is vmapped. See docs/montecarlo.md for the measurements.
+A vmapped adaptive solve runs in lockstep, every lane iterating until the slowest lane is done, and
+one SFFTAC rollout takes 4.5k..140k Tsit5 steps depending on its initial state. Two engines avoid
+that waste on each device:
+
+- "queue" (default): `queue.queue_metrics`, `lanes` rollouts in flight, each lane refilled with the
+  next state as soon as its rollout ends. The states are sorted by decreasing ||z1(0)|| (a proxy
+  for the step count) and dealt round-robin to the devices, so every device gets the same mix and
+  the long rollouts start first. 2x the throughput of "map" on 2 CPU cores (benchmarks/RESULTS.md).
+- "map": `jax.lax.map` of `batch.rollout_metrics` (diffrax's own loop), `lanes` states vmapped
+  at a time; on a CPU one at a time. The reference the queue is tested against.
+
+See docs/montecarlo.md for the measurements.
 """
 
 import math
@@ -28,13 +34,21 @@ from tqdm import tqdm
 from .batch import rollout_metrics
 from .closed_loop import ClosedLoop
 from .metrics import TOL
+from .queue import queue_metrics
 from .simulate import ACCURATE, SAVE_DT, SolverConfig, _as_arrays, save_grid
 
 AXIS = "rollouts"
 """The mesh axis the batch is split over."""
 
-DEFAULT_CHUNK = 256
-"""Rollouts per compiled call: bounds memory and sets the progress bar's step."""
+DEFAULT_CHUNK = 512
+"""Rollouts per compiled call: bounds memory and sets the progress bar's step (on 2 CPU cores about
+40 s). Each chunk ends with a tail in which the queue's lanes fall idle, so larger is faster."""
+
+ENGINES = ("queue", "map")
+
+QUEUE_LANES_CPU = 32
+"""Rollouts in flight per CPU device for the queue: 32 ran 1024 states at 13.6 rollouts/s against
+14.1 for 128 lanes, which took 77 s instead of 3 s to compile (benchmarks/RESULTS.md)."""
 
 ENVELOPE_PERCENTILES = (5.0, 50.0, 95.0, 100.0)
 """Percentiles of err(t) over the batch stored as the error envelope."""
@@ -46,10 +60,11 @@ def rollout_mesh(devices=None) -> Mesh:
     return Mesh(np.array(devices), (AXIS,))
 
 
-def default_lanes(mesh: Mesh, per_device: int) -> int:
-    """Rollouts vmapped together on one device: 1 on CPUs (no lockstep), the whole block elsewhere."""
+def default_lanes(mesh: Mesh, per_device: int, engine: str = "queue") -> int:
+    """Rollouts vmapped together on one device. On CPUs: QUEUE_LANES_CPU for the queue, 1 (no
+    lockstep) for "map". Elsewhere (GPUs, unmeasured): the whole block, which on a GPU runs in parallel."""
     if all(d.platform == "cpu" for d in mesh.devices.flat):
-        return 1
+        return min(QUEUE_LANES_CPU, per_device) if engine == "queue" else 1
     return per_device
 
 
@@ -63,6 +78,7 @@ class MonteCarloRun:
     compile_s: float
     run_s: float
     devices: list[str]
+    engine: str
     chunk: int
     lanes: int
     n_padded: int
@@ -85,10 +101,13 @@ def _replicated(tree, mesh: Mesh):
     return jax.tree.map(put, tree)
 
 
-def _compile(loop: ClosedLoop, mesh: Mesh, chunk: int, n_state: int, t1: float, solver, tol, lanes: int):
+def _compile(loop: ClosedLoop, mesh: Mesh, chunk: int, n_state: int, t1: float, solver, tol, lanes: int, engine):
     """Lower and compile the sharded rollout function for a (chunk, n_state) block of initial states."""
 
     def per_device(loop, x0s):
+        if engine == "queue":
+            return queue_metrics(loop, x0s, jnp.asarray(save_grid(t1, SAVE_DT)), solver, lanes, tol)
+
         def one(x0):
             return rollout_metrics(loop, x0, t1, solver=solver, tol=tol)
 
@@ -109,6 +128,16 @@ def _compile(loop: ClosedLoop, mesh: Mesh, chunk: int, n_state: int, t1: float, 
     return fn.lower(loop, x0_spec).compile()
 
 
+def _deal(rows: np.ndarray, n_dev: int) -> np.ndarray:
+    """Rows 0, 1, 2, ... dealt like cards: device d's block holds rows d, d + n_dev, d + 2 n_dev, ..."""
+    return rows.reshape(-1, n_dev, *rows.shape[1:]).swapaxes(0, 1).reshape(rows.shape)
+
+
+def _undeal(values: np.ndarray, n_dev: int) -> np.ndarray:
+    """The inverse of `_deal` on the leading axis."""
+    return values.reshape(n_dev, -1, *values.shape[1:]).swapaxes(0, 1).reshape(values.shape)
+
+
 def _to_host(tree) -> dict[str, np.ndarray]:
     """Global arrays -> NumPy on every process (a gather across processes under jax.distributed)."""
     if jax.process_count() > 1:
@@ -125,31 +154,39 @@ def run_rollouts(
     tol: float = TOL,
     chunk: int = DEFAULT_CHUNK,
     lanes: int | None = None,
+    engine: str = "queue",
     devices=None,
     progress: bool = True,
     desc: str = "rollouts",
 ) -> MonteCarloRun:
-    """`rollout_metrics` for every row of x0s (N, 2n), sharded over `devices` in chunks.
+    """`rollout_metrics` for every row of x0s (N, 2n), sharded over `devices` in chunks, in row order.
 
     chunk is rounded up to a multiple of the device count (and down to what N needs); lanes
-    defaults to `default_lanes`. Every process of a jax.distributed run must call this with the
-    same arguments; each gets the full result.
+    defaults to `default_lanes`; engine is "queue" or "map" (see the module docstring). Every
+    process of a jax.distributed run must call this with the same arguments; each gets the full result.
     """
     x0s = np.asarray(x0s, dtype=np.float64)
     if x0s.ndim != 2 or x0s.shape[0] < 1:
         raise ValueError(f"initial states must be an (N, 2n) array with N >= 1, got shape {x0s.shape}")
+    if engine not in ENGINES:
+        raise ValueError(f"unknown engine {engine!r}; choose one of {', '.join(ENGINES)}")
     save_grid(t1, SAVE_DT)
     mesh = rollout_mesh(devices)
     n_dev = mesh.size
     n = x0s.shape[0]
     chunk = n_dev * math.ceil(min(chunk, n) / n_dev)
     per_device = chunk // n_dev
-    lanes = default_lanes(mesh, per_device) if lanes is None else min(lanes, per_device)
+    lanes = default_lanes(mesh, per_device, engine) if lanes is None else min(lanes, per_device)
+
+    # Longest rollouts first (the queue's tail is then short ones), and each chunk dealt round-robin
+    # to the devices, so that every device gets an equal share of long and short rollouts.
+    q_d0 = np.asarray(loop.reference(jnp.asarray(0.0))[0])
+    order = np.argsort(-initial_error_norm(x0s, q_d0), kind="stable")
 
     loop = _replicated(_as_arrays(loop), mesh)
     x0_sharding = NamedSharding(mesh, PartitionSpec(AXIS))
     t_start = time.perf_counter()
-    compiled = _compile(loop, mesh, chunk, x0s.shape[1], t1, solver, tol, lanes)
+    compiled = _compile(loop, mesh, chunk, x0s.shape[1], t1, solver, tol, lanes, engine)
     compile_s = time.perf_counter() - t_start
 
     parts = []
@@ -157,21 +194,27 @@ def run_rollouts(
     t_start = time.perf_counter()
     with tqdm(total=n, desc=desc, unit="rollout", disable=not progress or jax.process_index() != 0) as bar:
         for i in range(n_chunks):
-            rows = x0s[i * chunk : (i + 1) * chunk]
-            # Padding repeats the last state: a real rollout, so it cannot fail where the batch does not.
-            block = np.concatenate([rows, np.repeat(rows[-1:], chunk - len(rows), axis=0)])
+            rows = x0s[order[i * chunk : (i + 1) * chunk]]
+            # Padding repeats the last (shortest) state: a real rollout, so it cannot fail where the batch does not.
+            rows_padded = np.concatenate([rows, np.repeat(rows[-1:], chunk - len(rows), axis=0)])
+            block = _deal(rows_padded, n_dev)
             x0_global = jax.make_array_from_callback(block.shape, x0_sharding, lambda idx, block=block: block[idx])
             out = _to_host(compiled(loop, x0_global))
-            parts.append({k: v[: len(rows)] for k, v in out.items()})
+            parts.append({k: _undeal(v, n_dev)[: len(rows)] for k, v in out.items()})
             bar.update(len(rows))
     run_s = time.perf_counter() - t_start
 
-    metrics = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    metrics = {}
+    for k in parts[0]:
+        sorted_values = np.concatenate([p[k] for p in parts])
+        metrics[k] = np.empty_like(sorted_values)
+        metrics[k][order] = sorted_values
     return MonteCarloRun(
         metrics=metrics,
         compile_s=compile_s,
         run_s=run_s,
         devices=[str(d) for d in mesh.devices.flat],
+        engine=engine,
         chunk=chunk,
         lanes=lanes,
         n_padded=n_chunks * chunk - n,

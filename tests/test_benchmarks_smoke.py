@@ -17,9 +17,6 @@ from benchmarks.model_numba import rk4_batch
 from benchmarks.model_numba import vector_field as numba_vector_field
 from benchmarks.model_numpy import loop_parameters
 from benchmarks.model_numpy import vector_field as numpy_vector_field
-from benchmarks.work_queue import queue_metrics
-from sfftac_jax import ACCURATE
-from sfftac_jax.batch import batch_metrics
 from sfftac_jax.closed_loop import paper_closed_loop
 from sfftac_jax.simulate import RK4, SolverConfig, simulate
 
@@ -64,21 +61,6 @@ def test_numba_rk4_matches_the_project_rk4():
     traj = simulate(loop, x0, 0.1, solver=SolverConfig(solver=RK4(), dt=1e-3))
     y = rk4_batch(np.concatenate([x0, np.zeros(3)])[None], loop_parameters(loop), 0.1, 100)
     np.testing.assert_allclose(y[0, :2], np.asarray(traj.q[-1]), rtol=0, atol=1e-12)
-
-
-def test_work_queue_matches_batch_metrics():
-    # 5 states through 2 devices x 2 lanes: lanes are refilled, one device gets a padding copy.
-    loop = paper_closed_loop()
-    x0s = np.array([[1.0, 0.5, 0.0, 0.0], [0.8, 0.8, 0.0, 0.0], [2.95, -1.16, -0.84, 0.85], [1.32, 1.55, 0.41, 0.65],
-                    [-1.0, 2.0, 0.5, -0.5]])
-    expected = {k: np.asarray(v) for k, v in batch_metrics(loop, x0s, 0.3).items()}
-    got = queue_metrics(loop, x0s, 0.3, ACCURATE, lanes=2)
-    assert set(got) == set(expected)
-    for key in ("final_error", "err", "max_abs_u", "steady_state_error"):
-        np.testing.assert_allclose(got[key], expected[key], rtol=0, atol=1e-6, err_msg=key)
-    np.testing.assert_allclose(got["ise"], expected["ise"], rtol=1e-6)
-    for key in ("success", "t_reached", "settle_time"):
-        np.testing.assert_array_equal(got[key], expected[key], err_msg=key)
 
 
 def test_throughput(tmp_path):

@@ -1,5 +1,6 @@
 """Monte-Carlo: batched = a loop of single rollouts, sharded = unsharded, statistics = NumPy/SciPy, CLI I/O."""
 
+import dataclasses
 import json
 import math
 
@@ -8,6 +9,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
+from sfftac_jax import ACCURATE
 from sfftac_jax.batch import rollout_metrics
 from sfftac_jax.cli import main
 from sfftac_jax.closed_loop import paper_closed_loop
@@ -74,10 +76,43 @@ def test_sharded_equals_unsharded_and_vmapped_lanes(sharded):
     single_device = run_rollouts(loop, X0S, T1, chunk=4, tol=TOL, devices=jax.devices()[:1], progress=False)
     assert single_device.devices == ["cpu:0"]
     assert_metrics_close(sharded.metrics, single_device.metrics)
-    # Every rollout of a device vmapped together (the GPU default) gives the same numbers.
-    vmapped = run_rollouts(loop, X0S, T1, chunk=6, lanes=3, tol=TOL, progress=False)
-    assert vmapped.lanes == 3 and vmapped.chunk == 6
+    # The map engine (diffrax's own loop), every rollout of a device vmapped together, gives the same numbers.
+    vmapped = run_rollouts(loop, X0S, T1, chunk=6, lanes=3, tol=TOL, engine="map", progress=False)
+    assert vmapped.lanes == 3 and vmapped.chunk == 6 and vmapped.engine == "map"
     assert_metrics_close(sharded.metrics, vmapped.metrics)
+
+
+def test_queue_refills_its_lanes_like_the_map_engine():
+    # 5 states in one chunk of 6 over 2 devices: 3 rows per device through 2 lanes, so a lane is refilled
+    # (and one device's third row is the padding copy). The reference is diffrax's own loop, one at a time.
+    loop = paper_closed_loop("sfftac")
+    queue = run_rollouts(loop, X0S, T1, chunk=6, lanes=2, tol=TOL, progress=False)
+    mapped = run_rollouts(loop, X0S, T1, chunk=6, tol=TOL, engine="map", progress=False)
+    assert (queue.engine, queue.lanes, queue.n_padded) == ("queue", 2, 1) and mapped.lanes == 1
+    assert_metrics_close(queue.metrics, mapped.metrics)
+
+
+def test_failed_rollouts_fail_alike_in_both_engines():
+    # 3000 solver steps: the easy states reach t = 1 s, the hard ones stop part-way (max_steps).
+    loop = paper_closed_loop("sfftac")
+    solver = dataclasses.replace(ACCURATE, max_steps=3000)
+    runs = [run_rollouts(loop, X0S, 1.0, solver=solver, chunk=6, lanes=2, engine=e, progress=False)
+            for e in ("queue", "map")]
+    queue, mapped = (r.metrics for r in runs)
+    assert 0 < queue["success"].sum() < len(X0S)
+    np.testing.assert_array_equal(queue["success"], mapped["success"])
+    np.testing.assert_array_equal(queue["t_reached"], mapped["t_reached"])
+    failed = ~mapped["success"]
+    assert np.all(mapped["t_reached"][failed] < 1.0)
+    for key in ("settle_time", "ise", "final_error", "max_abs_u"):
+        assert not np.isfinite(queue[key][failed]).any() and not np.isfinite(mapped[key][failed]).any(), key
+    ok = {k: v[~failed] for k, v in queue.items()}, {k: v[~failed] for k, v in mapped.items()}
+    np.testing.assert_allclose(ok[0]["final_error"], ok[1]["final_error"], rtol=1e-4, atol=1e-5)
+
+
+def test_an_unknown_engine_is_an_error():
+    with pytest.raises(ValueError, match="unknown engine 'vmap'"):
+        run_rollouts(paper_closed_loop("nsftsmc"), X0S, 0.1, engine="vmap", progress=False)
 
 
 def test_an_empty_batch_is_an_error():

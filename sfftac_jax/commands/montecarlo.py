@@ -16,7 +16,9 @@ from ..io import prepare_out_dir, save_figure, write_json, write_npz
 from ..metrics import TOL
 from ..montecarlo import (
     DEFAULT_CHUNK,
+    ENGINES,
     ENVELOPE_PERCENTILES,
+    QUEUE_LANES_CPU,
     batch_statistics,
     error_envelope,
     initial_error_norm,
@@ -76,11 +78,14 @@ def add_parser(sub) -> None:
     p.add_argument("--no-saturation", action="store_true", help="apply v unclipped (and drop the auxiliary system)")
     p.add_argument("--no-disturbance", action="store_true", help="switch the paper's d(t) off")
     p.add_argument("--solver", choices=sorted(SOLVERS), default="accurate",
-                   help="accurate: adaptive Tsit5 1e-8 (default; see docs/montecarlo.md); fast: RK4 dt=2e-4")
+                   help="accurate: adaptive Tsit5 rtol 1e-9 (default; see docs/montecarlo.md); fast: RK4 dt=2e-4")
     p.add_argument("--chunk", type=positive_int, default=DEFAULT_CHUNK,
                    help=f"rollouts per compiled call (default {DEFAULT_CHUNK}), made a multiple of the devices")
+    p.add_argument("--engine", choices=ENGINES, default="queue",
+                   help="queue: lanes refilled as rollouts end (default); map: lax.map of diffrax's solve")
     p.add_argument("--lanes", type=positive_int, default=None,
-                   help="rollouts vmapped together on one device (default: 1 on CPU, the whole block on GPU)")
+                   help=f"rollouts vmapped together on one device (default on CPU: {QUEUE_LANES_CPU} for the queue, "
+                        "1 for map; the whole block on GPU)")
     p.add_argument("--zeta", type=zeta_type, default=DEFAULT_ZETA, help="zeta of eq. (53)-(54) for T_max (default 0.5)")
     p.add_argument("--coordinator", metavar="HOST:PORT",
                    help="jax.distributed coordinator: run as one of --num-processes processes (all get the same flags)")
@@ -170,11 +175,11 @@ def run(args: argparse.Namespace) -> int:
         loop = paper_closed_loop(name, gains, disturbance=not args.no_disturbance, saturation=not args.no_saturation)
         mc = run_rollouts(
             loop, x0s, args.t1, solver=SOLVERS[args.solver], tol=args.tol, chunk=args.chunk, lanes=args.lanes,
-            progress=not args.no_progress, desc=name,
+            engine=args.engine, progress=not args.no_progress, desc=name,
         )
         m = mc.metrics
         devices = {"devices": mc.devices, "n_devices": len(mc.devices), "process_count": jax.process_count(),
-                   "chunk": mc.chunk, "lanes": mc.lanes}
+                   "engine": mc.engine, "chunk": mc.chunk, "lanes": mc.lanes}
         for key in NPZ_FIELDS:
             arrays[f"{name}_{key}"] = m[key]
         arrays[f"{name}_err_envelope"] = error_envelope(m["err"])

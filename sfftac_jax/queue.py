@@ -1,0 +1,164 @@
+"""A work queue of rollouts on one device: `lanes` adaptive solves in flight, refilled as they finish.
+
+Why not one vmap over the block: a vmapped adaptive solve runs every lane for as many iterations as
+its slowest rollout, and one SFFTAC rollout takes 4.5k..140k Tsit5 steps depending on its initial
+state. Why not one rollout at a time (`lax.map`): a lone 7-state solve pays the whole per-step
+overhead of XLA's loop (about 1.3 of 6.5 us per step, benchmarks/results/profile_step.json) for
+one state. Here each device keeps `lanes` rollouts vmapped together, and a lane that reaches t1 (or
+fails) takes the next initial state of its block, so the lanes stay busy until the block runs dry.
+`montecarlo.run_rollouts` orders the states by decreasing ||z1(0)|| (Spearman 0.94 with the step
+count on 128 draws), so that the long rollouts start first and the tail, when lanes fall idle, is
+made of short ones. Measured on 2 CPU cores, 1024 states: 2x the rollouts per second of `lax.map`
+(benchmarks/RESULTS.md).
+
+Every lane runs diffrax's own solver step and step-size controller, as `diffrax.diffeqsolve` does
+(the same step sequence up to round-off), and saves on the same grid through the solver's dense
+interpolation; the metrics are those of `batch.rollout_metrics` (tests/test_montecarlo.py compares
+them). diffrax's loop itself is not reused, so two of its details are re-implemented here: a next
+step that ends within 100 ULP of t1 is stretched to t1, and a NaN error estimate rejects the step.
+Forward only: the loop is a `lax.while_loop`, which reverse-mode autodiff does not go through.
+"""
+
+import diffrax
+import equinox.internal as eqxi
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from .closed_loop import ClosedLoop, initial_state
+from .metrics import settling_time, steady_state_error
+from .simulate import SolverConfig, _vector_field
+
+
+def _where(pred, a, b):
+    """Per-lane select over matching pytrees: pred (L,) broadcast over each leaf's trailing axes."""
+
+    def select(x, y):
+        x, y = jnp.asarray(x), jnp.asarray(y)
+        return jnp.where(jnp.reshape(pred, pred.shape + (1,) * (x.ndim - pred.ndim)), x, y)
+
+    return jax.tree.map(select, a, b)
+
+
+def queue_metrics(
+    loop: ClosedLoop,
+    x0s: Float[Array, "M 2n"],
+    ts: Float[Array, " G"],
+    solver_cfg: SolverConfig,
+    lanes: int,
+    tol: float,
+) -> dict[str, Array]:
+    """`rollout_metrics` of every row of x0s, in row order, through `lanes` vmapped lanes (one device).
+
+    The rows start in order: lane j takes row j, and each lane that finishes takes the lowest row
+    not yet started. `lanes` larger than M leaves the extra lanes idle.
+    """
+    M = x0s.shape[0]
+    G = ts.shape[0]
+    t_end = ts[-1]
+    terms = diffrax.ODETerm(_vector_field)
+    solver = solver_cfg.solver
+    controller = solver_cfg.stepsize_controller()
+    error_order = solver.error_order(terms)
+    t_clip_floor = t_end
+    for _ in range(100):  # as diffeqsolve: a tnext within 100 ULP of t1 is stretched to t1
+        t_clip_floor = eqxi.prevbefore(t_clip_floor)
+    n = x0s.shape[1] // 2
+    dt0 = solver_cfg.dt
+
+    def init_lane(k):
+        """A lane starting row k (k = M: an idle lane, which integrates row M - 1 and saves nothing)."""
+        y0 = initial_state(x0s[jnp.minimum(k, M - 1)])
+        t0 = jnp.zeros((), y0.dtype)
+        tnext = jnp.minimum(t0 + dt0, t_end)
+        tnext, cstate = controller.init(terms, t0, tnext, y0, dt0, loop, solver.func, error_order)
+        sstate = solver.init(terms, t0, tnext, y0, loop)
+        return dict(k=k, tprev=t0, tnext=tnext, y=y0, sstate=sstate, cstate=cstate, made_jump=jnp.array(False),
+                    i_save=jnp.array(0), n_steps=jnp.array(0), ok=jnp.array(True))
+
+    def step_lane(lane):
+        """One attempted step of one lane: (new lane, the step's dense interpolation, accepted?, step end)."""
+        y1, y_err, dense, sstate1, sres = solver.step(
+            terms, lane["tprev"], lane["tnext"], lane["y"], loop, lane["sstate"], lane["made_jump"]
+        )
+        y_err = jnp.where(jnp.isnan(y_err), jnp.inf, y_err)
+        keep, tprev, tnext, made_jump, cstate, cres = controller.adapt_step_size(
+            lane["tprev"], lane["tnext"], lane["y"], y1, loop, y_err, error_order, lane["cstate"]
+        )
+        tprev = jnp.minimum(tprev, t_end)
+        clip = tnext > t_clip_floor
+        tnext = jnp.where(clip, jnp.where(keep, t_end, tprev + 0.5 * (t_end - tprev)), tnext)
+        ok = lane["ok"] & (~keep | (sres == diffrax.RESULTS.successful)) & (cres == diffrax.RESULTS.successful)
+        ok = ok & (lane["n_steps"] + 1 < solver_cfg.max_steps)  # diffrax's max_steps counts rejected steps too
+        interp = solver.interpolation_cls(t0=lane["tprev"], t1=lane["tnext"], **dense)
+        new = dict(lane, tprev=tprev, tnext=tnext, y=jnp.where(keep, y1, lane["y"]),
+                   sstate=_where(keep, sstate1, lane["sstate"]), cstate=cstate,
+                   made_jump=jnp.where(keep, made_jump, lane["made_jump"]), n_steps=lane["n_steps"] + 1, ok=ok)
+        return new, interp, keep, lane["tnext"]
+
+    def signals_at(interp, t):
+        s = loop.signals(t, interp.evaluate(t))
+        finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(v)) for v in jax.tree.leaves(s)]))
+        return s["z1"], s["u"], finite
+
+    def save(carry, interp, keep, step_end):
+        """Every grid point inside an accepted step, for every lane (one step may hold several)."""
+
+        def pending(c):
+            lane, _ = c
+            i = jnp.minimum(lane["i_save"], G - 1)
+            return keep & (lane["k"] < M) & (lane["i_save"] < G) & (ts[i] <= step_end)
+
+        def body(c):
+            lane, out = c
+            p = pending(c)
+            i = jnp.minimum(lane["i_save"], G - 1)
+            z1, u, finite = jax.vmap(signals_at)(interp, ts[i])
+            k = jnp.where(p, lane["k"], M)  # row M is out of range: the write is dropped
+            out = dict(out)
+            out["err"] = out["err"].at[k, i].set(jnp.max(jnp.abs(z1), axis=-1), mode="drop")
+            out["sq"] = out["sq"].at[k, i].set(jnp.sum(z1**2, axis=-1), mode="drop")
+            out["finite"] = out["finite"].at[k, i].set(finite, mode="drop")
+            out["max_abs_u"] = out["max_abs_u"].at[k].max(jnp.abs(u), mode="drop")
+            out["final_error"] = out["final_error"].at[jnp.where(i == G - 1, k, M)].set(z1, mode="drop")
+            return dict(lane, i_save=lane["i_save"] + p), out
+
+        return jax.lax.while_loop(lambda c: jnp.any(pending(c)), body, carry)
+
+    def is_done(lane):
+        return (lane["k"] < M) & ((lane["tprev"] >= t_end) | ~lane["ok"])
+
+    def refill(state):
+        """Lanes whose rollout is over record its solver status and take the next rows, or fall idle."""
+        lane, out, next_k = state
+        done = is_done(lane)
+        out = dict(out, ok=out["ok"].at[jnp.where(done, lane["k"], M)].set(lane["ok"], mode="drop"))
+        rank = jnp.cumsum(done) - 1
+        new_k = jnp.where(done, jnp.minimum(next_k + rank, M), lane["k"])
+        lane = _where(done, jax.vmap(init_lane)(new_k), lane)
+        return lane, out, next_k + jnp.sum(done)
+
+    def body(state):
+        lane, out, next_k = state
+        lane, interp, keep, step_end = jax.vmap(step_lane)(lane)
+        lane, out = save((lane, out), interp, keep, step_end)
+        return jax.lax.cond(jnp.any(is_done(lane)), refill, lambda s: s, (lane, out, next_k))
+
+    # Grid points a rollout never reaches stay +inf, as diffeqsolve leaves them.
+    out = dict(err=jnp.full((M, G), jnp.inf), sq=jnp.full((M, G), jnp.inf), finite=jnp.zeros((M, G), bool),
+               max_abs_u=jnp.zeros((M, n)), final_error=jnp.full((M, n), jnp.inf), ok=jnp.zeros(M, bool))
+    lane = jax.vmap(init_lane)(jnp.minimum(jnp.arange(lanes), M))
+    lane, out, _ = jax.lax.while_loop(lambda s: jnp.any(s[0]["k"] < M), body, (lane, out, jnp.array(lanes)))
+
+    row_finite = out["finite"]
+    return {
+        "settle_time": jax.vmap(lambda e: settling_time(ts, e, tol))(out["err"]),
+        "ise": jnp.trapezoid(out["sq"], ts, axis=-1),
+        "final_error": out["final_error"],
+        "steady_state_error": jax.vmap(lambda e: steady_state_error(ts, e))(out["err"]),
+        # Over a rollout that failed, u is not finite on the whole grid: non-finite, as peak_abs of diffrax's output.
+        "max_abs_u": jnp.where(jnp.all(row_finite, axis=1)[:, None], out["max_abs_u"], jnp.inf),
+        "err": out["err"],
+        "success": out["ok"] & jnp.all(row_finite, axis=1),
+        "t_reached": jnp.max(jnp.where(jnp.cumprod(row_finite, axis=1).astype(bool), ts, -jnp.inf), axis=1),
+    }
