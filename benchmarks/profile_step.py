@@ -7,6 +7,8 @@ Measured (CPU seconds of this process, best of --repeats, so that other load on 
 - the closed loop's vector field at batch 1 and vmapped over W states, inside a fori_loop (no dispatch),
   per call and state;
 - the compiled HLO of the vector field: its top-level kernels (fusions, dots) and transcendental op counts;
+- XLA's float64 exp, log, sin and x**0.7 alone, per element over 4096 elements (what the vector field's
+  transcendental ops would cost if they were the limit);
 - one Tsit5 solve (rtol = atol = 1e-9) from a hard initial state, per step, with and without the
   SaveAt(ts, fn) grid, and the same solve of a trivial linear vector field of the same size, whose
   per-step time is diffrax's own overhead.
@@ -99,6 +101,13 @@ def main(argv=None) -> int:
             0, reps, lambda i, X: X + 1e-12 * jax.vmap(loop.vector_field)(T + i * 1e-4, X), X))
         rows.append({"what": f"vector field, vmap width {w}",
                      "us": 1e6 * cpu_best(lambda f=f, X=X: f(X), args.repeats) / (reps * w)})
+
+    x = jnp.linspace(0.1, 2.0, 4096)
+    for name, op in (("exp", jnp.exp), ("log", jnp.log), ("sin", jnp.sin), ("x**0.7", lambda v: v**0.7)):
+        reps = max(10, n // 10)
+        f = jax.jit(lambda x, op=op, reps=reps: jax.lax.fori_loop(0, reps, lambda i, v: 0.5 * op(v) + 0.6, x))
+        rows.append({"what": f"float64 {name}, per element of 4096",
+                     "us": 1e6 * cpu_best(lambda f=f: f(x), args.repeats) / (reps * x.size)})
 
     ts = jnp.asarray(save_grid(args.steps_t1))
     linear = lambda t, y, a: -1e5 * (1.0 + 0.5 * jnp.sin(t)) * y  # noqa: E731  (stiff enough to take many steps)

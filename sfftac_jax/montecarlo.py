@@ -47,8 +47,13 @@ DEFAULT_CHUNK = 512
 ENGINES = ("queue", "map")
 
 QUEUE_LANES_CPU = 32
-"""Rollouts in flight per CPU device for the queue: 32 ran 1024 states at 13.6 rollouts/s against
+"""Most rollouts in flight per CPU device for the queue: 32 ran 1024 states at 13.6 rollouts/s against
 14.1 for 128 lanes, which took 77 s instead of 3 s to compile (benchmarks/RESULTS.md)."""
+
+ROLLOUTS_PER_LANE = 4
+"""On a CPU the queue gives each lane at least this many rollouts of its block: with fewer, the
+lanes run in near lockstep. Measured on 2 devices: 64 states ran at 9.3 rollouts/s with 8 lanes
+(4 per lane) against 4.1 with 32; 256 states at 13.5 with 32 lanes against 9.4 with 8."""
 
 ENVELOPE_PERCENTILES = (5.0, 50.0, 95.0, 100.0)
 """Percentiles of err(t) over the batch stored as the error envelope."""
@@ -61,10 +66,11 @@ def rollout_mesh(devices=None) -> Mesh:
 
 
 def default_lanes(mesh: Mesh, per_device: int, engine: str = "queue") -> int:
-    """Rollouts vmapped together on one device. On CPUs: QUEUE_LANES_CPU for the queue, 1 (no
-    lockstep) for "map". Elsewhere (GPUs, unmeasured): the whole block, which on a GPU runs in parallel."""
+    """Rollouts vmapped together on one device. On CPUs: for the queue, per_device / ROLLOUTS_PER_LANE
+    up to QUEUE_LANES_CPU (at least 1); for "map", 1 (no lockstep). Elsewhere (GPUs, unmeasured): the
+    whole block, which on a GPU runs in parallel."""
     if all(d.platform == "cpu" for d in mesh.devices.flat):
-        return min(QUEUE_LANES_CPU, per_device) if engine == "queue" else 1
+        return min(QUEUE_LANES_CPU, max(1, per_device // ROLLOUTS_PER_LANE)) if engine == "queue" else 1
     return per_device
 
 

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from benchmarks import accuracy, gradient_cost, side_by_side, throughput, tuner
+from benchmarks import accuracy, gradient_cost, profile_step, side_by_side, throughput, tuner
 from benchmarks.model_numba import rk4_batch
 from benchmarks.model_numba import vector_field as numba_vector_field
 from benchmarks.model_numpy import loop_parameters
@@ -32,7 +32,7 @@ def run(module, tmp_path, *argv):
     return rc, data
 
 
-@pytest.mark.parametrize("module", [throughput, side_by_side, gradient_cost, accuracy, tuner])
+@pytest.mark.parametrize("module", [throughput, side_by_side, gradient_cost, accuracy, tuner, profile_step])
 def test_help(module, capsys):
     with pytest.raises(SystemExit) as e:
         module.main(["--help"])
@@ -115,6 +115,17 @@ def test_accuracy(tmp_path):
     steps = [r["steps"] for r in data["results"]]
     assert summary["total_s"] == pytest.approx(sum(r["best_s"] for r in data["results"]))
     assert summary["lockstep_s"] == pytest.approx(max(steps) * 2 * summary["total_s"] / sum(steps))
+
+
+def test_profile_step(tmp_path):
+    rc, data = run(profile_step, tmp_path, "--evals", 20, "--widths", "1,2", "--steps-t1", 0.05, "--repeats", 1)
+    assert rc == 0
+    rows = {r["what"]: r for r in data["results"]}
+    assert {"vector field, batch 1", "vector field, vmap width 2", "float64 exp, per element of 4096"} <= set(rows)
+    assert all(r["us"] > 0 for r in rows.values())
+    solves = [r for r in data["results"] if r["what"].startswith("Tsit5 step")]
+    assert len(solves) == 4 and all(r["steps"] > 0 for r in solves)
+    assert sum(data["vector_field_hlo"]["transcendental_ops"].values()) > 0
 
 
 def test_tuner_reads_histories(tmp_path):

@@ -21,7 +21,9 @@ from sfftac_jax.montecarlo import (
     log_slope,
     median_by_bins,
     pearson,
+    default_lanes,
     percentile_inf,
+    rollout_mesh,
     run_rollouts,
     spearman,
 )
@@ -108,6 +110,12 @@ def test_failed_rollouts_fail_alike_in_both_engines():
         assert not np.isfinite(queue[key][failed]).any() and not np.isfinite(mapped[key][failed]).any(), key
     ok = {k: v[~failed] for k, v in queue.items()}, {k: v[~failed] for k, v in mapped.items()}
     np.testing.assert_allclose(ok[0]["final_error"], ok[1]["final_error"], rtol=1e-4, atol=1e-5)
+
+
+def test_default_lanes_on_cpu_keep_four_rollouts_per_lane_up_to_32():
+    mesh = rollout_mesh()
+    assert [default_lanes(mesh, b) for b in (1, 3, 4, 32, 128, 512)] == [1, 1, 1, 8, 32, 32]
+    assert default_lanes(mesh, 512, engine="map") == 1
 
 
 def test_an_unknown_engine_is_an_error():

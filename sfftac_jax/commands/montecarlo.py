@@ -84,8 +84,8 @@ def add_parser(sub) -> None:
     p.add_argument("--engine", choices=ENGINES, default="queue",
                    help="queue: lanes refilled as rollouts end (default); map: lax.map of diffrax's solve")
     p.add_argument("--lanes", type=positive_int, default=None,
-                   help=f"rollouts vmapped together on one device (default on CPU: {QUEUE_LANES_CPU} for the queue, "
-                        "1 for map; the whole block on GPU)")
+                   help=f"rollouts vmapped together on one device (default on CPU: a quarter of the device's block, "
+                        f"at most {QUEUE_LANES_CPU}, for the queue, 1 for map; the whole block on GPU)")
     p.add_argument("--zeta", type=zeta_type, default=DEFAULT_ZETA, help="zeta of eq. (53)-(54) for T_max (default 0.5)")
     p.add_argument("--coordinator", metavar="HOST:PORT",
                    help="jax.distributed coordinator: run as one of --num-processes processes (all get the same flags)")
