@@ -14,13 +14,15 @@ at a time per device), with `tuner_forward` = `tuning.objective.candidate_costs`
 and gains as its forward cost, and `tuner_reverse` the same per-state cost and robust mean with
 reverse-mode gradients (all three only when `tuning` is importable). Memory is XLA's buffer
 assignment for the compiled program (arguments + outputs + temporaries, `Compiled.memory_analysis()`),
-i.e. the program allocates. The fraction of finite gradient entries is reported (DESIGN.md's gradient hazard).
+i.e. the program allocates; for the tuner modes, of the program one device runs over its share of the batch.
+The fraction of finite gradient entries is reported (DESIGN.md's gradient hazard).
 --checkpoints sets RecursiveCheckpointAdjoint's checkpoint count for the reverse modes (default diffrax's,
 about log2(max_steps), which re-runs steps in the backward pass; more checkpoints trade memory for fewer
 re-runs).
 """
 
 import argparse
+import concurrent.futures
 import dataclasses
 import functools
 import time
@@ -119,31 +121,53 @@ class _ReverseStateGradient(NamedTuple):
         return {"cost": J, "grad": grad, "success": ok}
 
 
-@functools.cache
 def _mapped(fn):
+    # The class is part of the key: equal NamedTuples of different classes compare (and hash) equal.
+    return _mapped_cached(type(fn), fn)
+
+
+@functools.cache
+def _mapped_cached(kind: type, fn):
     return jax.jit(lambda args, xs: jax.lax.map(lambda x0: fn(args, x0), xs))
 
 
 def map_states_per_device(fn, args, x0s) -> dict:
     """Like tuning.sharding.map_states (one state at a time on each device), but with one jitted call per
-    device dispatched asynchronously instead of shard_map: diffrax's reverse mode (equinox's
-    closure_convert in the checkpointed loop) fails inside shard_map with check_vma=False."""
+    device, each from its own thread, instead of shard_map: diffrax's reverse mode (equinox's
+    closure_convert in the checkpointed loop) fails inside shard_map with check_vma=False. Threads, because
+    calls dispatched from one thread ran one after the other on the CPU devices (measured: 13.7x forward
+    against 7x for the same work on one device)."""
     devices = jax.devices()
     blocks = np.array_split(np.asarray(x0s, dtype=np.float64), len(devices))
     mapped = _mapped(fn)
-    outs = [mapped(jax.device_put(args, d), jax.device_put(b, d)) for b, d in zip(blocks, devices, strict=True)
-            if len(b)]
+
+    def run(block_device):
+        b, d = block_device
+        return jax.block_until_ready(mapped(jax.device_put(args, d), jax.device_put(b, d)))
+
+    with concurrent.futures.ThreadPoolExecutor(len(devices)) as pool:
+        outs = list(pool.map(run, [(b, d) for b, d in zip(blocks, devices, strict=True) if len(b)]))
     return {k: np.concatenate([np.asarray(o[k]) for o in outs]) for k in outs[0]}
 
 
 def tuner_programs(t1: float, x0s, checkpoints: int | None = None) -> dict:
-    """mode -> zero-argument callable returning (value, grad or None), through `tuning`; {} if it is absent.
+    """mode -> (call, per-state fn, its args, its rows), through `tuning`; {} if it is absent.
 
-    tuner_forward: `candidate_costs` of the starting gains; tuner: `batch_gradient` (forward mode);
-    tuner_reverse: the same per-state cost, solve and robust mean, with reverse-mode gradients.
+    call() returns (value, grad or None). tuner_forward: `candidate_costs` of the starting gains; tuner:
+    `batch_gradient` (forward mode); tuner_reverse: the same per-state cost, solve and robust mean, with
+    reverse-mode gradients. fn(args, row) is the per-state program each device maps over its rows (for
+    its memory).
     """
     try:
-        from tuning.objective import TRAIN_SOLVER, CostWeights, batch_gradient, candidate_costs, robust_mean
+        from tuning.objective import (
+            TRAIN_SOLVER,
+            CandidateCost,
+            CostWeights,
+            StateGradient,
+            batch_gradient,
+            candidate_costs,
+            robust_mean,
+        )
         from tuning.params import Reparam
     except ImportError:
         return {}
@@ -153,19 +177,31 @@ def tuner_programs(t1: float, x0s, checkpoints: int | None = None) -> dict:
     theta = reparam.start()
     weights = CostWeights()
     reverse_solver = dataclasses.replace(TRAIN_SOLVER, adjoint=diffrax.RecursiveCheckpointAdjoint(checkpoints))
+    reverse_fn = _ReverseStateGradient(t1, weights, reverse_solver)
+    grad_args = (jnp.asarray(theta), reparam)
 
     def forward_mode():
         g = batch_gradient(theta, reparam, x0s, t1, weights)
         return g.cost, g.grad
 
     def reverse_mode():
-        fn = _ReverseStateGradient(t1, weights, reverse_solver)
-        out = map_states_per_device(fn, (jnp.asarray(theta), reparam), x0s)
+        out = map_states_per_device(reverse_fn, grad_args, x0s)
         g = robust_mean(out["cost"], out["grad"], out["success"])
         return g.cost, g.grad
 
-    return {"tuner_forward": lambda: (candidate_costs(theta[None], reparam, x0s, t1, weights)[0], None),
-            "tuner": forward_mode, "tuner_reverse": reverse_mode}
+    pairs = np.concatenate([np.repeat(theta[None], len(x0s), axis=0), x0s], axis=1)
+    return {
+        "tuner_forward": (lambda: (candidate_costs(theta[None], reparam, x0s, t1, weights)[0], None),
+                          CandidateCost(t1, weights), reparam, pairs),
+        "tuner": (forward_mode, StateGradient(t1, weights), grad_args, x0s),
+        "tuner_reverse": (reverse_mode, reverse_fn, grad_args, x0s),
+    }
+
+
+def per_device_memory(fn, args, rows) -> dict:
+    """XLA's buffer sizes of the program one device runs: fn mapped over its share of the rows."""
+    share = np.asarray(rows, dtype=np.float64)[: -(-len(rows) // len(jax.devices()))]
+    return memory_bytes(_mapped(fn).lower(args, share).compile())
 
 
 def programs(loop, t1: float, solver: SolverConfig, modes: list[str], checkpoints: int | None = None) -> dict:
@@ -246,12 +282,13 @@ def main(argv=None) -> int:
             value, grad = (result, None) if mode == "forward" else result
             rows.append(_row(t1, mode, args.batch, compile_s, times, value, grad, memory_bytes(compiled)))
         if "tuner" in args.modes:
-            for mode, fn in tuner_programs(t1, np.asarray(x0s), args.checkpoints).items():
+            for mode, (call, fn, fn_args, fn_rows) in tuner_programs(t1, np.asarray(x0s), args.checkpoints).items():
                 start = time.perf_counter()
-                fn()  # the first call compiles (tuning caches the compiled function)
+                call()  # the first call compiles (tuning caches the compiled function)
                 first_s = time.perf_counter() - start
-                times, (value, grad) = timed(fn, args.repeats, args.budget)
-                rows.append(_row(t1, mode, args.batch, first_s - min(times), times, value, grad, {}))
+                times, (value, grad) = timed(call, args.repeats, args.budget)
+                memory = per_device_memory(fn, fn_args, fn_rows)
+                rows.append(_row(t1, mode, args.batch, first_s - min(times), times, value, grad, memory))
         for r in rows:
             base = next((b for b in rows if b["t1"] == r["t1"] and b["mode"] == _forward_of(r["mode"])), None)
             r["ratio_to_forward"] = r["best_s"] / base["best_s"] if base else None

@@ -7,6 +7,8 @@ Measured (CPU seconds of this process, best of --repeats, so that other load on 
 - the closed loop's vector field at batch 1 and vmapped over W states, inside a fori_loop (no dispatch),
   per call and state;
 - the compiled HLO of the vector field: its top-level kernels (fusions, dots) and transcendental op counts;
+- the vector field's value with its reverse-mode pullback (VJP), and its forward-mode derivative along 13
+  tangents (what the tuner's gradients pay per call);
 - XLA's float64 exp, log, sin and x**0.7 alone, per element over 4096 elements (what the vector field's
   transcendental ops would cost if they were the limit);
 - one Tsit5 solve (rtol = atol = 1e-9) from a hard initial state, per step, with and without the
@@ -101,6 +103,21 @@ def main(argv=None) -> int:
             0, reps, lambda i, X: X + 1e-12 * jax.vmap(loop.vector_field)(T + i * 1e-4, X), X))
         rows.append({"what": f"vector field, vmap width {w}",
                      "us": 1e6 * cpu_best(lambda f=f, X=X: f(X), args.repeats) / (reps * w)})
+
+    # What a gradient pays per vector-field call: reverse mode (value + pullback of one cotangent) and forward
+    # mode with the tuner's 13 tangents (jacfwd-style, vmapped jvp), both differentiating w.r.t. the state.
+    def vjp_call(i, y):
+        value, pullback = jax.vjp(lambda y: loop.vector_field(i * 1e-4, y), y)
+        return y + 1e-12 * (value + pullback(value)[0])
+
+    def jvp13_call(i, y):
+        tangents = jnp.eye(13, y.size)
+        _, out = jax.vmap(lambda v: jax.jvp(lambda y: loop.vector_field(i * 1e-4, y), (y,), (v,)))(tangents)
+        return y + 1e-12 * out.sum(0)
+
+    for name, body in (("reverse mode (value + VJP)", vjp_call), ("forward mode, 13 state tangents", jvp13_call)):
+        f = jax.jit(lambda y, body=body: jax.lax.fori_loop(0, n, body, y))
+        rows.append({"what": f"vector field, {name}", "us": 1e6 * cpu_best(lambda f=f: f(y), args.repeats) / n})
 
     x = jnp.linspace(0.1, 2.0, 4096)
     for name, op in (("exp", jnp.exp), ("log", jnp.log), ("sin", jnp.sin), ("x**0.7", lambda v: v**0.7)):

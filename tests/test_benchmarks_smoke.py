@@ -104,6 +104,18 @@ def test_gradient_cost(tmp_path):
     assert rev["memory_bytes"]["peak"] > 0
 
 
+def test_gradient_cost_tuner_modes(tmp_path):
+    # The tuner's own value-and-gradient (forward mode) and the reverse-mode variant agree, and each row
+    # carries the per-device memory.
+    rc, data = run(gradient_cost, tmp_path, "--horizons", 0.05, "--batch", 2, "--modes", "tuner", "--repeats", 1)
+    assert rc == 0
+    rows = {r["mode"]: r for r in data["results"]}
+    assert set(rows) == {"tuner_forward", "tuner", "tuner_reverse"}
+    assert rows["tuner"]["value"] == pytest.approx(rows["tuner_forward"]["value"], rel=1e-9)
+    assert rows["tuner_reverse"]["grad_rel_diff_to_tuner"] < 1e-4
+    assert all(r["memory_bytes"]["peak"] > 0 for r in rows.values())
+
+
 def test_accuracy(tmp_path):
     rc, data = run(accuracy, tmp_path, "--configs", "tsit5:1e-6", "--reference", "tsit5:1e-9", "--hard", 0,
                    "--t1", 0.05, "--repeats", 1, "--tol-final", 1e-3)

@@ -16,12 +16,12 @@ from sfftac_jax.closed_loop import paper_closed_loop
 from sfftac_jax.montecarlo import (
     average_ranks,
     batch_statistics,
+    default_lanes,
     error_envelope,
     initial_error_norm,
     log_slope,
     median_by_bins,
     pearson,
-    default_lanes,
     percentile_inf,
     rollout_mesh,
     run_rollouts,
