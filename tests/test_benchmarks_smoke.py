@@ -106,12 +106,13 @@ def test_gradient_cost(tmp_path):
 
 def test_gradient_cost_tuner_modes(tmp_path):
     # The tuner's own value-and-gradient (forward mode) and the reverse-mode variant agree, and each row
-    # carries the per-device memory.
-    rc, data = run(gradient_cost, tmp_path, "--horizons", 0.05, "--batch", 2, "--modes", "tuner", "--repeats", 1)
+    # carries the per-device memory. 0.2 s: over the first 0.05 s the torque is saturated and the gradient is 0.
+    rc, data = run(gradient_cost, tmp_path, "--horizons", 0.2, "--batch", 2, "--modes", "tuner", "--repeats", 1)
     assert rc == 0
     rows = {r["mode"]: r for r in data["results"]}
     assert set(rows) == {"tuner_forward", "tuner", "tuner_reverse"}
     assert rows["tuner"]["value"] == pytest.approx(rows["tuner_forward"]["value"], rel=1e-9)
+    assert np.max(np.abs(rows["tuner"]["grad"])) > 0
     assert rows["tuner_reverse"]["grad_rel_diff_to_tuner"] < 1e-4
     assert all(r["memory_bytes"]["peak"] > 0 for r in rows.values())
 
