@@ -55,13 +55,19 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+def run_reporting_errors(run, args) -> int:
+    """run(args), with every bad-input error as one line on stderr and exit code 2 (130 on Ctrl-C).
+    Shared by every command line of the project (this one and `python -m tuning.optimize_gains`)."""
     try:
-        return args.run(args)
+        return run(args)
     except (UsageError, GainsError, OutputError, RolloutError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return run_reporting_errors(args.run, args)

@@ -107,6 +107,23 @@ def _replicated(tree, mesh: Mesh):
     return jax.tree.map(put, tree)
 
 
+def shard_over_states(per_device, mesh: Mesh):
+    """jit(shard_map) of per_device(args, block): args replicated, the leading axis of the block and of
+    every output split over the mesh's single axis (the tuner shares this with the Monte-Carlo)."""
+    (axis,) = mesh.axis_names
+    return jax.jit(
+        jax.shard_map(
+            per_device,
+            mesh=mesh,
+            in_specs=(PartitionSpec(), PartitionSpec(axis)),
+            out_specs=PartitionSpec(axis),
+            # diffrax's while loops start from replicated constants and carry per-device values, which
+            # the varying-axis check rejects; the blocks never communicate, so the check has nothing to guard.
+            check_vma=False,
+        )
+    )
+
+
 def _compile(loop: ClosedLoop, mesh: Mesh, chunk: int, n_state: int, t1: float, solver, tol, lanes: int, engine):
     """Lower and compile the sharded rollout function for a (chunk, n_state) block of initial states."""
 
@@ -119,17 +136,7 @@ def _compile(loop: ClosedLoop, mesh: Mesh, chunk: int, n_state: int, t1: float, 
 
         return jax.lax.map(one, x0s, batch_size=lanes if lanes > 1 else None)
 
-    fn = jax.jit(
-        jax.shard_map(
-            per_device,
-            mesh=mesh,
-            in_specs=(PartitionSpec(), PartitionSpec(AXIS)),
-            out_specs=PartitionSpec(AXIS),
-            # diffrax's while loops start from replicated constants and carry per-device values, which
-            # the varying-axis check rejects; the blocks never communicate, so the check has nothing to guard.
-            check_vma=False,
-        )
-    )
+    fn = shard_over_states(per_device, mesh)
     x0_spec = jax.ShapeDtypeStruct((chunk, n_state), jnp.float64, sharding=NamedSharding(mesh, PartitionSpec(AXIS)))
     return fn.lower(loop, x0_spec).compile()
 

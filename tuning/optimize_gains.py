@@ -18,7 +18,6 @@ use_all_cpu_cores()
 
 import argparse  # noqa: E402
 import math  # noqa: E402
-import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -27,10 +26,10 @@ import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from sfftac_jax import PAPER_CASES  # noqa: E402
-from sfftac_jax.cli import RolloutError, UsageError, positive_float, positive_int  # noqa: E402
-from sfftac_jax.gains import GainsError, SFFTACGains, gains_to_dict, load_gains  # noqa: E402
+from sfftac_jax.cli import UsageError, positive_float, positive_int, run_reporting_errors  # noqa: E402
+from sfftac_jax.gains import SFFTACGains, gains_to_dict, load_gains  # noqa: E402
 from sfftac_jax.initial_states import sample_initial_states  # noqa: E402
-from sfftac_jax.io import OutputError, prepare_out_dir, save_figure, write_json, write_text  # noqa: E402
+from sfftac_jax.io import prepare_out_dir, save_figure, write_json, write_text  # noqa: E402
 from sfftac_jax.metrics import TOL  # noqa: E402
 from sfftac_jax.simulate import ACCURATE, SAVE_DT, save_grid  # noqa: E402
 
@@ -343,14 +342,7 @@ def _print_summary(out: Path, state: dict, nsftsmc: dict) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    try:
-        return run(args)
-    except (UsageError, GainsError, OutputError, RolloutError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return 130
+    return run_reporting_errors(run, args)
 
 
 if __name__ == "__main__":

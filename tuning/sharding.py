@@ -1,8 +1,9 @@
 """Map a per-state function over a batch of initial states, split over every device.
 
-Like `sfftac_jax.montecarlo.run_rollouts` (shard_map over a 1-D mesh, `lax.map` on each device,
-so no lockstep between rollouts on a CPU), but for any per-state function and with the compiled
-function cached: the tuner calls the same computation every iteration with new gains, and
+Like `sfftac_jax.montecarlo.run_rollouts` with engine "map" (its `shard_over_states` over a 1-D
+mesh, `lax.map` on each device, so no lockstep between rollouts on a CPU), but for any per-state
+function (forward-mode gradients included, which the work queue does not serve) and with the
+compiled function cached: the tuner calls the same computation every iteration with new gains, and
 run_rollouts compiles afresh on every call (4-6 s each, measured).
 
 Each state is integrated on its own (no vmap across states), so a state's result does not depend
@@ -16,7 +17,9 @@ from collections.abc import Callable, Hashable
 
 import jax
 import numpy as np
-from jax.sharding import Mesh, PartitionSpec
+from jax.sharding import Mesh
+
+from sfftac_jax.montecarlo import shard_over_states
 
 AXIS = "states"
 
@@ -29,16 +32,7 @@ def _compiled(kind: type, fn: Callable, n_dev: int, lanes: int | None):
     def per_device(args, x0s):
         return jax.lax.map(lambda x0: fn(args, x0), x0s, batch_size=lanes)
 
-    return jax.jit(
-        jax.shard_map(
-            per_device,
-            mesh=mesh,
-            in_specs=(PartitionSpec(), PartitionSpec(AXIS)),
-            out_specs=PartitionSpec(AXIS),
-            # diffrax's while loops mix per-device and replicated values; the blocks are independent.
-            check_vma=False,
-        )
-    )
+    return shard_over_states(per_device, mesh)
 
 
 def map_states(fn: Callable[..., dict] | Hashable, args, x0s, lanes: int | None = None) -> dict[str, np.ndarray]:
