@@ -20,6 +20,7 @@ slowest rollout); and the fastest one whose error stays within the tolerance on 
 
 import argparse
 import dataclasses
+import sys
 
 from sfftac_jax.devices import use_all_cpu_cores
 
@@ -120,7 +121,8 @@ def main(argv=None) -> int:
     for name, x0 in tqdm(states.items(), desc="reference", unit="state"):
         traj = simulate(loop, x0, args.t1, solver=reference)
         if not bool(traj.success):
-            raise SystemExit(f"error: the reference solve failed from {name}")
+            print(f"error: the reference solve ({args.reference}) failed from {name}; nothing written", file=sys.stderr)
+            return 2
         refs[name] = np.asarray(traj.q)
 
     rows = []

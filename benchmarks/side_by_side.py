@@ -17,6 +17,7 @@ is extrapolated to n (the table says so).
 """
 
 import argparse
+import sys
 import time
 
 from sfftac_jax.devices import use_all_cpu_cores
@@ -71,10 +72,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
     n_steps = int(round(args.t1 / args.numba_dt))
     if abs(n_steps * args.numba_dt - args.t1) > 1e-9 * args.t1:
-        raise SystemExit(f"error: --numba-dt {args.numba_dt} does not divide --t1 {args.t1}")
+        parser.error(f"--numba-dt {args.numba_dt} does not divide --t1 {args.t1}")
     out = check_out(args.out)
     loop = paper_closed_loop()
     x0s = np.asarray(sample_initial_states(jax.random.PRNGKey(args.seed), args.n))
@@ -97,7 +99,10 @@ def main(argv=None) -> int:
     reference_s = reference.run_s
     q_ref = final_q(reference.metrics, args.t1)
     if not (np.all(reference.metrics["success"]) and np.all(runs[0].metrics["success"])):
-        raise SystemExit("error: a project or reference rollout failed; see the success flags")
+        failed = np.flatnonzero(~(reference.metrics["success"] & runs[0].metrics["success"]))
+        print(f"error: the project or reference rollout failed from initial state(s) {failed.tolist()}; "
+              "nothing written", file=sys.stderr)
+        return 2
 
     P = loop_parameters(loop)
     X = np.hstack([x0s, np.zeros((args.n, 3))])

@@ -92,6 +92,15 @@ def test_side_by_side(tmp_path):
     assert len(data["x0"]) == 3
 
 
+def test_side_by_side_bad_numba_step_exits_2_and_writes_nothing(tmp_path, capsys):
+    out = tmp_path / "out.json"
+    with pytest.raises(SystemExit) as e:
+        side_by_side.main(["--n", "2", "--t1", "0.05", "--numba-dt", "3e-3", "--out", str(out)])
+    assert e.value.code == 2
+    assert "--numba-dt 0.003 does not divide --t1 0.05" in capsys.readouterr().err
+    assert not out.exists()
+
+
 def test_gradient_cost(tmp_path):
     rc, data = run(gradient_cost, tmp_path, "--horizons", 0.05, "--batch", 1, "--modes", "forward,reverse",
                    "--solver", "fast", "--repeats", 1)
