@@ -19,7 +19,6 @@ slowest rollout); and the fastest one whose error stays within the tolerance on 
 """
 
 import argparse
-import dataclasses
 import sys
 
 from sfftac_jax.devices import use_all_cpu_cores
@@ -35,9 +34,9 @@ from sfftac_jax import PAPER_CASES  # noqa: E402
 from sfftac_jax.cli import positive_float, positive_int  # noqa: E402
 from sfftac_jax.closed_loop import paper_closed_loop  # noqa: E402
 from sfftac_jax.initial_states import sample_initial_states  # noqa: E402
-from sfftac_jax.simulate import ACCURATE, FAST, RK4, SolverConfig, simulate  # noqa: E402
+from sfftac_jax.simulate import ACCURATE, RK4, SolverConfig, simulate  # noqa: E402
 
-from .common import PI, add_common_args, check_out, save, table, timed  # noqa: E402
+from .common import PI, add_common_args, check_out, save, solver_from_args, table, timed  # noqa: E402
 
 ADAPTIVE = {"tsit5": diffrax.Tsit5, "tsit5-pi": diffrax.Tsit5, "dopri5": diffrax.Dopri5, "dopri8": diffrax.Dopri8,
             "bosh3": diffrax.Bosh3, "bosh3-pi": diffrax.Bosh3, "kvaerno5": diffrax.Kvaerno5}
@@ -48,10 +47,8 @@ DEFAULT_CONFIGS = ("accurate,accurate-pi,fast,tsit5:1e-6,tsit5:1e-7,tsit5:1e-8,t
 def solver_config(spec: str, t1: float) -> SolverConfig:
     """'tsit5:1e-8' (or 'accurate', 'accurate-pi', 'fast': the library's configs) -> SolverConfig; raises
     argparse.ArgumentTypeError on a bad spec."""
-    if spec in ("accurate", "accurate-pi"):
-        return dataclasses.replace(ACCURATE, **(PI if spec.endswith("-pi") else {}))
-    if spec == "fast":
-        return FAST
+    if spec in ("accurate", "accurate-pi", "fast"):
+        return solver_from_args(spec.removesuffix("-pi"), pi=spec.endswith("-pi"))
     name, _, value = spec.partition(":")
     try:
         x = float(value)

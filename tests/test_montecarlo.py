@@ -108,8 +108,7 @@ def test_failed_rollouts_fail_alike_in_both_engines():
     assert np.all(mapped["t_reached"][failed] < 1.0)
     for key in ("settle_time", "ise", "final_error", "max_abs_u"):
         assert not np.isfinite(queue[key][failed]).any() and not np.isfinite(mapped[key][failed]).any(), key
-    ok = {k: v[~failed] for k, v in queue.items()}, {k: v[~failed] for k, v in mapped.items()}
-    np.testing.assert_allclose(ok[0]["final_error"], ok[1]["final_error"], rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(queue["final_error"][~failed], mapped["final_error"][~failed], rtol=1e-4, atol=1e-5)
 
 
 def test_default_lanes_on_cpu_keep_four_rollouts_per_lane_up_to_32():
