@@ -9,6 +9,8 @@ Measured (CPU seconds of this process, best of --repeats, so that other load on 
 - the compiled HLO of the vector field: its top-level kernels (fusions, dots) and transcendental op counts;
 - the vector field's value with its reverse-mode pullback (VJP), and its forward-mode derivative along 13
   tangents (what the tuner's gradients pay per call);
+- the accepted Tsit5 steps of 10 s SFFTAC rollouts (ACCURATE) over a sample of the default distribution
+  (--step-sample);
 - XLA's float64 exp, log, sin and x**0.7 alone, per element over 4096 elements (what the vector field's
   transcendental ops would cost if they were the limit);
 - one Tsit5 solve (rtol = atol = 1e-9) from a hard initial state, per step, with and without the
@@ -34,6 +36,7 @@ import numpy as np  # noqa: E402
 
 from sfftac_jax.cli import positive_float, positive_int  # noqa: E402
 from sfftac_jax.closed_loop import paper_closed_loop  # noqa: E402
+from sfftac_jax.initial_states import sample_initial_states  # noqa: E402
 from sfftac_jax.simulate import _as_arrays, save_grid, simulate  # noqa: E402
 
 from .common import add_common_args, check_out, int_list, save, table  # noqa: E402
@@ -80,6 +83,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--evals", type=positive_int, default=20000, help="vector-field calls per timing (20000)")
     p.add_argument("--widths", type=int_list, default=[1, 32, 256, 1024], help="vmap widths (default 1,32,256,1024)")
     p.add_argument("--steps-t1", type=positive_float, default=1.0, help="horizon of the timed solves [s] (1)")
+    p.add_argument("--step-sample", type=int, default=128, metavar="N",
+                   help="count the accepted ACCURATE steps of 10 s rollouts from every 8th of 8N default draws "
+                        "(default 128, i.e. of the 1024 side-by-side states; 0 skips)")
     p.add_argument("--trace", metavar="DIR", help="write a jax.profiler trace of one 10 s rollout here")
     add_common_args(p, "profile_step")
     return p
@@ -139,12 +145,20 @@ def main(argv=None) -> int:
                        ("steps", "steps", "d")]))
     counts = hlo_counts(lambda t, y: loop.vector_field(t, y), jnp.asarray(0.3), y)
     print("vector field HLO:", counts)
+    step_counts = None
+    if args.step_sample > 0:
+        x0s = np.asarray(sample_initial_states(jax.random.PRNGKey(args.seed), 8 * args.step_sample))[::8]
+        count = jax.jit(lambda xs: jax.lax.map(lambda x0: simulate(paper_closed_loop(), x0, 10.0).num_steps, xs))
+        steps = np.asarray(count(x0s))
+        step_counts = {"n": int(steps.size), "mean": float(steps.mean()), "median": float(np.median(steps)),
+                       "min": int(steps.min()), "max": int(steps.max())}
+        print("accepted ACCURATE steps per 10 s SFFTAC rollout:", step_counts)
     if args.trace:
         with jax.profiler.trace(args.trace):
             jax.block_until_ready(simulate(paper_closed_loop(), y[:4], 10.0).q)
         print(f"wrote a jax.profiler trace to {args.trace}")
     config = {k: v for k, v in vars(args).items() if k != "out"}
-    save(out, "profile_step", config, rows, vector_field_hlo=counts)
+    save(out, "profile_step", config, rows, vector_field_hlo=counts, step_counts=step_counts)
     return 0
 
 

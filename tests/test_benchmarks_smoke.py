@@ -140,7 +140,8 @@ def test_accuracy(tmp_path):
 
 
 def test_profile_step(tmp_path):
-    rc, data = run(profile_step, tmp_path, "--evals", 20, "--widths", "1,2", "--steps-t1", 0.05, "--repeats", 1)
+    rc, data = run(profile_step, tmp_path, "--evals", 20, "--widths", "1,2", "--steps-t1", 0.05, "--repeats", 1,
+                   "--step-sample", 1)
     assert rc == 0
     rows = {r["what"]: r for r in data["results"]}
     assert {"vector field, batch 1", "vector field, vmap width 2", "float64 exp, per element of 4096"} <= set(rows)
@@ -148,6 +149,8 @@ def test_profile_step(tmp_path):
     solves = [r for r in data["results"] if r["what"].startswith("Tsit5 step")]
     assert len(solves) == 4 and all(r["steps"] > 0 for r in solves)
     assert sum(data["vector_field_hlo"]["transcendental_ops"].values()) > 0
+    counts = data["step_counts"]
+    assert counts["n"] == 1 and counts["min"] == counts["max"] == counts["mean"] > 1000
 
 
 def test_tuner_reads_histories(tmp_path):
