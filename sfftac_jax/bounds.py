@@ -16,7 +16,12 @@ entering a 0.01 rad band, and they ignore input saturation.
 import math
 from typing import NamedTuple
 
-from .gains import SFFTACGains
+import jax.numpy as jnp
+
+from .gains import METADATA_KEY, SFFTACGains, gains_to_dict
+
+DEFAULT_ZETA = 0.5
+"""zeta of eq. (53)-(54) at which every output reports T_max and T* (beside their zeta -> 1 limits)."""
 
 
 class FixedTimeRates(NamedTuple):
@@ -49,24 +54,38 @@ def _check_rates(a, b, p, q) -> None:
 
 
 def fixed_time_rates(gains: SFFTACGains, n: int = 2) -> FixedTimeRates:
-    """rho1, rho2, mu1, mu2 of eq. (52) for an n-joint arm.
+    """rho1, rho2, mu1, mu2 of eq. (52) for an n-joint arm, as Python floats.
 
     mu1 = min(lbar2, c3^rho1), mu2 = min(lbar3, c4 g2 / (c2 (1 + g2)) (2 c2)^rho2), with
     lbar2 = min(2^rho1 k2, 2^rho1 l2) (eq. 30, 44) and
     lbar3 = min(n^((1-g2)/2) 2^rho2 k3, n^((1-g2)/2) 2^rho2 l3). The paper's "c" in mu2 is c4.
     """
-    keys = ("k2", "k3", "lambda2", "lambda3", "gamma1", "gamma2", "c2", "c3", "c4")
-    g = {key: float(getattr(gains, key)) for key in keys}
-    rho1 = (1.0 + g["gamma1"]) / 2.0
-    rho2 = (1.0 + g["gamma2"]) / 2.0
-    n_factor = n ** ((1.0 - g["gamma2"]) / 2.0)
-    kbar2 = 2.0**rho1 * g["k2"]  # eq. (30)
-    kbar3 = n_factor * 2.0**rho2 * g["k3"]
-    lbar2 = min(kbar2, g["lambda2"] * 2.0**rho1)  # eq. (44)
-    lbar3 = min(kbar3, g["lambda3"] * 2.0**rho2 * n_factor)
-    mu1 = min(lbar2, g["c3"] ** rho1)  # eq. (52)
-    mu2 = min(lbar3, g["c4"] * g["gamma2"] / (g["c2"] * (1.0 + g["gamma2"])) * (2.0 * g["c2"]) ** rho2)
+    return FixedTimeRates(*(float(x) for x in fixed_time_rates_array(gains, n)))
+
+
+def fixed_time_rates_array(gains: SFFTACGains, n: int = 2) -> FixedTimeRates:
+    """`fixed_time_rates` in jnp: traceable, so T_max can be differentiated with respect to the gains.
+
+    jnp.minimum sends the whole gradient to the smaller argument (half to each at a tie), so the
+    gradient of mu1 or mu2 is that of its active branch: exact wherever the min is not a tie.
+    """
+    g = gains
+    rho1 = (1.0 + g.gamma1) / 2.0
+    rho2 = (1.0 + g.gamma2) / 2.0
+    n_factor = float(n) ** ((1.0 - g.gamma2) / 2.0)
+    kbar2 = 2.0**rho1 * g.k2  # eq. (30)
+    kbar3 = n_factor * 2.0**rho2 * g.k3
+    lbar2 = jnp.minimum(kbar2, g.lambda2 * 2.0**rho1)  # eq. (44)
+    lbar3 = jnp.minimum(kbar3, g.lambda3 * 2.0**rho2 * n_factor)
+    mu1 = jnp.minimum(lbar2, jnp.asarray(g.c3) ** rho1)  # eq. (52)
+    mu2 = jnp.minimum(lbar3, g.c4 * g.gamma2 / (g.c2 * (1.0 + g.gamma2)) * (2.0 * g.c2) ** rho2)
     return FixedTimeRates(rho1=rho1, rho2=rho2, mu1=mu1, mu2=mu2)
+
+
+def t_max_array(gains: SFFTACGains, zeta: float, n: int = 2):
+    """T_max of eq. (54) in jnp (traceable, differentiable; no admissibility check: use `t_max`)."""
+    r = fixed_time_rates_array(gains, n)
+    return 1.0 / (zeta * r.mu1 * (1.0 - r.rho1)) + 1.0 / (zeta * r.mu2 * (r.rho2 - 1.0))
 
 
 def t_max(gains: SFFTACGains, zeta: float, n: int = 2) -> float:
@@ -100,3 +119,18 @@ def bounds_summary(gains: SFFTACGains, zeta: float, n: int = 2) -> dict[str, flo
         "T_max_zeta_to_1": lemma1_bound(r.mu1, r.mu2, r.rho1, r.rho2),
         "T_star_zeta_to_1": least_bound(r.mu1, r.mu2, r.rho1, r.rho2),
     }
+
+
+def certificate_line(b: dict) -> str:
+    """One sentence naming the certified bounds of a `bounds_summary` (for Markdown and terminal output)."""
+    return (
+        f"Certified settling-time bound of the SFFTAC gains (eq. 54): T_max = {b['T_max']:.3g} s and least bound "
+        f"T* = {b['T_star']:.3g} s at zeta = {b['zeta']:g}; {b['T_max_zeta_to_1']:.3g} s and "
+        f"{b['T_star_zeta_to_1']:.3g} s as zeta -> 1."
+    )
+
+
+def gains_with_certificate(gains: SFFTACGains, zeta: float = DEFAULT_ZETA, n: int = 2) -> dict:
+    """The gains JSON object with its certificate: every gain, and under "certificate" the
+    `bounds_summary` of those gains (T_max and T* at zeta and as zeta -> 1)."""
+    return {**gains_to_dict(gains), METADATA_KEY: bounds_summary(gains, zeta, n)}

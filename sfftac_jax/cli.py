@@ -11,6 +11,7 @@ import sys
 
 from .gains import GainsError
 from .io import OutputError
+from .uncertainty import check_spread, parse_payload
 
 COMMANDS = ("simulate", "reproduce", "montecarlo")
 """Submodules of sfftac_jax.commands, in --help order."""
@@ -42,6 +43,31 @@ def positive_int(text: str) -> int:
     if x < 1:
         raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text}")
     return x
+
+
+def plant_spread(text: str) -> float:
+    """--plant-spread: a number in [0, 1)."""
+    try:
+        return check_spread(float(text))
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e).removeprefix("--plant-spread ")) from None
+
+
+def payload_range(text: str) -> tuple[float, float]:
+    """--payload LO:HI in kg."""
+    try:
+        return parse_payload(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def add_plant_arguments(p: argparse.ArgumentParser, spread: float = 0.0, payload: str = "0:0") -> None:
+    """--plant-spread and --payload: the distribution of the true plant (sfftac_jax/uncertainty.py)."""
+    g = p.add_argument_group("plant uncertainty (the controller's nominal model stays m1 = 1.2, m2 = 0.4 kg)")
+    g.add_argument("--plant-spread", type=plant_spread, default=spread, metavar="S",
+                   help=f"scale the true m1, m2, J1, J2 each by U[1 - S, 1 + S], S in [0, 1) (default {spread:g})")
+    g.add_argument("--payload", type=payload_range, default=parse_payload(payload), metavar="LO:HI",
+                   help=f"add a tip payload drawn from U[LO, HI] kg to the true m2 (default {payload})")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -35,6 +35,10 @@ class ClosedLoop(eqx.Module):
     saturation: bool = eqx.field(static=True, default=True)
     n: int = eqx.field(static=True, default=2)
 
+    def with_plant(self, plant: AbstractManipulator) -> "ClosedLoop":
+        """The same loop around another true plant (the controller's nominal model is unchanged)."""
+        return eqx.tree_at(lambda loop: loop.plant, self, plant)
+
     def actuator(self, v):
         """u = sat(v) = clip(v, -u_max, u_max) (eq. 2), or v when saturation is off."""
         if not self.saturation:

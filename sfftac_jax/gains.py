@@ -82,10 +82,20 @@ def check_admissible(gains: SFFTACGains) -> SFFTACGains:
     return gains
 
 
+METADATA_KEY = "certificate"
+"""The one key of a gains JSON that is not a gain: an object of information written with the gains
+(their certified bounds, see `sfftac_jax.bounds.gains_with_certificate`), ignored on reading, since
+the bounds are recomputed from the gains wherever they are reported."""
+
+
 def gains_from_dict(data: dict, source: str = "gains") -> SFFTACGains:
     """Paper gains overridden by `data`; unknown keys and non-numbers are GainsErrors."""
     if not isinstance(data, dict):
         raise GainsError(f"{source}: expected a JSON object of gains, got {type(data).__name__}")
+    if METADATA_KEY in data:
+        if not isinstance(data[METADATA_KEY], dict):
+            raise GainsError(f"{source}: {METADATA_KEY!r} must be a JSON object (information, not a gain)")
+        data = {k: v for k, v in data.items() if k != METADATA_KEY}
     unknown = sorted(set(data) - set(GAIN_KEYS))
     if unknown:
         raise GainsError(f"{source}: unknown key(s) {', '.join(map(repr, unknown))}; known keys: {' '.join(GAIN_KEYS)}")

@@ -34,8 +34,10 @@ from tqdm import tqdm
 from .batch import rollout_metrics
 from .closed_loop import ClosedLoop
 from .metrics import TOL
+from .plant import AbstractManipulator
 from .queue import queue_metrics
 from .simulate import ACCURATE, SAVE_DT, SolverConfig, _as_arrays, save_grid
+from .uncertainty import batch_of, plant_row
 
 AXIS = "rollouts"
 """The mesh axis the batch is split over."""
@@ -124,21 +126,23 @@ def shard_over_states(per_device, mesh: Mesh):
     )
 
 
-def _compile(loop: ClosedLoop, mesh: Mesh, chunk: int, n_state: int, t1: float, solver, tol, lanes: int, engine):
-    """Lower and compile the sharded rollout function for a (chunk, n_state) block of initial states."""
+def _compile(loop: ClosedLoop, mesh: Mesh, chunk: int, rows, t1: float, solver, tol, lanes: int, engine):
+    """Lower and compile the sharded rollout function for a block of `chunk` rows like `rows` = (x0s, plants)."""
 
-    def per_device(loop, x0s):
+    def per_device(loop, rows):
         if engine == "queue":
-            return queue_metrics(loop, x0s, jnp.asarray(save_grid(t1, SAVE_DT)), solver, lanes, tol)
+            return queue_metrics(loop, rows, jnp.asarray(save_grid(t1, SAVE_DT)), solver, lanes, tol)
 
-        def one(x0):
-            return rollout_metrics(loop, x0, t1, solver=solver, tol=tol)
+        def one(row):
+            x0, plant = row
+            return rollout_metrics(loop.with_plant(plant), x0, t1, solver=solver, tol=tol)
 
-        return jax.lax.map(one, x0s, batch_size=lanes if lanes > 1 else None)
+        return jax.lax.map(one, rows, batch_size=lanes if lanes > 1 else None)
 
     fn = shard_over_states(per_device, mesh)
-    x0_spec = jax.ShapeDtypeStruct((chunk, n_state), jnp.float64, sharding=NamedSharding(mesh, PartitionSpec(AXIS)))
-    return fn.lower(loop, x0_spec).compile()
+    sharding = NamedSharding(mesh, PartitionSpec(AXIS))
+    spec = jax.tree.map(lambda a: jax.ShapeDtypeStruct((chunk, *a.shape[1:]), jnp.float64, sharding=sharding), rows)
+    return fn.lower(loop, spec).compile()
 
 
 def _deal(rows: np.ndarray, n_dev: int) -> np.ndarray:
@@ -163,6 +167,7 @@ def run_rollouts(
     x0s: Float[Array, "N 2n"],
     t1: float = 10.0,
     *,
+    plants: AbstractManipulator | None = None,
     solver: SolverConfig = ACCURATE,
     tol: float = TOL,
     chunk: int = DEFAULT_CHUNK,
@@ -174,9 +179,11 @@ def run_rollouts(
 ) -> MonteCarloRun:
     """`rollout_metrics` for every row of x0s (N, 2n), sharded over `devices` in chunks, in row order.
 
-    chunk is rounded up to a multiple of the device count (and down to what N needs); lanes
-    defaults to `default_lanes`; engine is "queue" or "map" (see the module docstring). Every
-    process of a jax.distributed run must call this with the same arguments; each gets the full result.
+    plants: the true plant of each rollout, a batch with leading axis N (`sfftac_jax.uncertainty`);
+    default: the loop's own plant for every row. chunk is rounded up to a multiple of the device
+    count (and down to what N needs); lanes defaults to `default_lanes`; engine is "queue" or "map"
+    (see the module docstring). Every process of a jax.distributed run must call this with the same
+    arguments; each gets the full result.
     """
     x0s = np.asarray(x0s, dtype=np.float64)
     if x0s.ndim != 2 or x0s.shape[0] < 1:
@@ -187,6 +194,10 @@ def run_rollouts(
     mesh = rollout_mesh(devices)
     n_dev = mesh.size
     n = x0s.shape[0]
+    plants = batch_of(loop.plant, n) if plants is None else plants
+    rows = jax.tree.map(lambda a: np.asarray(a, np.float64), (x0s, plants))
+    if any(a.shape[:1] != (n,) for a in jax.tree.leaves(rows)):
+        raise ValueError(f"every leaf of plants needs a leading axis of {n} (one plant per initial state)")
     chunk = n_dev * math.ceil(min(chunk, n) / n_dev)
     per_device = chunk // n_dev
     lanes = default_lanes(mesh, per_device, engine) if lanes is None else min(lanes, per_device)
@@ -196,10 +207,10 @@ def run_rollouts(
     q_d0 = np.asarray(loop.reference(jnp.asarray(0.0))[0])
     order = np.argsort(-initial_error_norm(x0s, q_d0), kind="stable")
 
-    loop = _replicated(_as_arrays(loop), mesh)
-    x0_sharding = NamedSharding(mesh, PartitionSpec(AXIS))
+    loop = _replicated(_as_arrays(loop.with_plant(plant_row(rows[1], 0))), mesh)
+    row_sharding = NamedSharding(mesh, PartitionSpec(AXIS))
     t_start = time.perf_counter()
-    compiled = _compile(loop, mesh, chunk, x0s.shape[1], t1, solver, tol, lanes, engine)
+    compiled = _compile(loop, mesh, chunk, rows, t1, solver, tol, lanes, engine)
     compile_s = time.perf_counter() - t_start
 
     parts = []
@@ -207,14 +218,16 @@ def run_rollouts(
     t_start = time.perf_counter()
     with tqdm(total=n, desc=desc, unit="rollout", disable=not progress or jax.process_index() != 0) as bar:
         for i in range(n_chunks):
-            rows = x0s[order[i * chunk : (i + 1) * chunk]]
-            # Padding repeats the last (shortest) state: a real rollout, so it cannot fail where the batch does not.
-            rows_padded = np.concatenate([rows, np.repeat(rows[-1:], chunk - len(rows), axis=0)])
-            block = _deal(rows_padded, n_dev)
-            x0_global = jax.make_array_from_callback(block.shape, x0_sharding, lambda idx, block=block: block[idx])
-            out = _to_host(compiled(loop, x0_global))
-            parts.append({k: _undeal(v, n_dev)[: len(rows)] for k, v in out.items()})
-            bar.update(len(rows))
+            idx = order[i * chunk : (i + 1) * chunk]
+            # Padding repeats the last (shortest) row: a real rollout, so it cannot fail where the batch does not.
+            idx_padded = np.concatenate([idx, np.repeat(idx[-1:], chunk - len(idx))])
+            block = jax.tree.map(lambda a, idx_padded=idx_padded: _deal(a[idx_padded], n_dev), rows)
+            block_global = jax.tree.map(
+                lambda b: jax.make_array_from_callback(b.shape, row_sharding, lambda ix, b=b: b[ix]), block
+            )
+            out = _to_host(compiled(loop, block_global))
+            parts.append({k: _undeal(v, n_dev)[: len(idx)] for k, v in out.items()})
+            bar.update(len(idx))
     run_s = time.perf_counter() - t_start
 
     metrics = {}

@@ -27,7 +27,9 @@ from jaxtyping import Array, Float
 
 from .closed_loop import ClosedLoop, initial_state
 from .metrics import settling_time, steady_state_error
+from .plant import AbstractManipulator
 from .simulate import SolverConfig, _vector_field
+from .uncertainty import plant_row
 
 
 def _where(pred, a, b):
@@ -42,17 +44,19 @@ def _where(pred, a, b):
 
 def queue_metrics(
     loop: ClosedLoop,
-    x0s: Float[Array, "M 2n"],
+    rows: tuple[Float[Array, "M 2n"], AbstractManipulator],
     ts: Float[Array, " G"],
     solver_cfg: SolverConfig,
     lanes: int,
     tol: float,
 ) -> dict[str, Array]:
-    """`rollout_metrics` of every row of x0s, in row order, through `lanes` vmapped lanes (one device).
+    """`rollout_metrics` of every row (x0, true plant) of rows = (x0s, plants), in row order, through
+    `lanes` vmapped lanes (one device); plants is a batch with leading axis M (`sfftac_jax.uncertainty`).
 
     The rows start in order: lane j takes row j, and each lane that finishes takes the lowest row
     not yet started. `lanes` larger than M leaves the extra lanes idle.
     """
+    x0s, plants = rows
     M = x0s.shape[0]
     G = ts.shape[0]
     t_end = ts[-1]
@@ -68,22 +72,26 @@ def queue_metrics(
 
     def init_lane(k):
         """A lane starting row k (k = M: an idle lane, which integrates row M - 1 and saves nothing)."""
-        y0 = initial_state(x0s[jnp.minimum(k, M - 1)])
+        row = jnp.minimum(k, M - 1)
+        y0 = initial_state(x0s[row])
+        plant = plant_row(plants, row)
+        args = loop.with_plant(plant)
         t0 = jnp.zeros((), y0.dtype)
         tnext = jnp.minimum(t0 + dt0, t_end)
-        tnext, cstate = controller.init(terms, t0, tnext, y0, dt0, loop, solver.func, error_order)
-        sstate = solver.init(terms, t0, tnext, y0, loop)
-        return dict(k=k, tprev=t0, tnext=tnext, y=y0, sstate=sstate, cstate=cstate, made_jump=jnp.array(False),
-                    i_save=jnp.array(0), n_steps=jnp.array(0), ok=jnp.array(True))
+        tnext, cstate = controller.init(terms, t0, tnext, y0, dt0, args, solver.func, error_order)
+        sstate = solver.init(terms, t0, tnext, y0, args)
+        return dict(k=k, plant=plant, tprev=t0, tnext=tnext, y=y0, sstate=sstate, cstate=cstate,
+                    made_jump=jnp.array(False), i_save=jnp.array(0), n_steps=jnp.array(0), ok=jnp.array(True))
 
     def step_lane(lane):
         """One attempted step of one lane: (new lane, the step's dense interpolation, accepted?, step end)."""
+        args = loop.with_plant(lane["plant"])
         y1, y_err, dense, sstate1, sres = solver.step(
-            terms, lane["tprev"], lane["tnext"], lane["y"], loop, lane["sstate"], lane["made_jump"]
+            terms, lane["tprev"], lane["tnext"], lane["y"], args, lane["sstate"], lane["made_jump"]
         )
         y_err = jnp.where(jnp.isnan(y_err), jnp.inf, y_err)
         keep, tprev, tnext, made_jump, cstate, cres = controller.adapt_step_size(
-            lane["tprev"], lane["tnext"], lane["y"], y1, loop, y_err, error_order, lane["cstate"]
+            lane["tprev"], lane["tnext"], lane["y"], y1, args, y_err, error_order, lane["cstate"]
         )
         tprev = jnp.minimum(tprev, t_end)
         clip = tnext > t_clip_floor
@@ -96,8 +104,8 @@ def queue_metrics(
                    made_jump=jnp.where(keep, made_jump, lane["made_jump"]), n_steps=lane["n_steps"] + 1, ok=ok)
         return new, interp, keep, lane["tnext"]
 
-    def signals_at(interp, t):
-        s = loop.signals(t, interp.evaluate(t))
+    def signals_at(interp, t, plant):
+        s = loop.with_plant(plant).signals(t, interp.evaluate(t))
         finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(v)) for v in jax.tree.leaves(s)]))
         return s["z1"], s["u"], finite
 
@@ -113,7 +121,7 @@ def queue_metrics(
             lane, out = c
             p = pending(c)
             i = jnp.minimum(lane["i_save"], G - 1)
-            z1, u, finite = jax.vmap(signals_at)(interp, ts[i])
+            z1, u, finite = jax.vmap(signals_at)(interp, ts[i], lane["plant"])
             k = jnp.where(p, lane["k"], M)  # row M is out of range: the write is dropped
             out = dict(out)
             out["err"] = out["err"].at[k, i].set(jnp.max(jnp.abs(z1), axis=-1), mode="drop")

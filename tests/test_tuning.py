@@ -21,6 +21,8 @@ from hypothesis import strategies as st
 from sfftac_jax import PAPER_CASES
 from sfftac_jax.gains import ADMISSIBLE, SFFTACGains, check_admissible, load_gains
 from sfftac_jax.simulate import SolverConfig
+from sfftac_jax.bounds import t_max
+from sfftac_jax.uncertainty import PlantSpread, plant_row, sample_plants
 from tuning import compare, optimize_gains
 from tuning.objective import CostWeights, batch_gradient, robust_mean, rollout_cost
 from tuning.params import THETA_MAX, TUNABLE, Reparam, parse_freeze
@@ -116,21 +118,23 @@ def test_robust_mean_drops_failed_and_exploded_states():
 
 
 def test_tuner_gradient_matches_fine_finite_differences():
-    """On two hard states and paper case 1, at an interior point (off the reflection's kink, where
-    central differences see |theta|), the tuner's robust-mean forward-mode gradient of the default
-    cost matches central differences of the same cost evaluated with Tsit5 at rtol = atol = 1e-12,
-    along random directions and along k2 and lambda3."""
+    """On two hard states and paper case 1, each on a perturbed true plant (robust tuning), at an
+    interior point (off the reflection's kink, where central differences see |theta|), the tuner's
+    robust-mean forward-mode gradient of the default cost matches central differences of the same
+    cost evaluated with Tsit5 at rtol = atol = 1e-12, along random directions and along k2 and lambda3."""
     start = SFFTACGains(k1=1.3, lambda1=1.2, varpi2=0.05, k3=1.0)
     rp = Reparam(start)
     theta = rp.start()
     panel = np.vstack([HARD_STATES, [PAPER_CASES[1]]])
+    plants = sample_plants(jax.random.PRNGKey(3), len(panel), PlantSpread(0.2, (0.0, 0.5)))
     weights = CostWeights()
-    bg = batch_gradient(theta, rp, panel, HORIZON, weights)
+    bg = batch_gradient(theta, rp, (panel, plants), HORIZON, weights)
     assert bg.n_dropped == 0
 
-    fine_cost = jax.jit(
-        lambda th: jnp.mean(jax.vmap(lambda x0: rollout_cost(rp.to_gains(th), x0, HORIZON, weights, FINE)[0])(panel))
-    )
+    def cost(th, i):
+        return rollout_cost(rp.to_gains(th), panel[i], plant_row(plants, i), HORIZON, weights, FINE)[0]
+
+    fine_cost = jax.jit(lambda th: jnp.mean(jnp.stack([cost(th, i) for i in range(len(panel))])))
     rng = np.random.default_rng(0)
     directions = [d / np.linalg.norm(d) for d in rng.normal(size=(2, rp.size))]
     directions += [np.eye(rp.size)[TUNABLE.index(k)] for k in ("k2", "lambda3")]
@@ -180,17 +184,33 @@ def test_quick_run_writes_every_output(quick_run):
     strict_json(out / "gains.json")
     report = strict_json(out / "report.json")
     for part in ("before", "after", "nsftsmc"):
-        for key in ("mean_ise", "settle_time_p50", "settle_time_p95", "steady_state_error", "peak_abs_u"):
-            assert key in report[part]
-    assert max(report["after"]["peak_abs_u"]) <= 30.0
+        for plants in ("nominal", "uncertain"):  # the default run is robust: both held-out sets
+            for key in ("mean_ise", "settle_time_p50", "settle_time_p95", "steady_state_error", "peak_abs_u",
+                        "n_not_settled"):  # fmt: skip
+                assert key in report[part][plants]
+    assert max(report["after"]["nominal"]["peak_abs_u"]) <= 30.0
     assert set(report["targets"]) == {
-        "mean_ise_reduction_at_least_25pct",
-        "steady_state_error_lower",
-        "peak_abs_u_within_u_max",
-        "settle_time_p95_no_worse_than_nsftsmc",
+        "t_max_within_paper",
+        "nominal_mean_ise_ratio",
+        "nominal_steady_state_error_lower",
+        "nominal_peak_abs_u_within_u_max",
+        "nominal_settle_time_p95_no_worse_than_nsftsmc",
+        "uncertain_mean_ise_ratio",
+        "uncertain_steady_state_error_lower",
+        "uncertain_peak_abs_u_within_u_max",
+        "uncertain_all_settled",
+        "uncertain_settle_time_p95_at_most_4.5s",
     }
-    # report.json's "after" is the best held-out point, and gains.json holds its gains
-    assert report["after"]["gains"] == strict_json(out / "gains.json")
+    # report.json's "after" is the best held-out point, and gains.json holds its gains and their certificate
+    written = strict_json(out / "gains.json")
+    certificate = written.pop("certificate")
+    assert report["after"]["gains"] == written
+    assert certificate["T_max"] == pytest.approx(t_max(gains, 0.5), rel=1e-12)
+    assert report["after"]["bounds"] == certificate
+    # the default certificate is the start's own T_max: no iterate weakens it
+    bound = report["certificate"]["max_t_max"]
+    assert bound == pytest.approx(t_max(SFFTACGains(), 0.5))
+    assert np.all(compare.load_history(out)["t_max"] <= bound)
     history = compare.load_history(out)
     assert history["iteration"].tolist() == [0, 1, 2]
     assert history["rollouts"].tolist() == [0, 3, 6]  # batch 1 + the 2 paper cases per iteration
@@ -219,10 +239,10 @@ def test_interrupt_leaves_best_gains_and_a_resumable_checkpoint(tmp_path, monkey
     out = tmp_path / "interrupted"
     real_batch = optimize_gains.training_batch
 
-    def interrupt_at_2(seed, k, n):
+    def interrupt_at_2(seed, k, n, spread):
         if k == 2:
             raise KeyboardInterrupt
-        return real_batch(seed, k, n)
+        return real_batch(seed, k, n, spread)
 
     monkeypatch.setattr(optimize_gains, "training_batch", interrupt_at_2)
     assert optimize_gains.main(QUICK + ["--out", str(out)]) == 130
@@ -269,6 +289,8 @@ def snapshot(folder):
         (["--init", '{"k9": 1}'], "unknown key"),
         (["--freeze", "k1,bogus"], "unknown key(s) bogus"),
         (["--horizon", "0.005"], "--horizon"),
+        (["--init", '{"gamma2": 1.05}', "--max-t-max", "17.57"], "already exceeds --max-t-max 17.57 s"),
+        (["--max-t-max", "10"], "the starting gains' T_max = 17.57 s (zeta = 0.5) already exceeds"),
     ],
 )
 def test_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, extra, message):
@@ -279,7 +301,7 @@ def test_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, extra, message):
     if extra[0] == "--init":
         path = tmp_path / "init.json"
         path.write_text(extra[1])
-        extra = ["--init", str(path)]
+        extra = ["--init", str(path), *extra[2:]]
     assert optimize_gains.main(extra + ["--out", str(out)]) == 2
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1
@@ -291,6 +313,26 @@ def test_zero_iterations_or_batch_is_a_usage_error(tmp_path, capsys, flag):
     with pytest.raises(SystemExit) as e:
         optimize_gains.main([flag, "0", "--out", str(tmp_path / "out")])
     assert e.value.code == 2 and "must be an integer >= 1" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--max-t-max", "0"], "must be > 0 seconds"),
+        (["--max-t-max", "-3"], "must be > 0 seconds"),
+        (["--plant-spread", "1"], "must lie in [0, 1), got 1"),
+        (["--plant-spread", "-0.1"], "must lie in [0, 1)"),
+        (["--payload", "0.5:0.1"], "the range is reversed"),
+        (["--payload=-1:0"], "cannot be negative"),
+        (["--payload", "0.5"], "expected LO:HI"),
+        (["--payload", "a:b"], "must be numbers"),
+    ],
+)
+def test_bad_certificate_and_plant_flags_are_usage_errors(tmp_path, capsys, extra, message):
+    with pytest.raises(SystemExit) as e:
+        optimize_gains.main(extra + ["--out", str(tmp_path / "out")])
+    assert e.value.code == 2 and message in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
 
 

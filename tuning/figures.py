@@ -57,26 +57,29 @@ def tracking(t: np.ndarray, traces: dict[str, dict[int, np.ndarray]], tol: float
     return fig
 
 
-def settling(settle: dict[str, np.ndarray], t1: float, tol: float) -> Figure:
-    """ECDF of settling times; never-settled states (inf) stay below 1 at the right edge."""
-    fig = Figure(figsize=(7, 4), layout="constrained")
-    ax = fig.add_subplot()
-    for name, s in settle.items():
-        s = np.sort(np.asarray(s, np.float64))
-        color, ls = STYLES[name]
-        frac = np.arange(1, s.size + 1) / s.size
-        finite = np.isfinite(s)
-        p95 = percentile_inf(s, 95.0)
-        label = f"{name} (p95 {p95:.2f} s)" if np.isfinite(p95) else f"{name} (p95 never)"
-        last = frac[finite][-1] if finite.any() else 0.0
-        x, y = np.r_[0.0, s[finite], t1], np.r_[0.0, frac[finite], last]
-        ax.step(x, y, where="post", color=color, ls=ls, label=label)
-    ax.axhline(0.95, color="k", lw=0.6, ls=":")
-    ax.set_xlim(0, t1)
-    ax.set_ylim(0, 1.02)
-    ax.set_xlabel(f"settling time at {tol:g} rad [s]")
-    ax.set_ylabel("fraction of held-out states settled")
-    ax.set_title("Held-out settling times")
-    ax.legend(fontsize=8, loc="lower right")
-    ax.grid(alpha=0.3)
+def settling(panels: dict[str, dict[str, np.ndarray]], t1: float, tol: float) -> Figure:
+    """ECDFs of settling times, one panel per held-out set ("nominal", "uncertain"), each
+    {"before" | "after" | "nsftsmc": settle times}; never-settled states (inf) stay below 1 at the right edge."""
+    titles = {"nominal": "Held-out states, nominal plant", "uncertain": "Held-out states, held-out plants"}
+    fig = Figure(figsize=(7 * len(panels), 4), layout="constrained")
+    axes = np.atleast_1d(fig.subplots(1, len(panels), sharey=True))
+    for ax, (panel, settle) in zip(axes, panels.items(), strict=True):
+        for name, s in settle.items():
+            s = np.sort(np.asarray(s, np.float64))
+            color, ls = STYLES[name]
+            frac = np.arange(1, s.size + 1) / s.size
+            finite = np.isfinite(s)
+            p95 = percentile_inf(s, 95.0)
+            label = f"{name} (p95 {p95:.2f} s)" if np.isfinite(p95) else f"{name} (p95 never)"
+            last = frac[finite][-1] if finite.any() else 0.0
+            x, y = np.r_[0.0, s[finite], t1], np.r_[0.0, frac[finite], last]
+            ax.step(x, y, where="post", color=color, ls=ls, label=label)
+        ax.axhline(0.95, color="k", lw=0.6, ls=":")
+        ax.set_xlim(0, t1)
+        ax.set_ylim(0, 1.02)
+        ax.set_xlabel(f"settling time at {tol:g} rad [s]")
+        ax.set_title(titles.get(panel, panel))
+        ax.legend(fontsize=8, loc="lower right")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("fraction of held-out states settled")
     return fig

@@ -29,13 +29,15 @@ HELDOUT_T1 = 10.0
 
 
 class HeldOutRollout(NamedTuple):
-    """`rollout_metrics` of one state for `controller` ("sfftac" | "nsftsmc"); hashable for the cache."""
+    """`rollout_metrics` of one (state, plant) row for `controller` ("sfftac" | "nsftsmc"); hashable for the cache."""
 
     controller: str
     t1: float
 
-    def __call__(self, gains, x0):
-        return rollout_metrics(paper_closed_loop(self.controller, gains), x0, self.t1, solver=ACCURATE, tol=TOL)
+    def __call__(self, gains, row):
+        x0, plant = row
+        loop = paper_closed_loop(self.controller, gains).with_plant(plant)
+        return rollout_metrics(loop, x0, self.t1, solver=ACCURATE, tol=TOL)
 
 
 def heldout_states(seed: int, n: int) -> np.ndarray:
@@ -43,9 +45,10 @@ def heldout_states(seed: int, n: int) -> np.ndarray:
     return np.asarray(sample_initial_states(jax.random.PRNGKey(seed), n))
 
 
-def evaluate(gains: SFFTACGains, x0s: np.ndarray, t1: float = HELDOUT_T1, controller: str = "sfftac") -> dict:
-    """Per-state metrics (see rollout_metrics) of every held-out state, host arrays with leading axis N."""
-    return map_states(HeldOutRollout(controller, float(t1)), as_arrays(gains), x0s)
+def evaluate(gains: SFFTACGains, batch: tuple, t1: float = HELDOUT_T1, controller: str = "sfftac") -> dict:
+    """Per-row metrics (see rollout_metrics) of every held-out (state, plant) row of batch = (x0s,
+    plants), host arrays with leading axis N."""
+    return map_states(HeldOutRollout(controller, float(t1)), as_arrays(gains), batch)
 
 
 def heldout_cost(metrics: dict, weights: CostWeights, t1: float = HELDOUT_T1) -> float:

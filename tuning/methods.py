@@ -1,8 +1,9 @@
-"""The two optimisers behind `--method`: Adam on forward-mode gradients, and CMA-ES (black box).
+"""The optimisers behind `--method`: Adam on forward-mode gradients, CMA-ES and random search (black box).
 
-Both work in the same unconstrained theta of `tuning.params.Reparam` and on the same batch of
-iteration k, and report per iteration the batch cost of the iterate they started from, so that
-their history.csv files compare column for column (rollouts used, wall seconds, held-out cost).
+All work in the same unconstrained theta of `tuning.params.Reparam`, on the same batch of (state,
+plant) rows of iteration k, keep every iterate inside the certificate T_max <= --max-t-max
+(`tuning.certificate`), and report per iteration the batch cost of the iterate they started from,
+so that their history.csv files compare column for column (rollouts used, wall seconds, held-out cost).
 """
 
 from typing import NamedTuple
@@ -11,6 +12,7 @@ import jax
 import numpy as np
 import optax
 
+from .certificate import Certificate
 from .objective import CostWeights, batch_gradient, candidate_costs
 from .params import Reparam
 
@@ -36,6 +38,7 @@ class StepResult(NamedTuple):
 
 class Adam(NamedTuple):
     lr: float
+    certificate: Certificate
 
     def optimizer(self) -> optax.GradientTransformation:
         return optax.chain(optax.clip_by_global_norm(GRAD_CLIP), optax.adam(self.lr))
@@ -43,20 +46,27 @@ class Adam(NamedTuple):
     def init(self, theta: np.ndarray, seed: int):
         return jax.tree.map(np.asarray, self.optimizer().init(np.asarray(theta)))
 
-    def step(self, theta, opt_state, reparam: Reparam, x0s, t1: float, weights: CostWeights) -> StepResult:
-        bg = batch_gradient(theta, reparam, x0s, t1, weights)
+    def step(self, theta, opt_state, reparam: Reparam, batch, t1: float, weights: CostWeights) -> StepResult:
+        bg = batch_gradient(theta, reparam, batch, t1, weights)
         if np.isfinite(bg.cost):
             updates, opt_state = self.optimizer().update(bg.grad, opt_state, theta)
-            theta = np.asarray(optax.apply_updates(np.asarray(theta), updates))
+            proposed = np.asarray(optax.apply_updates(np.asarray(theta), updates))
+            theta = self.certificate.project_step(reparam, theta, proposed)
             opt_state = jax.tree.map(np.asarray, opt_state)  # host copies: picklable, device-free
         # Every state dropped: no information, so neither theta nor Adam's moments move.
-        return StepResult(theta, opt_state, bg.cost, float(np.linalg.norm(bg.grad)), bg.n_dropped, len(x0s))
+        return StepResult(theta, opt_state, bg.cost, float(np.linalg.norm(bg.grad)), bg.n_dropped, len(batch[0]))
 
 
 class CMAES(NamedTuple):
-    """CMA-ES (the `cma` package) with step size sigma0 in theta (a log scale: 0.3 ~ 35 %)."""
+    """CMA-ES (the `cma` package) with step size sigma0 in theta (a log scale: 0.3 ~ 35 %).
+
+    Candidates outside the certificate are pulled back towards the iterate (`Certificate.pull_back`)
+    and evaluated there; CMA-ES is told that cost times 1 + |candidate - pulled back|^2, so that its
+    distribution learns to stay inside. The reported iterate is CMA-ES's mean, pulled back likewise.
+    """
 
     sigma0: float
+    certificate: Certificate
 
     def init(self, theta: np.ndarray, seed: int):
         import cma
@@ -64,27 +74,63 @@ class CMAES(NamedTuple):
         es = cma.CMAEvolutionStrategy(np.asarray(theta), self.sigma0, {"seed": seed + 1, "verbose": -9})
         return {"es": es, "np_random": np.random.get_state()}
 
-    def step(self, theta, opt_state, reparam: Reparam, x0s, t1: float, weights: CostWeights) -> StepResult:
+    def step(self, theta, opt_state, reparam: Reparam, batch, t1: float, weights: CostWeights) -> StepResult:
         es = opt_state["es"]
         np.random.set_state(opt_state["np_random"])  # cma samples from NumPy's global generator
         candidates = np.asarray(es.ask())
-        # The current mean is evaluated alongside, on the same batch, for the train-cost column.
-        costs = candidate_costs(np.vstack([candidates, theta[None]]), reparam, x0s, t1, weights)
+        pulled = np.asarray([self.certificate.pull_back(reparam, c, theta) for c in candidates])
+        # The current iterate is evaluated alongside, on the same batch, for the train-cost column.
+        costs = candidate_costs(np.vstack([pulled, theta[None]]), reparam, batch, t1, weights)
         told = np.where(np.isfinite(costs[:-1]), costs[:-1], CMA_PENALTY)
+        told = told * (1.0 + np.sum((candidates - pulled) ** 2, axis=1))
         es.tell(list(candidates), told.tolist())
         state = {"es": es, "np_random": np.random.get_state()}
         n_bad = int(np.sum(~np.isfinite(costs[:-1])))
-        return StepResult(np.asarray(es.mean, np.float64), state, float(costs[-1]), None, n_bad, len(costs) * len(x0s))
+        mean = self.certificate.pull_back(reparam, np.asarray(es.mean, np.float64), theta)
+        return StepResult(mean, state, float(costs[-1]), None, n_bad, len(costs) * len(batch[0]))
 
 
-def make_method(name: str, lr: float, sigma0: float):
-    """Adam(lr) for 'adam', CMAES(sigma0) for 'cmaes' (which needs the optional `cma` package)."""
+class RandomSearch(NamedTuple):
+    """Plain random search: each iteration draws `popsize` candidates start + sigma0 N(0, I) in theta,
+    pulls each back inside the certificate towards the start, and moves the iterate to the best of
+    them if it beats the iterate on the same batch. The baseline a gradient tuner should beat."""
+
+    sigma0: float
+    certificate: Certificate
+    popsize: int = 12
+
+    def init(self, theta: np.ndarray, seed: int):
+        return {"start": np.asarray(theta, np.float64), "rng": np.random.default_rng(seed + 1).bit_generator.state}
+
+    def step(self, theta, opt_state, reparam: Reparam, batch, t1: float, weights: CostWeights) -> StepResult:
+        rng = np.random.default_rng()
+        rng.bit_generator.state = opt_state["rng"]
+        start = opt_state["start"]
+        draws = start + self.sigma0 * rng.standard_normal((self.popsize, start.size))
+        candidates = np.asarray([self.certificate.pull_back(reparam, c, start) for c in draws])
+        costs = candidate_costs(np.vstack([candidates, theta[None]]), reparam, batch, t1, weights)
+        best = int(np.argmin(costs[:-1]))
+        if costs[best] < costs[-1]:
+            theta = candidates[best]
+        state = {"start": start, "rng": rng.bit_generator.state}
+        n_bad = int(np.sum(~np.isfinite(costs[:-1])))
+        return StepResult(theta, state, float(costs[-1]), None, n_bad, len(costs) * len(batch[0]))
+
+
+METHODS = ("adam", "cmaes", "random")
+
+
+def make_method(name: str, lr: float, sigma0: float, certificate: Certificate):
+    """Adam(lr) for 'adam', CMAES(sigma0) for 'cmaes' (which needs the optional `cma` package),
+    RandomSearch(sigma0) for 'random'; each keeps its iterates inside `certificate`."""
     if name == "adam":
-        return Adam(lr)
+        return Adam(lr, certificate)
     if name == "cmaes":
         try:
             import cma  # noqa: F401
         except ImportError:
             raise ValueError("--method cmaes needs the cma package: pip install -e .[bench]") from None
-        return CMAES(sigma0)
-    raise ValueError(f"unknown method {name!r}; choose adam or cmaes")
+        return CMAES(sigma0, certificate)
+    if name == "random":
+        return RandomSearch(sigma0, certificate)
+    raise ValueError(f"unknown method {name!r}; choose one of {', '.join(METHODS)}")

@@ -33,6 +33,7 @@ from jaxtyping import Array, Float
 from sfftac_jax.closed_loop import paper_closed_loop
 from sfftac_jax.gains import SFFTACGains
 from sfftac_jax.metrics import TOL, ise, tracking_error
+from sfftac_jax.plant import TwoLinkArm
 from sfftac_jax.simulate import SolverConfig, save_grid, simulate
 
 from .params import Reparam
@@ -90,25 +91,29 @@ def combine(terms: dict, weights: CostWeights):
     )
 
 
-def rollout_cost(gains: SFFTACGains, x0, t1: float, weights: CostWeights, solver: SolverConfig = TRAIN_SOLVER):
-    """(J, success) of one SFFTAC rollout of the paper's loop (disturbance and saturation on)."""
-    traj = simulate(paper_closed_loop("sfftac", gains), x0, t1, solver=solver)
+def rollout_cost(
+    gains: SFFTACGains, x0, plant: TwoLinkArm, t1: float, weights: CostWeights, solver: SolverConfig = TRAIN_SOLVER
+):
+    """(J, success) of one SFFTAC rollout of the paper's loop (disturbance and saturation on) around
+    the true plant `plant` (the controller keeps the paper's nominal model)."""
+    traj = simulate(paper_closed_loop("sfftac", gains).with_plant(plant), x0, t1, solver=solver)
     J = combine(cost_terms(traj.t, traj.z1, traj.u, gains.u_max), weights)
     return J, traj.success
 
 
 class StateGradient(NamedTuple):
-    """Per-state J and dJ/dtheta through the tuner's solve; hashable, so its compile is cached."""
+    """J and dJ/dtheta of one (state, plant) row through the tuner's solve; hashable, so its compile is cached."""
 
     t1: float
     weights: CostWeights
     solver: SolverConfig = TRAIN_SOLVER
 
-    def __call__(self, args, x0):
+    def __call__(self, args, row):
         theta, reparam = args
+        x0, plant = row
 
         def f(th):
-            J, ok = rollout_cost(reparam.to_gains(th), x0, self.t1, self.weights, self.solver)
+            J, ok = rollout_cost(reparam.to_gains(th), x0, plant, self.t1, self.weights, self.solver)
             return J, (J, ok)
 
         grad, (J, ok) = jax.jacfwd(f, has_aux=True)(theta)
@@ -116,7 +121,7 @@ class StateGradient(NamedTuple):
 
 
 class CandidateCost(NamedTuple):
-    """J of one (candidate, state) pair, a row [theta (P), x0 (2n)], without gradients (CMA-ES).
+    """J of one (candidate, state, plant) row (theta (P), x0 (2n), plant), without gradients (CMA-ES).
 
     Pairs rather than a vmap over candidates: a vmapped solve runs in lockstep until its stiffest
     lane is done, and CMA-ES samples stiff gains (one measured generation took 2 min that way).
@@ -127,8 +132,8 @@ class CandidateCost(NamedTuple):
     solver: SolverConfig = TRAIN_SOLVER
 
     def __call__(self, reparam, row):
-        theta, x0 = row[: reparam.size], row[reparam.size :]
-        J, ok = rollout_cost(reparam.to_gains(theta), x0, self.t1, self.weights, self.solver)
+        theta, x0, plant = row
+        J, ok = rollout_cost(reparam.to_gains(theta), x0, plant, self.t1, self.weights, self.solver)
         return {"cost": J, "success": ok}
 
 
@@ -154,19 +159,23 @@ def robust_mean(cost: np.ndarray, grad: np.ndarray, success: np.ndarray) -> Batc
     return BatchGradient(float(cost[keep].mean()), grad[keep].mean(axis=0), int((~keep).sum()), cost)
 
 
-def batch_gradient(theta, reparam: Reparam, x0s, t1: float, weights: CostWeights) -> BatchGradient:
-    """Per-state forward-mode gradients over x0s (B, 2n), sharded over every device, robustly averaged."""
+def batch_gradient(theta, reparam: Reparam, batch: tuple, t1: float, weights: CostWeights) -> BatchGradient:
+    """Per-row forward-mode gradients over batch = (x0s (B, 2n), plants with leading axis B), sharded
+    over every device, robustly averaged."""
     save_grid(t1)
-    out = map_states(StateGradient(t1, weights), (jnp.asarray(theta), reparam), x0s)
+    out = map_states(StateGradient(t1, weights), (jnp.asarray(theta), reparam), batch)
     return robust_mean(out["cost"], out["grad"], out["success"])
 
 
-def candidate_costs(thetas, reparam: Reparam, x0s, t1: float, weights: CostWeights) -> np.ndarray:
-    """Mean J over x0s for each candidate theta (K, P) -> (K,); inf where any rollout failed."""
+def candidate_costs(thetas, reparam: Reparam, batch: tuple, t1: float, weights: CostWeights) -> np.ndarray:
+    """Mean J over the batch's (state, plant) rows for each candidate theta (K, P) -> (K,); inf where
+    any rollout failed."""
     save_grid(t1)
-    thetas, x0s = np.asarray(thetas, np.float64), np.asarray(x0s, np.float64)
-    k, b = len(thetas), len(x0s)
-    rows = np.concatenate([np.repeat(thetas, b, axis=0), np.tile(x0s, (k, 1))], axis=1)  # candidate-major
+    thetas = np.asarray(thetas, np.float64)
+    k, b = len(thetas), len(batch[0])
+    # Candidate-major: every candidate meets the whole batch.
+    tile = lambda a: np.tile(np.asarray(a, np.float64), (k,) + (1,) * (np.ndim(a) - 1))  # noqa: E731
+    rows = (np.repeat(thetas, b, axis=0), *jax.tree.map(tile, tuple(batch)))
     out = map_states(CandidateCost(t1, weights), reparam, rows)
     cost = np.where(out["success"], out["cost"], np.inf).reshape(k, b)
     return np.mean(cost, axis=1)

@@ -1,11 +1,14 @@
 """`python -m tuning.optimize_gains --out DIR`: tune SFFTAC's gains through the differentiable rollout.
 
 Each iteration draws a batch of initial states from the Monte-Carlo default distribution (plus
-the paper's two cases), takes forward-mode gradients of the tracking cost through the diffrax
-solve (`tuning.objective`) and updates an unconstrained theta (`tuning.params`) with Adam, or
-runs one CMA-ES generation on the same batch (`--method cmaes`). Every `--eval-every` iterations
-the iterate is scored on a held-out set with its own seed, with the ACCURATE solve over 10 s;
-DIR/gains.json always holds the best gains so far on that held-out cost.
+the paper's two cases), each paired with a true plant drawn from --plant-spread / --payload (the
+controller keeps the nominal model), takes forward-mode gradients of the mean tracking cost
+through the diffrax solve (`tuning.objective`) and updates an unconstrained theta
+(`tuning.params`) with Adam, or runs one CMA-ES generation or random-search round on the same batch
+(`--method cmaes | random`). Every iterate keeps the fixed-time certificate T_max <= --max-t-max
+(`tuning.certificate`). Every `--eval-every` iterations the iterate is scored on a held-out set
+with its own seed, on the nominal plant and on held-out plants, with the ACCURATE solve over 10 s;
+DIR/gains.json always holds the best gains so far on that held-out cost, with their certificate.
 
 Writes in DIR (atomically, through sfftac_jax.io): gains.json, history.csv, report.json,
 tuning_cost.png, tuning_tracking.png, tuning_settling.png and checkpoint.pkl. docs/tuning.md
@@ -26,15 +29,25 @@ import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from sfftac_jax import PAPER_CASES  # noqa: E402
-from sfftac_jax.cli import UsageError, positive_float, positive_int, run_reporting_errors  # noqa: E402
-from sfftac_jax.gains import SFFTACGains, gains_to_dict, load_gains  # noqa: E402
+from sfftac_jax.bounds import DEFAULT_ZETA, bounds_summary, gains_with_certificate, t_max  # noqa: E402
+from sfftac_jax.cli import (  # noqa: E402
+    UsageError,
+    add_plant_arguments,
+    positive_float,
+    positive_int,
+    run_reporting_errors,
+)
+from sfftac_jax.gains import SFFTACGains, gains_from_dict, gains_to_dict, load_gains  # noqa: E402
 from sfftac_jax.initial_states import sample_initial_states  # noqa: E402
 from sfftac_jax.io import prepare_out_dir, save_figure, write_json, write_text  # noqa: E402
 from sfftac_jax.metrics import TOL  # noqa: E402
+from sfftac_jax.plant import paper_true_arm  # noqa: E402
 from sfftac_jax.simulate import ACCURATE, SAVE_DT, save_grid  # noqa: E402
+from sfftac_jax.uncertainty import PlantSpread, batch_of, sample_plants  # noqa: E402
 
 from . import checkpoint, figures, heldout  # noqa: E402
-from .methods import make_method  # noqa: E402
+from .certificate import Certificate  # noqa: E402
+from .methods import METHODS, make_method  # noqa: E402
 from .objective import CostWeights  # noqa: E402
 from .params import VARPI2_FLOOR, Reparam, parse_freeze  # noqa: E402
 
@@ -47,12 +60,14 @@ HISTORY_COLUMNS = (
     "n_dropped",
     "rollouts",
     "wall_s",
+    "t_max",
 )
 """history.csv: one row per iteration (row 0 = the starting point). train_cost: the batch cost of
 the iterate the iteration started from; heldout_cost: of the iterate it ended with (empty when
 not evaluated); grad_norm: empty for CMA-ES; n_dropped: states whose gradient was dropped (adam)
 or candidates penalised (cmaes); rollouts: training rollouts used so far (held-out ones not
-counted); wall_s: seconds since the run started, compiles and held-out evaluations included."""
+counted); wall_s: seconds since the run started, compiles and held-out evaluations included;
+t_max: the certified bound T_max(zeta) of the iteration's iterate [s]."""
 
 
 def nonnegative_float(text: str) -> float:
@@ -65,26 +80,63 @@ def nonnegative_float(text: str) -> float:
     return x
 
 
+PLANT_KEY = 1
+"""Training plants of iteration k use key fold_in(fold_in(PRNGKey(seed), k), PLANT_KEY)."""
+
+PAPER_T_MAX = t_max(SFFTACGains(), DEFAULT_ZETA)
+"""The paper gains' certified bound at zeta = 0.5, 17.57 s: the target the tuned gains must keep."""
+
+
+def t_max_bound(text: str) -> float:
+    """--max-t-max: a number > 0, or inf (no certificate)."""
+    try:
+        x = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number (or inf)") from None
+    if not x > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0 seconds (or inf to turn the certificate off), got {text}")
+    return x
+
+
+def zeta_arg(text: str) -> float:
+    try:
+        x = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not 0.0 < x < 1.0:
+        raise argparse.ArgumentTypeError(f"zeta must lie in (0, 1), got {text}")
+    return x
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m tuning.optimize_gains",
         description=(
             "Tune SFFTAC's gains (k1..k3, lambda1..3, gamma1, gamma2, c1..c4, varpi2) by forward-mode "
-            "gradients through the diffrax rollout (Adam) or by CMA-ES, on batches of random initial "
-            "states plus the paper's two cases, with best-so-far selection on a held-out set. Writes "
-            "DIR/gains.json, history.csv, report.json, three figures and checkpoint.pkl (docs/tuning.md)."
+            "gradients through the diffrax rollout (Adam), by CMA-ES or by random search, on batches of "
+            "random initial states plus the paper's two cases, each on a true plant drawn around the "
+            "paper's (robust tuning), keeping the certified fixed-time bound T_max <= --max-t-max, with "
+            "best-so-far selection on a held-out set. Writes DIR/gains.json, history.csv, report.json, "
+            "three figures and checkpoint.pkl (docs/tuning.md)."
         ),
     )
     p.add_argument("--out", metavar="DIR", help="output folder (created if missing; with --resume: that one)")
     p.add_argument("--iters", type=positive_int, default=40, help="iterations in total (default 40)")
     p.add_argument("--batch", type=positive_int, default=6, help="random states per iteration, plus the 2 paper cases")
     p.add_argument("--lr", type=positive_float, default=0.15, help="Adam step size on the log-scale theta (0.15)")
-    p.add_argument("--method", choices=("adam", "cmaes"), default="adam", help="default adam; cmaes needs [bench]")
-    p.add_argument("--sigma0", type=positive_float, default=0.3, help="CMA-ES initial step in theta (default 0.3)")
+    p.add_argument("--method", choices=METHODS, default="adam", help="default adam; cmaes needs [bench]")
+    p.add_argument("--sigma0", type=positive_float, default=0.3,
+                   help="CMA-ES initial step / random search's spread in theta, a log scale (default 0.3)")
     p.add_argument("--seed", type=int, default=0, help="seed of the training batches (default 0)")
     p.add_argument("--init", metavar="FILE.json", help="starting gains, DESIGN.md format (default: the paper's)")
     p.add_argument("--freeze", metavar="KEYS", help="comma-separated gains held at their start value, e.g. k1,lambda1")
     p.add_argument("--resume", metavar="DIR", help="continue the checkpoint in DIR (same options; --iters may grow)")
+    c = p.add_argument_group("certificate (eq. 54; docs/tuning.md)")
+    c.add_argument("--max-t-max", type=t_max_bound, default=None, metavar="SECONDS",
+                   help="every iterate keeps T_max(zeta) <= SECONDS; default: the starting gains' own T_max "
+                        "(17.57 s for the paper's gains); inf: no certificate")
+    c.add_argument("--zeta", type=zeta_arg, default=DEFAULT_ZETA, help=f"zeta of T_max (default {DEFAULT_ZETA:g})")
+    add_plant_arguments(p, spread=0.2, payload="0:0.5")
     g = p.add_argument_group("cost (docs/tuning.md)")
     g.add_argument("--horizon", type=positive_float, default=3.0, help="training horizon [s], multiple of 0.01 (3)")
     g.add_argument("--w-time", type=nonnegative_float, default=0.1, help="weight of ITAE = int t err dt (0.1)")
@@ -97,15 +149,22 @@ def build_parser() -> argparse.ArgumentParser:
     h = p.add_argument_group("held-out set")
     h.add_argument("--heldout", type=positive_int, default=64, help="held-out initial states (default 64)")
     h.add_argument("--heldout-seed", type=int, default=1000, help="their seed, distinct from --seed's (1000)")
+    h.add_argument("--heldout-plant-seed", type=int, default=2000,
+                   help="seed of the held-out plants, one per held-out state (2000)")
     h.add_argument("--heldout-t1", type=positive_float, default=heldout.HELDOUT_T1, help="their horizon [s] (10)")
     h.add_argument("--eval-every", type=positive_int, default=5, help="held-out evaluation period, iterations (5)")
     h.add_argument("--checkpoint-every", type=positive_int, default=5, help="checkpoint period, iterations (5)")
     return p
 
 
-def configuration(args: argparse.Namespace, init: SFFTACGains, free: tuple[str, ...]) -> dict:
+def configuration(args: argparse.Namespace, init: SFFTACGains, free: tuple[str, ...], max_t_max: float) -> dict:
     """Every option that changes the result (what --resume must match); --iters may change."""
     config = {
+        "max_t_max": max_t_max if math.isfinite(max_t_max) else None,
+        "zeta": args.zeta,
+        "plant_spread": args.plant_spread,
+        "payload": list(args.payload),
+        "heldout_plant_seed": args.heldout_plant_seed,
         "method": args.method,
         "batch": args.batch,
         "seed": args.seed,
@@ -126,11 +185,13 @@ def configuration(args: argparse.Namespace, init: SFFTACGains, free: tuple[str, 
     return config
 
 
-def training_batch(seed: int, iteration: int, n: int) -> np.ndarray:
-    """Iteration k's states: n from the default distribution (key fold_in(PRNGKey(seed), k)) + the paper cases."""
+def training_batch(seed: int, iteration: int, n: int, spread: PlantSpread) -> tuple:
+    """Iteration k's rows (x0s, plants): n states from the default distribution (key fold_in(PRNGKey(seed), k))
+    + the paper cases, each with a true plant drawn from `spread` (key fold_in(that key, PLANT_KEY))."""
     key = jax.random.fold_in(jax.random.PRNGKey(seed), iteration)
     paper = np.asarray([PAPER_CASES[c] for c in sorted(PAPER_CASES)], dtype=np.float64)
-    return np.concatenate([np.asarray(sample_initial_states(key, n)), paper])
+    x0s = np.concatenate([np.asarray(sample_initial_states(key, n)), paper])
+    return x0s, sample_plants(jax.random.fold_in(key, PLANT_KEY), len(x0s), spread)
 
 
 def history_csv(rows: list[dict]) -> str:
@@ -148,36 +209,65 @@ def history_csv(rows: list[dict]) -> str:
 
 
 class Evaluator:
-    """Held-out (+ paper cases) evaluation of a gains point with the ACCURATE solve."""
+    """Held-out evaluation of a gains point with the ACCURATE solve: the held-out states (+ the paper
+    cases, for the tracking figure) on the nominal true plant, and, when the plant is uncertain, the
+    same held-out states on the held-out plants. The selection cost is the mean of the sets' costs."""
 
-    def __init__(self, x_eval: np.ndarray, t1: float, weights: CostWeights):
-        self.x_eval, self.t1, self.weights = x_eval, t1, weights
+    def __init__(self, x_heldout: np.ndarray, plants_heldout, t1: float, weights: CostWeights):
+        x_nominal = heldout.with_paper_cases(x_heldout)
+        self.sets = {"nominal": (x_nominal, batch_of(paper_true_arm(), len(x_nominal)))}
+        if plants_heldout is not None:
+            self.sets["uncertain"] = (x_heldout, plants_heldout)
+        self.t1, self.weights = t1, weights
         self.t = save_grid(t1, SAVE_DT)
 
     def __call__(self, gains: SFFTACGains, controller: str = "sfftac") -> dict:
-        metrics, traces = heldout.split_paper_cases(heldout.evaluate(gains, self.x_eval, self.t1, controller))
-        stats = heldout.statistics(metrics, self.weights, self.t1)
-        return {"cost": stats["heldout_cost"], "stats": stats, "settle": metrics["settle_time"], "traces": traces}
+        stats, settle, ise, traces = {}, {}, {}, None
+        for name, batch in self.sets.items():
+            metrics = heldout.evaluate(gains, batch, self.t1, controller)
+            if name == "nominal":
+                metrics, traces = heldout.split_paper_cases(metrics)
+            stats[name] = heldout.statistics(metrics, self.weights, self.t1)
+            settle[name], ise[name] = metrics["settle_time"], metrics["ise"]
+        cost = float(np.mean([s["heldout_cost"] for s in stats.values()]))
+        return {"cost": cost, "stats": stats, "settle": settle, "ise": ise, "traces": traces}
 
 
-def targets(before: dict, after: dict, nsftsmc: dict, u_max: float) -> dict:
-    """The issue's four targets on the held-out set, each with its numbers and whether it is met."""
-    reduction = 1.0 - after["mean_ise"] / before["mean_ise"]
-    peak = max(after["peak_abs_u"])
-    return {
-        "mean_ise_reduction_at_least_25pct": {"reduction": reduction, "met": bool(reduction >= 0.25)},
-        "steady_state_error_lower": {
-            "before": before["steady_state_error"],
-            "after": after["steady_state_error"],
-            "met": bool(after["steady_state_error"] < before["steady_state_error"]),
-        },
-        "peak_abs_u_within_u_max": {"peak_abs_u": peak, "u_max": u_max, "met": bool(peak <= u_max)},
-        "settle_time_p95_no_worse_than_nsftsmc": {
-            "after": after["settle_time_p95"],
-            "nsftsmc": nsftsmc["settle_time_p95"],
-            "met": bool(after["settle_time_p95"] <= nsftsmc["settle_time_p95"]),
-        },
-    }
+TARGET_ISE_RATIO = {"nominal": 0.82, "uncertain": 0.84}
+"""Mean held-out ISE of the tuned gains over that of the starting gains, at most (issue targets)."""
+TARGET_P95_UNCERTAIN = 4.5
+"""p95 settling time on held-out plants, at most [s]."""
+
+
+def targets(before: dict, after: dict, nsftsmc: dict, after_t_max: float, u_max: float) -> dict:
+    """The targets on the held-out sets, each with its numbers and whether it is met. before, after,
+    nsftsmc: {set name: heldout.statistics}; ratios are against the starting (--init) gains."""
+    out = {"t_max_within_paper": {"t_max": after_t_max, "paper_t_max": PAPER_T_MAX,
+                                  "met": bool(after_t_max <= PAPER_T_MAX)}}
+    for name, b in before.items():
+        a, ns = after[name], nsftsmc[name]
+        ratio = a["mean_ise"] / b["mean_ise"]
+        out[f"{name}_mean_ise_ratio"] = {"ratio": ratio, "at_most": TARGET_ISE_RATIO[name],
+                                         "met": bool(ratio <= TARGET_ISE_RATIO[name])}
+        out[f"{name}_steady_state_error_lower"] = {
+            "before": b["steady_state_error"], "after": a["steady_state_error"],
+            "met": bool(a["steady_state_error"] < b["steady_state_error"]),
+        }
+        peak = max(a["peak_abs_u"])
+        out[f"{name}_peak_abs_u_within_u_max"] = {"peak_abs_u": peak, "u_max": u_max, "met": bool(peak <= u_max)}
+        if name == "nominal":
+            out["nominal_settle_time_p95_no_worse_than_nsftsmc"] = {
+                "after": a["settle_time_p95"], "nsftsmc": ns["settle_time_p95"],
+                "met": bool(a["settle_time_p95"] <= ns["settle_time_p95"]),
+            }
+        else:
+            out[f"{name}_all_settled"] = {"n_not_settled": a["n_not_settled"], "n": a["n"],
+                                          "met": bool(a["n_not_settled"] == 0)}
+            out[f"{name}_settle_time_p95_at_most_4.5s"] = {
+                "after": a["settle_time_p95"], "at_most": TARGET_P95_UNCERTAIN,
+                "met": bool(a["settle_time_p95"] <= TARGET_P95_UNCERTAIN),
+            }
+    return out
 
 
 def check_inputs(args: argparse.Namespace):
@@ -189,8 +279,17 @@ def check_inputs(args: argparse.Namespace):
             save_grid(t1, SAVE_DT)
         except ValueError as e:
             raise UsageError(f"{flag}: {e}") from None
-    method = make_method(args.method, args.lr, args.sigma0)
-    config = configuration(args, init, free)
+    start_t_max = t_max(init, args.zeta)
+    max_t_max = start_t_max if args.max_t_max is None else args.max_t_max
+    if start_t_max > max_t_max:
+        raise UsageError(
+            f"the starting gains' T_max = {start_t_max:.4g} s (zeta = {args.zeta:g}) already exceeds "
+            f"--max-t-max {max_t_max:g} s; start from certified gains (--init) or allow a larger bound"
+        )
+    certificate = Certificate(max_t_max, args.zeta)
+    reparam = Reparam(init, free, args.varpi2_floor)
+    method = make_method(args.method, args.lr, args.sigma0, certificate)
+    config = configuration(args, init, free, max_t_max)
     state = None
     if args.resume is not None:
         if args.out is not None and Path(args.out).resolve() != Path(args.resume).resolve():
@@ -203,29 +302,40 @@ def check_inputs(args: argparse.Namespace):
         raise UsageError("--out DIR is required (or --resume DIR)")
     else:
         out_arg = args.out
-    return init, free, method, config, state, out_arg
+    return init, reparam, certificate, method, config, state, out_arg
+
+
+def write_gains(out: Path, gains: dict, zeta: float) -> None:
+    """DIR/gains.json: the gains and their certificate (T_max, T* at zeta and as zeta -> 1)."""
+    write_json(out / "gains.json", gains_with_certificate(gains_from_dict(gains), zeta))
 
 
 def run(args: argparse.Namespace) -> int:
-    init, free, method, config, state, out_arg = check_inputs(args)
+    init, reparam, certificate, method, config, state, out_arg = check_inputs(args)
     out = prepare_out_dir(out_arg)
     t_start = time.perf_counter()
     weights = CostWeights(args.w_time, args.w_band, args.w_effort, args.w_chatter)
-    reparam = Reparam(init, free, args.varpi2_floor)
-    x_eval = heldout.with_paper_cases(heldout.heldout_states(args.heldout_seed, args.heldout))
-    evaluate = Evaluator(x_eval, args.heldout_t1, weights)
+    spread = PlantSpread(args.plant_spread, args.payload)
+    x_heldout = heldout.heldout_states(args.heldout_seed, args.heldout)
+    plants_heldout = (
+        None if spread.is_nominal
+        else sample_plants(jax.random.PRNGKey(args.heldout_plant_seed), args.heldout, spread)
+    )
+    evaluate = Evaluator(x_heldout, plants_heldout, args.heldout_t1, weights)
     say = tqdm.write
 
     if state is None:
-        write_json(out / "gains.json", gains_to_dict(init))  # valid best-so-far from the start
-        say(f"evaluating the starting gains on {args.heldout} held-out states (ACCURATE, {args.heldout_t1:g} s) ...")
+        write_gains(out, gains_to_dict(init), args.zeta)  # valid best-so-far from the start
+        sets = " and on held-out plants" if plants_heldout is not None else ""
+        say(f"evaluating the starting gains on {args.heldout} held-out states{sets} "
+            f"(ACCURATE, {args.heldout_t1:g} s) ...")  # fmt: skip
         before = evaluate(init)
         theta = reparam.start()
         start = evaluate(reparam.to_gains(theta))
         best = {"iteration": None, "gains": gains_to_dict(init), **before}
         if start["cost"] < before["cost"]:
             best = {"iteration": 0, "gains": gains_to_dict(reparam.to_gains(theta)), **start}
-            write_json(out / "gains.json", best["gains"])
+            write_gains(out, best["gains"], args.zeta)
         state = {
             "config": config,
             "iteration": 0,
@@ -233,7 +343,8 @@ def run(args: argparse.Namespace) -> int:
             "opt_state": method.init(theta, args.seed),
             "before": before,
             "best": best,
-            "history": [_row(0, None, start["cost"], best["cost"], None, None, 0, time.perf_counter() - t_start)],
+            "history": [_row(0, None, start["cost"], best["cost"], None, None, 0, time.perf_counter() - t_start,
+                             certificate.t_max(reparam, theta))],
             "rollouts": 0,
             "wall_s": 0.0,
         }
@@ -246,18 +357,19 @@ def run(args: argparse.Namespace) -> int:
     bar = tqdm(total=args.iters, initial=state["iteration"], desc=f"tuning ({args.method})", unit="it")
     try:
         for k in range(state["iteration"] + 1, args.iters + 1):
-            x0s = training_batch(args.seed, k, args.batch)
-            step = method.step(state["theta"], state["opt_state"], reparam, x0s, args.horizon, weights)
+            batch = training_batch(args.seed, k, args.batch, spread)
+            step = method.step(state["theta"], state["opt_state"], reparam, batch, args.horizon, weights)
             best, held = state["best"], None
             if k % args.eval_every == 0 or k == args.iters:
                 ev = evaluate(reparam.to_gains(step.theta))
                 held = ev["cost"]
                 if held < best["cost"]:
                     best = {"iteration": k, "gains": gains_to_dict(reparam.to_gains(step.theta)), **ev}
-                    write_json(out / "gains.json", best["gains"])
+                    write_gains(out, best["gains"], args.zeta)
             rollouts = state["rollouts"] + step.rollouts
             wall = wall0 + time.perf_counter() - t_start
-            row = _row(k, step.train_cost, held, best["cost"], step.grad_norm, step.n_dropped, rollouts, wall)
+            row = _row(k, step.train_cost, held, best["cost"], step.grad_norm, step.n_dropped, rollouts, wall,
+                       certificate.t_max(reparam, step.theta))
             # Commit the iteration in one assignment, so an interrupt leaves a consistent state.
             state = dict(
                 state, iteration=k, theta=step.theta, opt_state=step.opt_state, best=best,
@@ -282,12 +394,12 @@ def run(args: argparse.Namespace) -> int:
     wall = wall0 + time.perf_counter() - t_start
     write_outputs(out, args, state, nsftsmc, evaluate.t, float(init.u_max), wall)
     checkpoint.save(out, dict(state, wall_s=wall))
-    _print_summary(out, state, nsftsmc)
+    _print_summary(out, state, nsftsmc, args.zeta)
     return 0
 
 
-def _row(k, train, held, best, grad_norm, n_dropped, rollouts, wall) -> dict:
-    values = (k, train, held, best, grad_norm, n_dropped, rollouts, wall)
+def _row(k, train, held, best, grad_norm, n_dropped, rollouts, wall, t_max_now) -> dict:
+    values = (k, train, held, best, grad_norm, n_dropped, rollouts, wall, t_max_now)
     return dict(zip(HISTORY_COLUMNS, values, strict=True))
 
 
@@ -298,6 +410,8 @@ def _with_wall(state: dict, t_start: float) -> dict:
 def write_outputs(out: Path, args, state: dict, nsftsmc: dict, t: np.ndarray, u_max: float, wall: float) -> None:
     """report.json and the three figures (gains.json and history.csv are kept current by the loop)."""
     before, best = state["before"], state["best"]
+    init, after = gains_from_dict(state["config"]["init"]), gains_from_dict(best["gains"])
+    spread = PlantSpread(args.plant_spread, tuple(args.payload))
     report = {
         "method": args.method,
         "iterations": state["iteration"],
@@ -311,11 +425,16 @@ def write_outputs(out: Path, args, state: dict, nsftsmc: dict, t: np.ndarray, u_
             "tol": TOL,
             "solver": f"ACCURATE ({type(ACCURATE.solver).__name__}, rtol {ACCURATE.rtol:g}, atol {ACCURATE.atol:g})",
             "distribution": "q(0) uniform in [-pi, pi]^2, qd(0) uniform in [-1, 1]^2",
+            "sets": list(before["stats"]),
+            "plants": None if spread.is_nominal else {**spread.describe(), "seed": args.heldout_plant_seed},
         },
-        "before": {"gains": dict(state["config"]["init"]), **before["stats"]},
-        "after": {"gains": best["gains"], "best_iteration": best["iteration"], **best["stats"]},
+        "certificate": {"max_t_max": state["config"]["max_t_max"], "zeta": args.zeta, "paper_t_max": PAPER_T_MAX},
+        "before": {"gains": dict(state["config"]["init"]), "bounds": bounds_summary(init, args.zeta),
+                   "heldout_cost": before["cost"], **before["stats"]},
+        "after": {"gains": best["gains"], "best_iteration": best["iteration"],
+                  "bounds": bounds_summary(after, args.zeta), "heldout_cost": best["cost"], **best["stats"]},
         "nsftsmc": {"parameters": "the paper's (eq. 58-59), same u_max", **nsftsmc["stats"]},
-        "targets": targets(before["stats"], best["stats"], nsftsmc["stats"], u_max),
+        "targets": targets(before["stats"], best["stats"], nsftsmc["stats"], t_max(after, args.zeta), u_max),
     }
     write_json(out / "report.json", report)
     history = state["history"]
@@ -323,20 +442,28 @@ def write_outputs(out: Path, args, state: dict, nsftsmc: dict, t: np.ndarray, u_
     save_figure(fig, out / figures.FILENAMES[0])
     traces = {"before": before["traces"], "after": best["traces"], "nsftsmc": nsftsmc["traces"]}
     save_figure(figures.tracking(t, traces, TOL), out / figures.FILENAMES[1])
-    settle = {"before": before["settle"], "after": best["settle"], "nsftsmc": nsftsmc["settle"]}
-    save_figure(figures.settling(settle, args.heldout_t1, TOL), out / figures.FILENAMES[2])
+    panels = {
+        name: {"before": before["settle"][name], "after": best["settle"][name], "nsftsmc": nsftsmc["settle"][name]}
+        for name in before["settle"]
+    }
+    save_figure(figures.settling(panels, args.heldout_t1, TOL), out / figures.FILENAMES[2])
 
 
-def _print_summary(out: Path, state: dict, nsftsmc: dict) -> None:
-    b, a, n = state["before"]["stats"], state["best"]["stats"], nsftsmc["stats"]
+def _print_summary(out: Path, state: dict, nsftsmc: dict, zeta: float) -> None:
     it = state["best"]["iteration"]
     where = f"iteration {it}" if it is not None else "the --init gains (no iterate beat them)"
     print(f"best held-out cost {state['best']['cost']:.4g}: {where}")
-    drop = 100 * (1 - a["mean_ise"] / b["mean_ise"])
-    print(f"held-out mean ISE {b['mean_ise']:.4g} -> {a['mean_ise']:.4g} ({drop:.1f} % lower)")
-    p95 = (b["settle_time_p95"], a["settle_time_p95"], n["settle_time_p95"])
-    print(f"settling p95 {p95[0]:.3g} -> {p95[1]:.3g} s (NSFTSMC {p95[2]:.3g} s)")
-    print(f"steady-state error {b['steady_state_error']:.3g} -> {a['steady_state_error']:.3g} rad")
+    t_before = t_max(gains_from_dict(state["config"]["init"]), zeta)
+    t_after = t_max(gains_from_dict(state["best"]["gains"]), zeta)
+    print(f"certified T_max (zeta = {zeta:g}) {t_before:.4g} -> {t_after:.4g} s (paper {PAPER_T_MAX:.4g} s)")
+    for name in state["before"]["stats"]:
+        b, a, n = state["before"]["stats"][name], state["best"]["stats"][name], nsftsmc["stats"][name]
+        label = "nominal plant" if name == "nominal" else "held-out plants"
+        print(f"{label}: mean ISE {b['mean_ise']:.4g} -> {a['mean_ise']:.4g} (x{a['mean_ise'] / b['mean_ise']:.3f}); "
+              f"settling p95 {b['settle_time_p95']:.3g} -> {a['settle_time_p95']:.3g} s (NSFTSMC "
+              f"{n['settle_time_p95']:.3g} s); steady-state error {b['steady_state_error']:.3g} -> "
+              f"{a['steady_state_error']:.3g} rad; not settled {b['n_not_settled']} -> {a['n_not_settled']} "
+              f"of {a['n']}")  # fmt: skip
     print(f"wrote {out}: gains.json, history.csv, report.json, {', '.join(figures.FILENAMES)}")
 
 

@@ -29,24 +29,25 @@ def _compiled(kind: type, fn: Callable, n_dev: int, lanes: int | None):
     # `kind` is in the key because equal NamedTuples of different classes compare equal.
     mesh = Mesh(np.array(jax.devices()[:n_dev]), (AXIS,))
 
-    def per_device(args, x0s):
-        return jax.lax.map(lambda x0: fn(args, x0), x0s, batch_size=lanes)
+    def per_device(args, rows):
+        return jax.lax.map(lambda row: fn(args, row), rows, batch_size=lanes)
 
     return shard_over_states(per_device, mesh)
 
 
-def map_states(fn: Callable[..., dict] | Hashable, args, x0s, lanes: int | None = None) -> dict[str, np.ndarray]:
-    """{key: (B, ...)} = fn(args, x0) for every row x0 of x0s (B, d), as host NumPy arrays.
+def map_states(fn: Callable[..., dict] | Hashable, args, rows, lanes: int | None = None) -> dict[str, np.ndarray]:
+    """{key: (B, ...)} = fn(args, row) for every row of `rows`, as host NumPy arrays.
 
+    rows: an array (B, d) or a pytree of arrays that share the leading axis B (e.g. (x0s, plants)).
     fn must be hashable by value (a NamedTuple with __call__), so that equal configurations share
     one compile; args is a pytree of arrays, replicated on every device. The batch is padded to
-    a multiple of the device count by repeating its last row. lanes: states vmapped together on
+    a multiple of the device count by repeating its last row. lanes: rows vmapped together on
     a device (None: one at a time, the right choice for rollouts of very different lengths).
     """
-    x0s = np.asarray(x0s, dtype=np.float64)
-    n = x0s.shape[0]
+    rows = jax.tree.map(lambda a: np.asarray(a, dtype=np.float64), rows)
+    n = jax.tree.leaves(rows)[0].shape[0]
     n_dev = min(len(jax.devices()), n)
     padded = n_dev * math.ceil(n / n_dev)
-    block = np.concatenate([x0s, np.repeat(x0s[-1:], padded - n, axis=0)])
+    block = jax.tree.map(lambda a: np.concatenate([a, np.repeat(a[-1:], padded - n, axis=0)]), rows)
     out = _compiled(type(fn), fn, n_dev, lanes)(args, block)
     return {k: np.asarray(v)[:n] for k, v in out.items()}

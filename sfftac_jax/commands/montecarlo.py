@@ -7,8 +7,8 @@ import sys
 import jax
 import numpy as np
 
-from ..bounds import bounds_summary
-from ..cli import UsageError, positive_float, positive_int
+from ..bounds import DEFAULT_ZETA, bounds_summary
+from ..cli import UsageError, add_plant_arguments, positive_float, positive_int
 from ..closed_loop import paper_closed_loop
 from ..gains import gains_to_dict
 from ..initial_states import Q_RANGE, QD_RANGE, sample_initial_states
@@ -26,12 +26,14 @@ from ..montecarlo import (
 )
 from ..reference import PaperReference
 from ..simulate import SAVE_DT, save_grid
+from ..uncertainty import PlantSpread, plants_to_arrays, sample_plants
 from .simulate import SOLVERS, check_horizon, load_gains_arg
 
 CONTROLLERS = {"sfftac": ("sfftac",), "nsftsmc": ("nsftsmc",), "both": ("sfftac", "nsftsmc")}
 NPZ_FIELDS = ("settle_time", "ise", "final_error", "max_abs_u", "steady_state_error", "success", "t_reached")
 """Per-rollout metrics stored in montecarlo.npz, each as `<controller>_<field>`."""
-DEFAULT_ZETA = 0.5
+PLANT_KEY = 1
+"""The true plants are drawn with key fold_in(PRNGKey(--seed), PLANT_KEY)."""
 
 
 def finite_float(text: str) -> float:
@@ -87,6 +89,7 @@ def add_parser(sub) -> None:
                    help=f"rollouts vmapped together on one device (default on CPU: a quarter of the device's block, "
                         f"at most {QUEUE_LANES_CPU}, for the queue, 1 for map; the whole block on GPU)")
     p.add_argument("--zeta", type=zeta_type, default=DEFAULT_ZETA, help="zeta of eq. (53)-(54) for T_max (default 0.5)")
+    add_plant_arguments(p)
     p.add_argument("--coordinator", metavar="HOST:PORT",
                    help="jax.distributed coordinator: run as one of --num-processes processes (all get the same flags)")
     p.add_argument("--num-processes", type=positive_int, help="with --coordinator: number of processes")
@@ -167,15 +170,18 @@ def run(args: argparse.Namespace) -> int:
     q_d0 = np.asarray(PaperReference()(0.0)[0])
     norm = initial_error_norm(x0s, q_d0)
     controllers = CONTROLLERS[args.controller]
+    spread = PlantSpread(args.plant_spread, args.payload)
+    # The plants' key is folded off the states' seed, so that --ics runs and sampled runs draw alike.
+    plants = sample_plants(jax.random.fold_in(jax.random.PRNGKey(args.seed), PLANT_KEY), len(x0s), spread)
 
     arrays = {"x0": x0s, "t": save_grid(args.t1, SAVE_DT), "z1_0_norm": norm,
-              "envelope_percentiles": np.array(ENVELOPE_PERCENTILES)}
+              "envelope_percentiles": np.array(ENVELOPE_PERCENTILES), **plants_to_arrays(plants)}
     per_controller, devices = {}, None
     for name in controllers:
         loop = paper_closed_loop(name, gains, disturbance=not args.no_disturbance, saturation=not args.no_saturation)
         mc = run_rollouts(
-            loop, x0s, args.t1, solver=SOLVERS[args.solver], tol=args.tol, chunk=args.chunk, lanes=args.lanes,
-            engine=args.engine, progress=not args.no_progress, desc=name,
+            loop, x0s, args.t1, plants=plants, solver=SOLVERS[args.solver], tol=args.tol, chunk=args.chunk,
+            lanes=args.lanes, engine=args.engine, progress=not args.no_progress, desc=name,
         )
         m = mc.metrics
         devices = {"devices": mc.devices, "n_devices": len(mc.devices), "process_count": jax.process_count(),
@@ -207,6 +213,7 @@ def run(args: argparse.Namespace) -> int:
         "saturation": not args.no_saturation,
         "disturbance": not args.no_disturbance,
         "solver": args.solver,
+        "plants": {**spread.describe(), "seed": args.seed, "key": f"fold_in(PRNGKey(seed), {PLANT_KEY})"},
         "gains": gains_to_dict(gains),
         "bounds": bounds_summary(gains, args.zeta),
         "execution": devices,

@@ -16,6 +16,7 @@ import numpy as np
 from tqdm import tqdm
 
 from .. import PAPER_CASES
+from ..bounds import DEFAULT_ZETA, bounds_summary, certificate_line
 from ..cli import positive_float
 from ..closed_loop import paper_closed_loop
 from ..gains import SFFTACGains, gains_to_dict
@@ -240,6 +241,7 @@ def comparison_markdown(report: dict) -> str:
         f"({SAVE_DT:g} s grid); ISE = integral of ||z1||^2 dt; steady-state error = RMS of err over the last "
         f"{STEADY_WINDOW:g} s; TV(u) (total variation) and max |du/dt| on a {report['fine_dt'] * 1e3:g} ms grid. "
         "Per-joint values are joint 1 / joint 2.",
+        certificate_line(report["bounds"]),
         "",
         "| Controller | Case | Settling time [s] | ISE [rad² s] | Steady-state error [rad] | Peak \\|u\\| [N m] "
         "| TV(u) [N m] | Max \\|du/dt\\| [N m/s] |",
@@ -274,6 +276,7 @@ def run(args: argparse.Namespace) -> int:
         "saturation": True,
         "gains_file": args.gains,
         "gains": gains_to_dict(gains),
+        "bounds": bounds_summary(gains, DEFAULT_ZETA),
         "results": [{"controller": c, "case": k, **row} for (c, k), row in rows.items()],
         "claims": evaluate_claims(rows, u_max),
     }

@@ -6,6 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import PAPER_CASES
+from ..bounds import DEFAULT_ZETA, bounds_summary
 from ..cli import RolloutError, UsageError, positive_float
 from ..closed_loop import paper_closed_loop
 from ..gains import SFFTACGains, gains_to_dict, load_gains
@@ -75,6 +76,7 @@ def run(args: argparse.Namespace) -> int:
         "num_steps": int(traj.num_steps),
         **summarize(traj, TOL),
         "gains": gains_to_dict(gains),
+        "bounds": bounds_summary(gains, DEFAULT_ZETA),
     }
     write_npz(out / "trajectory.npz", **{k: np.asarray(v) for k, v in traj.arrays().items()})
     write_json(out / "summary.json", summary)

@@ -1,0 +1,102 @@
+"""Plant uncertainty: a distribution over the true plant while the controller's nominal model stays fixed.
+
+The true two-link arm's m1, m2, J1, J2 are each scaled by an independent factor drawn from
+U[1 - spread, 1 + spread], and a tip payload drawn from U[lo, hi] kg is added to m2 (the arm's m2 is
+a point mass at the tip of link 2, so a payload there adds to m2 exactly). Lengths and g are kept.
+The controller still sees the paper's nominal model (m1 = 1.2 kg, m2 = 0.4 kg).
+
+A batch of plants is one `TwoLinkArm` whose array leaves have a leading axis N, so one compiled
+function maps over (initial state, plant) pairs (`plant_row`, `montecarlo.run_rollouts(plants=...)`).
+"""
+
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .plant import TwoLinkArm, paper_true_arm
+
+PLANT_FIELDS = ("l1", "l2", "m1", "m2", "J1", "J2", "g")
+"""The fields of TwoLinkArm, each a leaf with a leading batch axis in a batch of plants."""
+
+SCALED = ("m1", "m2", "J1", "J2")
+"""The fields a plant spread scales."""
+
+
+class PlantSpread(NamedTuple):
+    """spread S in [0, 1): each of m1, m2, J1, J2 times U[1 - S, 1 + S]; payload (lo, hi) kg added to m2."""
+
+    spread: float = 0.0
+    payload: tuple[float, float] = (0.0, 0.0)
+
+    @property
+    def is_nominal(self) -> bool:
+        """True when every drawn plant is the true nominal plant itself."""
+        return self.spread == 0.0 and self.payload == (0.0, 0.0)
+
+    def describe(self) -> dict:
+        return {"plant_spread": self.spread, "payload": list(self.payload), "scaled": list(SCALED)}
+
+
+def check_spread(spread: float) -> float:
+    """A plant spread must lie in [0, 1) (a factor 1 - S must stay positive)."""
+    spread = float(spread)
+    if not (math.isfinite(spread) and 0.0 <= spread < 1.0):
+        raise ValueError(f"--plant-spread must lie in [0, 1), got {spread:g}")
+    return spread
+
+
+def parse_payload(text: str) -> tuple[float, float]:
+    """'LO:HI' (kg) -> (lo, hi) with 0 <= lo <= hi < inf; ValueError naming what is wrong."""
+    parts = str(text).split(":")
+    if len(parts) != 2:
+        raise ValueError(f"--payload {text!r}: expected LO:HI in kg, e.g. 0:0.5")
+    try:
+        lo, hi = (float(p) for p in parts)
+    except ValueError:
+        raise ValueError(f"--payload {text!r}: LO and HI must be numbers, e.g. 0:0.5") from None
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        raise ValueError(f"--payload {text!r}: LO and HI must be finite")
+    if lo < 0:
+        raise ValueError(f"--payload {text!r}: a payload cannot be negative (LO = {lo:g} kg)")
+    if lo > hi:
+        raise ValueError(f"--payload {text!r}: the range is reversed (LO = {lo:g} > HI = {hi:g} kg)")
+    return lo, hi
+
+
+def batch_of(plant: TwoLinkArm, n: int) -> TwoLinkArm:
+    """n copies of one plant, as a batch (every leaf an (n,) float64 array)."""
+    return TwoLinkArm(**{f: np.full(n, float(getattr(plant, f))) for f in PLANT_FIELDS})
+
+
+def sample_plants(key: jax.Array, n: int, spread: PlantSpread, nominal: TwoLinkArm | None = None) -> TwoLinkArm:
+    """n true plants drawn around `nominal` (default: the paper's true arm), a batch with (n,) leaves.
+
+    With spread 0 and payload 0:0 every plant equals `nominal` exactly (no factor is applied).
+    """
+    nominal = paper_true_arm() if nominal is None else nominal
+    plants = batch_of(nominal, n)
+    if spread.is_nominal:
+        return plants
+    k_scale, k_payload = jax.random.split(key)
+    s = spread.spread
+    factors = np.asarray(jax.random.uniform(k_scale, (n, len(SCALED)), jnp.float64, 1.0 - s, 1.0 + s))
+    lo, hi = spread.payload
+    payload = np.asarray(jax.random.uniform(k_payload, (n,), jnp.float64, lo, hi))
+    values = {f: np.asarray(getattr(plants, f)) for f in PLANT_FIELDS}
+    for j, f in enumerate(SCALED):
+        values[f] = values[f] * factors[:, j]
+    values["m2"] = values["m2"] + payload
+    return TwoLinkArm(**values)
+
+
+def plant_row(plants: TwoLinkArm, i) -> TwoLinkArm:
+    """Plant i of a batch (works on host arrays and inside jit with a traced i)."""
+    return jax.tree.map(lambda a: a[i], plants)
+
+
+def plants_to_arrays(plants: TwoLinkArm, prefix: str = "plant_") -> dict[str, np.ndarray]:
+    """The batch's parameters as named (N,) arrays (the plant_* fields of montecarlo.npz)."""
+    return {f"{prefix}{f}": np.asarray(getattr(plants, f), np.float64) for f in PLANT_FIELDS}
