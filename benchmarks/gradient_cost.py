@@ -15,7 +15,7 @@ and gains as its forward cost, and `tuner_reverse` the same per-state cost and r
 reverse-mode gradients (all three only when `tuning` is importable). Memory is XLA's buffer
 assignment for the compiled program (arguments + outputs + temporaries, `Compiled.memory_analysis()`),
 i.e. the program allocates; for the tuner modes, of the program one device runs over its share of the batch.
-The fraction of finite gradient entries is reported (DESIGN.md's gradient hazard).
+The fraction of finite gradient entries is reported (the gradient hazard of docs/tuning.md).
 --checkpoints sets RecursiveCheckpointAdjoint's checkpoint count for the reverse modes (default diffrax's,
 about log2(max_steps), which re-runs steps in the backward pass; more checkpoints trade memory for fewer
 re-runs).

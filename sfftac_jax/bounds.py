@@ -9,7 +9,7 @@ Both bound the time for V' <= -a V^p - b V^q (0 < p < 1 < q) to bring V to zero,
 For SFFTAC the proof ends with V3' <= -mu1 V3^rho1 - mu2 V3^rho2 + vartheta2 (eq. 52); outside the
 residual set (53) this gives V3' <= -zeta (mu1 V3^rho1 + mu2 V3^rho2) for a chosen 0 < zeta < 1, so
 a = zeta mu1, b = zeta mu2. The printed eq. (54) has both denominators negative; the signs here
-are those of Lemma 1 (DESIGN.md). These are bounds on reaching the residual set of V3, not on
+are those of Lemma 1 (docs/equations.md). These are bounds on reaching the residual set of V3, not on
 entering a 0.01 rad band, and they ignore input saturation.
 """
 

@@ -1,6 +1,6 @@
 """The closed loop: true plant + disturbance + saturation + a controller that knows the nominal plant.
 
-State layout (DESIGN.md), size 3n + 1: x = [q (n), qd (n), theta_hat (1), eta (n)].
+State layout (docs/equations.md), size 3n + 1: x = [q (n), qd (n), theta_hat (1), eta (n)].
 """
 
 import equinox as eqx

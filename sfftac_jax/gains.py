@@ -1,6 +1,6 @@
 """Controller gains: the paper's values, their admissible ranges and the gains JSON.
 
-The gains JSON (DESIGN.md) is one object with a subset of the keys of `SFFTACGains`; missing keys
+The gains JSON (docs/metrics.md) is one object with a subset of the keys of `SFFTACGains`; missing keys
 take the paper's values and unknown keys are an error. Every command reads and writes it through
 `load_gains` / `gains_to_dict`.
 """
@@ -98,7 +98,7 @@ def gains_from_dict(data: dict, source: str = "gains") -> SFFTACGains:
 
 
 def load_gains(path: str | os.PathLike) -> SFFTACGains:
-    """Read a gains JSON file (DESIGN.md format) and check it."""
+    """Read a gains JSON file (docs/metrics.md format) and check it."""
     try:
         with open(path) as f:
             data = json.load(f)

@@ -1,4 +1,4 @@
-"""The metrics every output shares (DESIGN.md, "Definitions shared by every output").
+"""The metrics every output shares (defined in docs/metrics.md).
 
 All are pure jnp functions of a saved trajectory, so they jit, vmap and (ISE) differentiate.
 """

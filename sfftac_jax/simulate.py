@@ -14,7 +14,7 @@ from jaxtyping import Array, Bool, Float, Int
 from .closed_loop import ClosedLoop, initial_state
 
 SAVE_DT = 0.01
-"""The saved grid [s] on which every metric is defined (DESIGN.md)."""
+"""The saved grid [s] on which every metric is defined (docs/metrics.md)."""
 
 
 class RK4(diffrax.AbstractERK):

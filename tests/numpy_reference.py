@@ -1,6 +1,6 @@
 """An independent plain-NumPy model of both closed loops, for checking the JAX simulator.
 
-Written from DESIGN.md and the paper (eq. 1-3, 20-23, 34-39, 55-59) and importing nothing from
+Written from docs/equations.md and the paper (eq. 1-3, 20-23, 34-39, 55-59) and importing nothing from
 sfftac_jax, so that a shared mistake would have to be made twice. It favours plainness over
 speed, except that the 2x2 algebra is spelled out (a per-call LAPACK dispatch would dominate
 the SciPy solves, which count toward the test budget).
@@ -96,7 +96,7 @@ def sat(v, u_max):
 
 def sfftac_law(t, x, gains=PAPER_GAINS, saturation=True):
     """SFFTAC at (t, x): dict with v, z1, z2, theta_hat_dot, eta_dot and the intermediate
-    abar, alpha, vbar, rho (each (2,)), with DESIGN.md's signs."""
+    abar, alpha, vbar, rho (each (2,)), with the signs of docs/equations.md."""
     g = gains
     q, qd, theta_hat, eta = x[:2], x[2:4], x[4], x[5:7]
     q_d, qd_d, qdd_d = reference(t)

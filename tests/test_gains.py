@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from sfftac_jax.gains import GainsError, SFFTACGains, gains_from_dict, gains_to_dict, load_gains
 
-# DESIGN.md's key list and admissible ranges, written out here rather than read from the package.
+# The key list and admissible ranges of docs/metrics.md, written out here rather than read from the package.
 KEYS = "k1 k2 k3 lambda1 lambda2 lambda3 gamma1 gamma2 c1 c2 c3 c4 varpi1 varpi2 sigma1 sigma2 sigma3 sigma4 u_max"
 KEYS = KEYS.split()
 RANGES = {key: "(0, inf)" for key in KEYS} | {

@@ -3,7 +3,7 @@
 Both sides use one tight solve (Tsit5, rtol = atol = 1e-12), so that they differentiate the same
 function: with the default ACCURATE solver (1e-8) the reverse pass gives the gradient of that
 discretisation, measured 4e-3 away (relative) from the finite differences here, which is the
-hazard DESIGN.md describes and not an error of the adjoint. At 1e-12 the cost still jumps by
+hazard docs/tuning.md describes and not an error of the adjoint. At 1e-12 the cost still jumps by
 about 1e-12 where a parameter changes the adaptive step sequence, so the step is H = 1e-4: that
 noise then enters as 1e-8 absolute, and the truncation error H^2 f'''/6 was measured below 3e-5
 relative (H = 1e-4 against H = 1e-5 with and without a 10x tighter solve). The test tolerance,

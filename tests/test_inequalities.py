@@ -1,4 +1,4 @@
-"""The inequalities of the Lyapunov proof (DESIGN.md), on random samples, and the actuator and
+"""The inequalities of the Lyapunov proof (docs/equations.md), on random samples, and the actuator and
 adaptive-law bounds along rollouts."""
 
 import functools
@@ -21,7 +21,7 @@ from sfftac_jax.reference import PaperReference
 N = 2
 EPS = np.finfo(np.float64).eps
 
-# Admissible gains (DESIGN.md), over ranges wide enough to leave the paper's values behind.
+# Admissible gains (docs/equations.md), over ranges wide enough to leave the paper's values behind.
 virtual_gains = st.fixed_dictionaries(
     dict(
         k1=st.floats(1.0, 20.0),

@@ -1,4 +1,4 @@
-"""The shared metrics (DESIGN.md, "Definitions shared by every output") on hand-made traces."""
+"""The shared metrics (docs/metrics.md) on hand-made traces."""
 
 import math
 from types import SimpleNamespace

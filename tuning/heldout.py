@@ -25,7 +25,7 @@ from .objective import CostWeights, band_integrand
 from .sharding import map_states
 
 HELDOUT_T1 = 10.0
-"""Held-out horizon [s]: DESIGN.md's, so that the steady-state error is the RMS over [8, 10] s."""
+"""Held-out horizon [s]: docs/metrics.md's, so that the steady-state error is the RMS over [8, 10] s."""
 
 
 class HeldOutRollout(NamedTuple):

@@ -82,7 +82,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--method", choices=("adam", "cmaes"), default="adam", help="default adam; cmaes needs [bench]")
     p.add_argument("--sigma0", type=positive_float, default=0.3, help="CMA-ES initial step in theta (default 0.3)")
     p.add_argument("--seed", type=int, default=0, help="seed of the training batches (default 0)")
-    p.add_argument("--init", metavar="FILE.json", help="starting gains, DESIGN.md format (default: the paper's)")
+    p.add_argument("--init", metavar="FILE.json", help="starting gains, docs/metrics.md format (default: the paper's)")
     p.add_argument("--freeze", metavar="KEYS", help="comma-separated gains held at their start value, e.g. k1,lambda1")
     p.add_argument("--resume", metavar="DIR", help="continue the checkpoint in DIR (same options; --iters may grow)")
     g = p.add_argument_group("cost (docs/tuning.md)")

@@ -67,7 +67,7 @@ def add_parser(sub) -> None:
     src.add_argument("--n", type=positive_int, default=None, help="number of sampled initial states (default 4096)")
     src.add_argument("--ics", metavar="FILE.npy", help="initial states: an (N, 4) array of rows [q1, q2, qd1, qd2]")
     p.add_argument("--controller", choices=sorted(CONTROLLERS), default="both", help="default: both")
-    p.add_argument("--gains", metavar="FILE.json", help="SFFTAC gains JSON (DESIGN.md format); default: the paper's")
+    p.add_argument("--gains", metavar="FILE.json", help="SFFTAC gains JSON (docs/metrics.md); default: the paper's")
     p.add_argument("--seed", type=int, default=0, help="PRNG seed of the sampled initial states (default 0)")
     p.add_argument("--t1", type=positive_float, default=10.0, help="horizon [s], a multiple of 0.01 (default 10)")
     p.add_argument("--tol", type=positive_float, default=TOL, help="settling band on max_i |z1_i| [rad] (default 0.01)")

@@ -54,7 +54,7 @@ def add_parser(sub) -> None:
             "on each of the paper's claims)."
         ),
     )
-    p.add_argument("--gains", metavar="FILE.json", help="SFFTAC gains JSON (DESIGN.md format); default: the paper's")
+    p.add_argument("--gains", metavar="FILE.json", help="SFFTAC gains JSON (docs/metrics.md); default: the paper's")
     p.add_argument(
         "--t1", type=positive_float, default=10.0, help="horizon [s], a multiple of 0.01 (default 10)"
     )

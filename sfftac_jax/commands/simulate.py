@@ -28,7 +28,7 @@ def add_parser(sub) -> None:
     )
     p.add_argument("--case", type=int, choices=sorted(PAPER_CASES), required=True, help="paper initial state")
     p.add_argument("--controller", choices=("sfftac", "nsftsmc"), required=True)
-    p.add_argument("--gains", metavar="FILE.json", help="gains JSON (DESIGN.md format); default: the paper's")
+    p.add_argument("--gains", metavar="FILE.json", help="gains JSON (docs/metrics.md format); default: the paper's")
     p.add_argument("--t1", type=positive_float, default=10.0, help="horizon [s], a multiple of 0.01 (default 10)")
     p.add_argument("--no-disturbance", action="store_true", help="switch the paper's d(t) off")
     p.add_argument("--solver", choices=sorted(SOLVERS), default="accurate", help="default: accurate (adaptive Tsit5)")

@@ -1,6 +1,6 @@
 """NSFTSMC: the paper's nonsingular fast terminal sliding-mode baseline (eq. 58-59).
 
-As DESIGN.md reads it: the last term of S is sig^Gamma2(ed), not of z1 (a typo), and the torque
+As docs/equations.md reads it: the last term of S is sig^Gamma2(ed), not of z1 (a typo), and the torque
 is saturated at the same u_max as SFFTAC's for a fair comparison.
 """
 

@@ -1,6 +1,6 @@
 """SFFTAC: singularity-free fixed-time neuro-adaptive control (eq. 21-23, 34-39).
 
-Signs follow DESIGN.md, which corrects the paper's typos from its own Lyapunov proof:
+Signs follow docs/equations.md, which corrects the paper's typos from its own Lyapunov proof:
 alpha's numerator is abar^2 z1 (eq. 22), F carries -C0 qd (eq. 32), and rho has no leading
 minus (eq. 36), so that -z2^T rho <= -z2^T vbar + n varpi2 (Lemma 2) as eq. (40) needs.
 """
