@@ -111,12 +111,13 @@ class _ReverseStateGradient(NamedTuple):
     weights: object
     solver: SolverConfig
 
-    def __call__(self, args, x0):
+    def __call__(self, args, row):
         from tuning.objective import rollout_cost
 
         theta, reparam = args
+        x0, plant = row
         (J, ok), grad = jax.value_and_grad(
-            lambda th: rollout_cost(reparam.to_gains(th), x0, self.t1, self.weights, self.solver), has_aux=True
+            lambda th: rollout_cost(reparam.to_gains(th), x0, plant, self.t1, self.weights, self.solver), has_aux=True
         )(theta)
         return {"cost": J, "grad": grad, "success": ok}
 
@@ -131,14 +132,16 @@ def _mapped_cached(kind: type, fn):
     return jax.jit(lambda args, xs: jax.lax.map(lambda x0: fn(args, x0), xs))
 
 
-def map_states_per_device(fn, args, x0s) -> dict:
+def map_states_per_device(fn, args, rows) -> dict:
     """Like tuning.sharding.map_states (one state at a time on each device), but with one jitted call per
     device, each from its own thread, instead of shard_map: diffrax's reverse mode (equinox's
     closure_convert in the checkpointed loop) fails inside shard_map with check_vma=False. Threads, because
     calls dispatched from one thread ran one after the other on the CPU devices (measured: 13.7x forward
     against 7x for the same work on one device)."""
     devices = jax.devices()
-    blocks = np.array_split(np.asarray(x0s, dtype=np.float64), len(devices))
+    n = len(jax.tree.leaves(rows)[0])
+    blocks = [jax.tree.map(lambda a, idx=idx: np.asarray(a, np.float64)[idx], rows)
+              for idx in np.array_split(np.arange(n), len(devices))]
     mapped = _mapped(fn)
 
     def run(block_device):
@@ -146,7 +149,7 @@ def map_states_per_device(fn, args, x0s) -> dict:
         return jax.block_until_ready(mapped(jax.device_put(args, d), jax.device_put(b, d)))
 
     with concurrent.futures.ThreadPoolExecutor(len(devices)) as pool:
-        outs = list(pool.map(run, [(b, d) for b, d in zip(blocks, devices, strict=True) if len(b)]))
+        outs = list(pool.map(run, [(b, d) for b, d in zip(blocks, devices, strict=True) if len(jax.tree.leaves(b)[0])]))
     return {k: np.concatenate([np.asarray(o[k]) for o in outs]) for k in outs[0]}
 
 
@@ -172,8 +175,11 @@ def tuner_programs(t1: float, x0s, checkpoints: int | None = None) -> dict:
     except ImportError:
         return {}
     from sfftac_jax.gains import SFFTACGains
+    from sfftac_jax.plant import paper_true_arm
+    from sfftac_jax.uncertainty import batch_of
 
     reparam = Reparam(SFFTACGains())
+    batch = (np.asarray(x0s, np.float64), batch_of(paper_true_arm(), len(x0s)))  # the nominal true plant
     theta = reparam.start()
     weights = CostWeights()
     reverse_solver = dataclasses.replace(TRAIN_SOLVER, adjoint=diffrax.RecursiveCheckpointAdjoint(checkpoints))
@@ -181,26 +187,27 @@ def tuner_programs(t1: float, x0s, checkpoints: int | None = None) -> dict:
     grad_args = (jnp.asarray(theta), reparam)
 
     def forward_mode():
-        g = batch_gradient(theta, reparam, x0s, t1, weights)
+        g = batch_gradient(theta, reparam, batch, t1, weights)
         return g.cost, g.grad
 
     def reverse_mode():
-        out = map_states_per_device(reverse_fn, grad_args, x0s)
+        out = map_states_per_device(reverse_fn, grad_args, batch)
         g = robust_mean(out["cost"], out["grad"], out["success"])
         return g.cost, g.grad
 
-    pairs = np.concatenate([np.repeat(theta[None], len(x0s), axis=0), x0s], axis=1)
+    triples = (np.repeat(theta[None], len(x0s), axis=0), *batch)
     return {
-        "tuner_forward": (lambda: (candidate_costs(theta[None], reparam, x0s, t1, weights)[0], None),
-                          CandidateCost(t1, weights), reparam, pairs),
-        "tuner": (forward_mode, StateGradient(t1, weights), grad_args, x0s),
-        "tuner_reverse": (reverse_mode, reverse_fn, grad_args, x0s),
+        "tuner_forward": (lambda: (candidate_costs(theta[None], reparam, batch, t1, weights)[0], None),
+                          CandidateCost(t1, weights), reparam, triples),
+        "tuner": (forward_mode, StateGradient(t1, weights), grad_args, batch),
+        "tuner_reverse": (reverse_mode, reverse_fn, grad_args, batch),
     }
 
 
 def per_device_memory(fn, args, rows) -> dict:
     """XLA's buffer sizes of the program one device runs: fn mapped over its share of the rows."""
-    share = np.asarray(rows, dtype=np.float64)[: -(-len(rows) // len(jax.devices()))]
+    n = len(jax.tree.leaves(rows)[0])
+    share = jax.tree.map(lambda a: np.asarray(a, dtype=np.float64)[: -(-n // len(jax.devices()))], rows)
     return memory_bytes(_mapped(fn).lower(args, share).compile())
 
 

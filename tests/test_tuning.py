@@ -19,9 +19,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from sfftac_jax import PAPER_CASES
+from sfftac_jax.bounds import t_max
 from sfftac_jax.gains import ADMISSIBLE, SFFTACGains, check_admissible, load_gains
 from sfftac_jax.simulate import SolverConfig
-from sfftac_jax.bounds import t_max
 from sfftac_jax.uncertainty import PlantSpread, plant_row, sample_plants
 from tuning import compare, optimize_gains
 from tuning.objective import CostWeights, batch_gradient, robust_mean, rollout_cost
