@@ -1,7 +1,9 @@
-"""Held-out cost against rollouts used and against wall time: the gradient tuner (adam) against CMA-ES.
+"""Held-out cost against rollouts used and against wall time: the gradient tuner (adam) against CMA-ES
+and plain random search.
 
-    python -m benchmarks.tuner --work DIR [--methods adam,cmaes] [--tuner-args "--iters 50 --batch 16"]
-                               [--adam-args "..."] [--cmaes-args "..."] [--no-run] [--out FILE.json]
+    python -m benchmarks.tuner --work DIR [--methods adam,cmaes,random] [--tuner-args "--iters 50 --batch 16"]
+                               [--adam-args "..."] [--cmaes-args "..."] [--random-args "..."] [--no-run]
+                               [--out FILE.json]
 
 For each method this runs `python -m tuning.optimize_gains --method METHOD --out DIR/METHOD` with the
 given flags (unless --no-run, which only reads what an earlier run left in DIR/METHOD), then reads
@@ -25,7 +27,7 @@ from sfftac_jax.io import OutputError, prepare_out_dir, save_figure
 
 from .common import RESULTS_DIR, save, table
 
-METHODS = ("adam", "cmaes")
+METHODS = ("adam", "cmaes", "random")
 COLUMNS = {
     "iteration": ("iteration", "iter", "step"),
     "train": ("train",),
@@ -44,10 +46,11 @@ def build_parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter,
                                 epilog=__doc__.split("\n\n", 2)[2])
     p.add_argument("--work", type=Path, required=True, metavar="DIR", help="folder of the tuner runs (DIR/METHOD)")
-    p.add_argument("--methods", default=",".join(METHODS), help="comma-separated subset of adam,cmaes")
+    p.add_argument("--methods", default=",".join(METHODS), help="comma-separated subset of adam,cmaes,random")
     p.add_argument("--tuner-args", default="", help="flags passed to every tuning.optimize_gains run")
     p.add_argument("--adam-args", default="", help="extra flags for the adam run")
     p.add_argument("--cmaes-args", default="", help="extra flags for the cmaes run")
+    p.add_argument("--random-args", default="", help="extra flags for the random-search run")
     p.add_argument("--no-run", action="store_true", help="only read DIR/METHOD/history.csv of earlier runs")
     p.add_argument("--out", type=Path, default=RESULTS_DIR / "tuner.json", metavar="FILE.json",
                    help="where the raw numbers go (default benchmarks/results/tuner.json)")
@@ -124,7 +127,7 @@ def plot(summaries: list[dict], path: Path) -> None:
         ax.set_ylabel("best held-out cost so far")
         ax.grid(True, alpha=0.3)
         ax.legend()
-    fig.suptitle("tuning.optimize_gains: gradient (adam) against CMA-ES")
+    fig.suptitle("tuning.optimize_gains: gradient (adam) against CMA-ES and random search")
     save_figure(fig, path)
 
 
@@ -154,11 +157,11 @@ def main(argv=None) -> int:
             return 2
 
     summaries = [curve_summary(m, read_history(work / m / "history.csv")) for m in methods]
-    if len(summaries) == 2 and all(s["best_held_out"] is not None for s in summaries):
-        target = max(s["best_held_out"] for s in summaries)  # the worse method's best: both reach it
+    if len(summaries) >= 2 and all(s["best_held_out"] is not None for s in summaries):
+        target = max(s["best_held_out"] for s in summaries)  # the worst method's best: all reach it
         for s in summaries:
             s["rollouts_to_reach_common_best"] = rollouts_to_reach(s, target)
-        print(f"common target (the worse method's best held-out cost): {target:.6g}")
+        print(f"common target (the worst method's best held-out cost): {target:.6g}")
     print(table(summaries, [("method", "method", ""), ("iterations", "iters", "d"), ("rollouts", "rollouts", ".0f"),
                             ("wall_s", "wall s", ".1f"), ("first_held_out", "held-out first", ".5g"),
                             ("best_held_out", "held-out best", ".5g"),

@@ -82,6 +82,24 @@ def fixed_time_rates_array(gains: SFFTACGains, n: int = 2) -> FixedTimeRates:
     return FixedTimeRates(rho1=rho1, rho2=rho2, mu1=mu1, mu2=mu2)
 
 
+def t_max_branches(gains: SFFTACGains, zeta: float, n: int = 2):
+    """(3, 3) array: T_max of eq. (54) with mu1 replaced by the i-th argument of its min (kbar2, lambda2's
+    term, c3^rho1) and mu2 by the j-th of its (kbar3, lambda3's term, the c4 term). T_max falls as mu1 and
+    mu2 grow, so T_max = the max of the nine, each a smooth function of the gains: T_max <= B is the
+    intersection of nine smooth constraints, which is how the tuner keeps it (tuning/certificate.py)."""
+    g = gains
+    rho1 = (1.0 + g.gamma1) / 2.0
+    rho2 = (1.0 + g.gamma2) / 2.0
+    n_factor = float(n) ** ((1.0 - g.gamma2) / 2.0)
+    mu1 = jnp.stack([2.0**rho1 * g.k2, g.lambda2 * 2.0**rho1, jnp.asarray(g.c3) ** rho1])
+    mu2 = jnp.stack([
+        n_factor * 2.0**rho2 * g.k3,
+        g.lambda3 * 2.0**rho2 * n_factor,
+        g.c4 * g.gamma2 / (g.c2 * (1.0 + g.gamma2)) * (2.0 * g.c2) ** rho2,
+    ])  # fmt: skip
+    return 1.0 / (zeta * mu1[:, None] * (1.0 - rho1)) + 1.0 / (zeta * mu2[None, :] * (rho2 - 1.0))
+
+
 def t_max_array(gains: SFFTACGains, zeta: float, n: int = 2):
     """T_max of eq. (54) in jnp (traceable, differentiable; no admissibility check: use `t_max`)."""
     r = fixed_time_rates_array(gains, n)

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sfftac_jax.bounds import fixed_time_rates, t_max, t_max_array
+from sfftac_jax.bounds import fixed_time_rates, t_max, t_max_array, t_max_branches
 from sfftac_jax.gains import SFFTACGains, as_arrays
 from tuning.certificate import Certificate
 from tuning.params import TUNABLE, Reparam
@@ -55,7 +55,14 @@ def random_thetas(rp: Reparam, n: int, scale: float, seed: int = 0) -> np.ndarra
     return rp.start() + scale * np.random.default_rng(seed).standard_normal((n, rp.size))
 
 
-def test_pull_back_and_project_step_always_land_inside():
+def test_branches_give_t_max_as_their_max():
+    for gains in (SFFTACGains(), SFFTACGains(k2=0.5, c3=100.0, lambda3=0.1, c4=100.0), SFFTACGains(gamma2=3.0)):
+        branches = np.asarray(t_max_branches(as_arrays(gains), 0.5))
+        assert branches.shape == (3, 3)
+        assert branches.max() == pytest.approx(t_max(gains, 0.5), rel=1e-14)
+
+
+def test_pull_back_restore_and_project_step_always_land_inside():
     rp = Reparam(SFFTACGains())
     cert = Certificate(t_max(SFFTACGains(), 0.5))
     start = rp.start()
@@ -63,8 +70,11 @@ def test_pull_back_and_project_step_always_land_inside():
     n_outside = 0
     for theta in random_thetas(rp, 60, 0.7):
         n_outside += not cert.feasible(rp, theta)
-        for point in (cert.pull_back(rp, theta, start), cert.project_step(rp, start, theta)):
+        restored = cert.restore(rp, theta, start)
+        for point in (cert.pull_back(rp, theta, start), restored, cert.project_step(rp, start, theta)):
             assert cert.t_max(rp, point) <= cert.max_t_max
+        if cert.feasible(rp, theta):
+            np.testing.assert_array_equal(restored, theta)
     assert n_outside > 10  # the test exercises the projection, not only feasible points
 
 
@@ -83,6 +93,8 @@ def test_project_step_slides_along_the_boundary():
     assert cert.t_max(rp, projected) <= cert.max_t_max
     assert cert.pull_back(rp, theta + step, theta) == pytest.approx(theta, abs=1e-9)
     assert (projected - theta)[TUNABLE.index("k1")] == pytest.approx(0.3, rel=1e-6)
+    # and it stays on (or just inside) the boundary rather than retreating into the set
+    assert cert.t_max(rp, projected) == pytest.approx(cert.max_t_max, rel=1e-6)
 
 
 def test_an_inactive_certificate_changes_nothing():

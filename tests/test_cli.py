@@ -98,6 +98,11 @@ def test_simulate_writes_the_trajectory_and_summary(simulated):
     assert summary["peak_abs_u"] == pytest.approx(np.max(np.abs(d["u"]), axis=0).tolist(), rel=1e-12)
     # Over 0.5 s the steady-state window is the whole horizon.
     assert summary["steady_state_error"] == pytest.approx(math.sqrt(np.mean(err**2)), rel=1e-9)
+    # The certificate of the gains: eq. (54) at zeta = 0.5 is (9/2 + 30/7) / zeta for the paper gains.
+    assert summary["bounds"]["zeta"] == 0.5
+    assert summary["bounds"]["T_max"] == pytest.approx(2 * (4.5 + 30 / 7))
+    assert summary["bounds"]["T_max_zeta_to_1"] == pytest.approx(4.5 + 30 / 7)
+    assert summary["bounds"]["T_star"] < summary["bounds"]["T_max"]
 
 
 @pytest.mark.parametrize("command", [None, *COMMANDS])
@@ -185,8 +190,10 @@ def test_reproduce_writes_every_figure_and_the_comparison(simulated, tmp_path):
         assert rows[("sfftac", 1)][key] == pytest.approx(summary[key], rel=1e-6), key
     assert rows[("sfftac", 1)]["settling_time"] == summary["settling_time"]  # a grid time, or None (never)
 
+    assert report["bounds"] == summary["bounds"]  # the same gains, the same certificate
     md = (out / "comparison.md").read_text()
     assert md.count("\n| SFFTAC |") == 2 and md.count("\n| NSFTSMC |") == 2
+    assert f"T_max = {report['bounds']['T_max']:.3g} s" in md
     for claim in report["claims"]:
         verdict = "holds" if claim["holds"] else "does not hold"
         assert f"({claim['id']}) {claim['claim']}: {verdict}." in md

@@ -27,6 +27,7 @@ from sfftac_jax.montecarlo import (
     run_rollouts,
     spearman,
 )
+from sfftac_jax.plant import paper_true_arm
 from sfftac_jax.reference import PaperReference
 
 T1 = 0.5
@@ -241,6 +242,29 @@ def test_ics_round_trip_into_x0_and_the_outputs(tmp_path):
         assert (out / name).stat().st_size > 1000
 
 
+def test_plant_spread_writes_each_rollouts_plant(tmp_path):
+    ics = tmp_path / "ics.npy"
+    np.save(ics, X0S[:3])
+    out = tmp_path / "out"
+    rc = main(["montecarlo", "--ics", str(ics), "--controller", "sfftac", "--t1", "0.2", "--no-progress",
+               "--plant-spread", "0.2", "--payload", "0:0.5", "--out", str(out)])
+    assert rc == 0
+    data = np.load(out / "montecarlo.npz")
+    for f in ("m1", "J1", "J2"):
+        ratio = data[f"plant_{f}"] / getattr(paper_true_arm(), f)
+        assert ratio.shape == (3,) and np.all((ratio >= 0.8) & (ratio <= 1.2)) and np.ptp(ratio) > 0
+    assert np.all((data["plant_m2"] >= 0.4) & (data["plant_m2"] <= 1.1))
+    np.testing.assert_array_equal(data["plant_l1"], 1.0)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["plants"]["plant_spread"] == 0.2 and summary["plants"]["payload"] == [0.0, 0.5]
+    # the rollouts ran on those plants: a loop of single rollouts on each gives the same ISE
+    for i in range(3):
+        values = {f: float(data[f"plant_{f}"][i]) for f in ("m1", "m2", "J1", "J2")}
+        plant = dataclasses.replace(paper_true_arm(), **values)
+        one = rollout_metrics(paper_closed_loop("sfftac").with_plant(plant), X0S[i], 0.2)
+        assert data["sfftac_ise"][i] == pytest.approx(float(one["ise"]), rel=1e-6)
+
+
 def bad_ics(tmp_path, array):
     path = tmp_path / "bad.npy"
     np.save(path, array)
@@ -271,7 +295,9 @@ def test_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, make_args, messa
     assert not out.exists()
 
 
-@pytest.mark.parametrize("args", [["--n", "0"], ["--n", "-3"], ["--zeta", "1"], ["--n", "4", "--ics", "x.npy"]])
+@pytest.mark.parametrize("args", [["--n", "0"], ["--n", "-3"], ["--zeta", "1"], ["--n", "4", "--ics", "x.npy"],
+                                  ["--plant-spread", "1"], ["--plant-spread", "-0.5"], ["--payload", "0.5:0.1"],
+                                  ["--payload=-1:0"], ["--payload", "x"]])
 def test_bad_flags_are_argparse_errors(tmp_path, args):
     out = tmp_path / "out"
     with pytest.raises(SystemExit) as e:

@@ -2,19 +2,24 @@
 
 T_max of eq. (54) is a closed form in k2, k3, lambda2, lambda3, gamma1, gamma2, c2, c3, c4 with a
 `min` inside each rate (mu1 and mu2), so the feasible set {theta : T_max <= B} is not a box and no
-reparametrisation maps onto it. It is kept by a projection applied to every proposed point:
+reparametrisation maps onto it. Since T_max falls as mu1 and mu2 grow, T_max is the max of nine smooth
+functions, one per choice of the active argument of each min (`sfftac_jax.bounds.t_max_branches`),
+and the set is the intersection of nine smooth constraints T_ij <= B. Every proposed point is
+brought back into it:
 
-- Adam: a step that would leave the set first loses its outward component along the gradient of
-  log T_max (so an iterate on the boundary slides along it instead of sticking), then is shortened
-  by bisection on the segment from the current iterate until T_max <= B holds.
-- CMA-ES and random search: each candidate is pulled back by the same bisection towards a feasible
-  anchor; CMA-ES is told the cost of the pulled-back point scaled up by the distance pulled.
+- Adam: the step loses its outward components along the gradients of log T_ij of the constraints
+  near their bound (so an iterate on the boundary slides along it, corners included), then
+  `restore` corrects the point onto the set.
+- CMA-ES and random search: each candidate is restored the same way; CMA-ES is told the cost of
+  the restored point scaled up by the distance moved, so that its distribution learns to stay inside.
 
-The gradient of T_max is exact wherever neither min is at a tie (jnp.minimum passes the gradient
-to the active branch; tests/test_certificate.py checks it against central differences). A barrier
-was not used: its gradient would add a term to the tracking cost that rises without bound as the
-iterate nears B and distort Adam's moments, while the projection leaves the cost as it is and
-costs only evaluations of a closed form (microseconds against seconds for a batch of rollouts).
+`restore` takes least-norm Gauss-Newton steps on the violated log T_ij (a few steps: the constraints
+are nearly linear in the log-scale theta), and falls back to bisection on the segment to a feasible
+anchor, so that the result is feasible whatever happens. A barrier was not used: its gradient would
+add a term to the tracking cost that rises without bound near B and distort Adam's moments, while
+the projection leaves the cost as it is and costs only evaluations of a closed form (microseconds
+against seconds for a batch of rollouts). Each T_ij is smooth, so its gradient is exact; so is
+that of T_max itself wherever neither min is at a tie (tests/test_certificate.py).
 """
 
 import math
@@ -25,17 +30,31 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sfftac_jax.bounds import DEFAULT_ZETA, t_max_array
+from sfftac_jax.bounds import DEFAULT_ZETA, t_max_branches
 
 from .params import Reparam
 
 BISECTION_STEPS = 60
 """Halvings of the segment: 2^-60 of its length, far below any step of the optimisers."""
 
+NEWTON_STEPS = 20
+"""Most Gauss-Newton corrections in `restore` before it falls back to bisection."""
+
+INSIDE = 1e-9
+"""`restore` aims at log T_ij <= log B - INSIDE: strictly inside, so round-off cannot leave the set."""
+
+ACTIVE_BAND = 0.02
+"""A constraint with log T_ij within this of log B counts as active for the step projection."""
+
 
 @eqx.filter_jit
-def _log_t_max_and_grad(reparam: Reparam, theta, zeta: float, n: int):
-    return jax.value_and_grad(lambda th: jnp.log(t_max_array(reparam.to_gains(th), zeta, n)))(theta)
+def _log_branches(reparam: Reparam, theta, zeta: float, n: int):
+    """log T_ij (9,) and its Jacobian (9, P) with respect to theta."""
+
+    def f(th):
+        return jnp.log(t_max_branches(reparam.to_gains(th), zeta, n)).ravel()
+
+    return f(theta), jax.jacfwd(f)(theta)
 
 
 class Certificate(NamedTuple):
@@ -49,15 +68,18 @@ class Certificate(NamedTuple):
     def active(self) -> bool:
         return math.isfinite(self.max_t_max)
 
+    def _branches(self, reparam: Reparam, theta) -> tuple[np.ndarray, np.ndarray]:
+        logs, jac = _log_branches(reparam, jnp.asarray(theta, jnp.float64), self.zeta, self.n)
+        return np.asarray(logs), np.asarray(jac)
+
     def t_max(self, reparam: Reparam, theta) -> float:
-        """T_max [s] of the gains of theta."""
-        log_t, _ = _log_t_max_and_grad(reparam, jnp.asarray(theta, jnp.float64), self.zeta, self.n)
-        return math.exp(float(log_t))
+        """T_max [s] of the gains of theta (the largest T_ij)."""
+        return math.exp(float(np.max(self._branches(reparam, theta)[0])))
 
     def grad_log_t_max(self, reparam: Reparam, theta) -> np.ndarray:
-        """d log T_max / d theta (P,)."""
-        _, g = _log_t_max_and_grad(reparam, jnp.asarray(theta, jnp.float64), self.zeta, self.n)
-        return np.asarray(g)
+        """d log T_max / d theta (P,): the gradient of the largest branch."""
+        logs, jac = self._branches(reparam, theta)
+        return jac[int(np.argmax(logs))]
 
     def feasible(self, reparam: Reparam, theta) -> bool:
         return not self.active or self.t_max(reparam, theta) <= self.max_t_max
@@ -79,19 +101,40 @@ class Certificate(NamedTuple):
                 hi = mid
         return anchor + lo * (theta - anchor)
 
+    def restore(self, reparam: Reparam, theta, anchor) -> np.ndarray:
+        """A feasible point near theta: theta itself if feasible, else Gauss-Newton corrections of the
+        violated log T_ij (least-norm steps), else the pull-back towards the feasible `anchor`."""
+        x = np.asarray(theta, np.float64)
+        if not self.active:
+            return x
+        target = math.log(self.max_t_max) - INSIDE
+        for _ in range(NEWTON_STEPS):
+            logs, jac = self._branches(reparam, x)
+            if np.max(logs) <= math.log(self.max_t_max):
+                return x
+            violated = logs > target
+            x = x + np.linalg.lstsq(jac[violated], target - logs[violated], rcond=None)[0]
+        return self.pull_back(reparam, x, anchor)
+
     def project_step(self, reparam: Reparam, theta, theta_new) -> np.ndarray:
         """A feasible point for the step theta -> theta_new from a feasible theta: theta_new if it
-        is feasible, else the step without its outward component along grad log T_max(theta),
-        pulled back towards theta."""
+        is feasible, else the step without its outward components along the gradients of the active
+        log T_ij at theta, restored onto the set."""
         theta, theta_new = np.asarray(theta, np.float64), np.asarray(theta_new, np.float64)
         if self.feasible(reparam, theta_new):
             return theta_new
+        logs, jac = self._branches(reparam, theta)
+        near = logs >= math.log(self.max_t_max) - ACTIVE_BAND
         step = theta_new - theta
-        g = self.grad_log_t_max(reparam, theta)
-        outward = float(step @ g)
-        if outward > 0 and float(g @ g) > 0:
-            step = step - outward / float(g @ g) * g
-        return self.pull_back(reparam, theta + step, theta)
+        held = np.zeros(len(logs), bool)
+        while True:  # at most 9 rounds: each holds one more constraint
+            outward = near & ~held & (jac @ step > 0)
+            if not outward.any():
+                break
+            held |= outward
+            a = jac[held]
+            step = step - a.T @ np.linalg.lstsq(a @ a.T, a @ step, rcond=None)[0]
+        return self.restore(reparam, theta + step, theta)
 
     def describe(self, reparam: Reparam, theta) -> dict:
         return {"max_t_max": self.max_t_max if self.active else None, "zeta": self.zeta,

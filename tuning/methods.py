@@ -60,9 +60,9 @@ class Adam(NamedTuple):
 class CMAES(NamedTuple):
     """CMA-ES (the `cma` package) with step size sigma0 in theta (a log scale: 0.3 ~ 35 %).
 
-    Candidates outside the certificate are pulled back towards the iterate (`Certificate.pull_back`)
-    and evaluated there; CMA-ES is told that cost times 1 + |candidate - pulled back|^2, so that its
-    distribution learns to stay inside. The reported iterate is CMA-ES's mean, pulled back likewise.
+    Candidates outside the certificate are restored onto it (`Certificate.restore`, anchored at the
+    iterate) and evaluated there; CMA-ES is told that cost times 1 + |candidate - restored|^2, so that
+    its distribution learns to stay inside. The reported iterate is CMA-ES's mean, restored likewise.
     """
 
     sigma0: float
@@ -78,7 +78,7 @@ class CMAES(NamedTuple):
         es = opt_state["es"]
         np.random.set_state(opt_state["np_random"])  # cma samples from NumPy's global generator
         candidates = np.asarray(es.ask())
-        pulled = np.asarray([self.certificate.pull_back(reparam, c, theta) for c in candidates])
+        pulled = np.asarray([self.certificate.restore(reparam, c, theta) for c in candidates])
         # The current iterate is evaluated alongside, on the same batch, for the train-cost column.
         costs = candidate_costs(np.vstack([pulled, theta[None]]), reparam, batch, t1, weights)
         told = np.where(np.isfinite(costs[:-1]), costs[:-1], CMA_PENALTY)
@@ -86,13 +86,13 @@ class CMAES(NamedTuple):
         es.tell(list(candidates), told.tolist())
         state = {"es": es, "np_random": np.random.get_state()}
         n_bad = int(np.sum(~np.isfinite(costs[:-1])))
-        mean = self.certificate.pull_back(reparam, np.asarray(es.mean, np.float64), theta)
+        mean = self.certificate.restore(reparam, np.asarray(es.mean, np.float64), theta)
         return StepResult(mean, state, float(costs[-1]), None, n_bad, len(costs) * len(batch[0]))
 
 
 class RandomSearch(NamedTuple):
     """Plain random search: each iteration draws `popsize` candidates start + sigma0 N(0, I) in theta,
-    pulls each back inside the certificate towards the start, and moves the iterate to the best of
+    restores each onto the certificate (anchored at the start), and moves the iterate to the best of
     them if it beats the iterate on the same batch. The baseline a gradient tuner should beat."""
 
     sigma0: float
@@ -107,7 +107,7 @@ class RandomSearch(NamedTuple):
         rng.bit_generator.state = opt_state["rng"]
         start = opt_state["start"]
         draws = start + self.sigma0 * rng.standard_normal((self.popsize, start.size))
-        candidates = np.asarray([self.certificate.pull_back(reparam, c, start) for c in draws])
+        candidates = np.asarray([self.certificate.restore(reparam, c, start) for c in draws])
         costs = candidate_costs(np.vstack([candidates, theta[None]]), reparam, batch, t1, weights)
         best = int(np.argmin(costs[:-1]))
         if costs[best] < costs[-1]:
