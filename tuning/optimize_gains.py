@@ -121,7 +121,7 @@ def build_parser() -> argparse.ArgumentParser:
         ),
     )
     p.add_argument("--out", metavar="DIR", help="output folder (created if missing; with --resume: that one)")
-    p.add_argument("--iters", type=positive_int, default=40, help="iterations in total (default 40)")
+    p.add_argument("--iters", type=positive_int, default=60, help="iterations in total (default 60)")
     p.add_argument("--batch", type=positive_int, default=6, help="random states per iteration, plus the 2 paper cases")
     p.add_argument("--lr", type=positive_float, default=0.15, help="Adam step size on the log-scale theta (0.15)")
     p.add_argument("--method", choices=METHODS, default="adam", help="default adam; cmaes needs [bench]")
