@@ -173,8 +173,10 @@ def candidate_costs(thetas, reparam: Reparam, batch: tuple, t1: float, weights: 
     save_grid(t1)
     thetas = np.asarray(thetas, np.float64)
     k, b = len(thetas), len(batch[0])
-    # Candidate-major: every candidate meets the whole batch.
-    tile = lambda a: np.tile(np.asarray(a, np.float64), (k,) + (1,) * (np.ndim(a) - 1))  # noqa: E731
+
+    def tile(a):  # candidate-major: every candidate meets the whole batch
+        return np.tile(np.asarray(a, np.float64), (k,) + (1,) * (np.ndim(a) - 1))
+
     rows = (np.repeat(thetas, b, axis=0), *jax.tree.map(tile, tuple(batch)))
     out = map_states(CandidateCost(t1, weights), reparam, rows)
     cost = np.where(out["success"], out["cost"], np.inf).reshape(k, b)
