@@ -1,0 +1,303 @@
+"""The optimal-control bound: the least ISE any bounded torque achieves on a known plant (docs/bound.md).
+
+min over u  int_0^t1 ||q(t) - q_d(t)||^2 dt
+subject to  M(q) qdd + C(q, qd) qd + G(q) = u(t) + d(t),  [q, qd](0) = x0,  |u_i(t)| <= u_max,
+
+with the plant, the reference and the disturbance known to the optimiser in advance. It is solved by
+direct multiple shooting with CasADi and IPOPT: u piecewise constant on K equal intervals, each
+interval integrated by fixed-step RK4 (the ISE integrand carried as a fifth state, so the integral
+is as accurate as the trajectory), the state at every node a decision variable tied to the next
+by a defect constraint. K doubles until ISE* moves by less than `rel_tol` between two grids.
+
+IPOPT finds a local optimum: ISE* is the least ISE found, an upper estimate of the true infimum,
+and it is open-loop with perfect knowledge, so no causal controller of the same plant and torque
+limit can do better than the infimum. casadi is imported on first use, never by the simulator.
+"""
+
+import math
+import time
+from typing import NamedTuple
+
+import numpy as np
+
+from .plant import TwoLinkArm
+
+DISTURBANCES = {
+    "full": (True, True),
+    "slow": (True, False),
+    "none": (False, False),
+}
+"""disturbance= name -> (keep 2 sin t and cos 2t, keep the 100 Hz 0.5 sin(200 pi t))."""
+
+DISTURBANCE_TERMS = {
+    "full": "0.5 sin(200 pi t) + 2 sin t, 0.5 sin(200 pi t) + cos 2t",
+    "slow": "2 sin t, cos 2t (the 100 Hz 0.5 sin(200 pi t) left out)",
+    "none": "none",
+}
+
+COARSEST_DT = 0.04
+"""The first control grid [s]: K0 = ceil(t1 / 0.04) intervals, then 2 K0, 4 K0, ..."""
+
+H_MAX = {"full": 5e-4, "slow": 0.01, "none": 0.01}
+"""Largest RK4 step [s] (docs/bound.md, "Accuracy"): 5e-4 s resolves the 100 Hz term (20 steps
+per period: ISE within 2e-6 of DOP853 at rtol 1e-12), 0.01 s is enough for the smooth terms
+(within 2e-6)."""
+
+SUCCESS = ("Solve_Succeeded",)
+"""IPOPT return statuses counted as converged (not Solved_To_Acceptable_Level: looser tolerances)."""
+
+
+class CasadiMissing(ImportError):
+    """casadi is not installed: the bound needs the `bound` extra."""
+
+
+def import_casadi():
+    try:
+        import casadi
+    except ImportError:
+        raise CasadiMissing('the bound command needs casadi: pip install -e ".[bound]"') from None
+    return casadi
+
+
+class BoundResult(NamedTuple):
+    """The outcome for one initial state.
+
+    ise_star: least ISE found on the finest grid [rad^2 s] (NaN unless `converged`); converged:
+    every NLP solved (IPOPT Solve_Succeeded) and the last refinement moved ISE* by < rel_tol;
+    status: IPOPT's status of the last solve, or why refinement stopped; t (K+1,) the nodes of the
+    final grid [s]; u (K, 2) the torque on [t_k, t_k+1) [N m]; q, qd (K+1, 2) the trajectory at the
+    nodes; history: (intervals, ISE, IPOPT status, IPOPT iterations) of each grid; solve_s: wall
+    time of every solve together [s].
+    """
+
+    ise_star: float
+    converged: bool
+    status: str
+    t: np.ndarray
+    u: np.ndarray
+    q: np.ndarray
+    qd: np.ndarray
+    history: tuple[tuple[int, float, str, int], ...]
+    solve_s: float
+
+
+def plant_parameters(plant: TwoLinkArm) -> dict[str, float]:
+    if not isinstance(plant, TwoLinkArm):
+        raise TypeError(f"the bound is written for TwoLinkArm, got {type(plant).__name__}")
+    return {k: float(getattr(plant, k)) for k in ("l1", "l2", "m1", "m2", "J1", "J2", "g")}
+
+
+def casadi_mass_matrix(ca, p: dict[str, float], q):
+    """M(q) of TwoLinkArm (eq. 55) as a 2x2 casadi expression."""
+    c2 = ca.cos(q[1])
+    m12 = p["m2"] * p["l2"] ** 2 + p["m2"] * p["l1"] * p["l2"] * c2
+    m11 = (p["m1"] + p["m2"]) * p["l1"] ** 2 + p["m2"] * p["l2"] ** 2 + 2 * p["m2"] * p["l1"] * p["l2"] * c2 + p["J1"]
+    m22 = p["m2"] * p["l2"] ** 2 + p["J2"]
+    return ca.vertcat(ca.horzcat(m11, m12), ca.horzcat(m12, m22))
+
+
+def casadi_bias(ca, p: dict[str, float], q, qd):
+    """C(q, qd) qd + G(q) of TwoLinkArm (eq. 56-57) as a (2,) casadi expression."""
+    h = p["m2"] * p["l1"] * p["l2"] * ca.sin(q[1])
+    g2 = p["m2"] * p["l2"] * p["g"] * ca.cos(q[0] + q[1])
+    g1 = (p["m1"] + p["m2"]) * p["l1"] * p["g"] * ca.cos(q[0]) + g2
+    return ca.vertcat(-h * qd[1] * qd[0] - h * (qd[0] + qd[1]) * qd[1] + g1, h * qd[0] * qd[0] + g2)
+
+
+def casadi_reference(ca, t):
+    """q_d(t) of PaperReference as a (2,) casadi expression."""
+    e1, e4 = ca.exp(-t), ca.exp(-4.0 * t)
+    return ca.vertcat(1.25 - 1.4 * e1 + 0.35 * e4, 1.25 + e1 - 0.25 * e4)
+
+
+def casadi_disturbance(ca, t, disturbance: str):
+    """d(t) of PaperDisturbance with the terms `disturbance` keeps, (2,)."""
+    slow, fast = DISTURBANCES[disturbance]
+    d = ca.vertcat(2.0 * ca.sin(t), ca.cos(2.0 * t)) if slow else ca.DM.zeros(2)
+    return d + 0.5 * ca.sin(200.0 * math.pi * t) if fast else d
+
+
+def casadi_vector_field(ca, plant: TwoLinkArm, disturbance: str = "full"):
+    """f(t, x, u) -> (xdot (4,), ||q - q_d(t)||^2) as a casadi Function."""
+    p = plant_parameters(plant)
+    t, x, u = ca.SX.sym("t"), ca.SX.sym("x", 4), ca.SX.sym("u", 2)
+    q, qd = x[:2], x[2:]
+    M = casadi_mass_matrix(ca, p, q)
+    b = u + casadi_disturbance(ca, t, disturbance) - casadi_bias(ca, p, q, qd)
+    det = M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]
+    qdd = ca.vertcat(M[1, 1] * b[0] - M[0, 1] * b[1], M[0, 0] * b[1] - M[1, 0] * b[0]) / det
+    e = q - casadi_reference(ca, t)
+    return ca.Function("f", [t, x, u], [ca.vertcat(qd, qdd), ca.sumsqr(e)], ["t", "x", "u"], ["xdot", "l"])
+
+
+def casadi_interval(ca, f, dt: float, substeps: int):
+    """F(t0, x, u) -> (x(t0 + dt), int_t0^t0+dt ||q - q_d||^2): `substeps` RK4 steps, u held."""
+    t0, x, u = ca.SX.sym("t0"), ca.SX.sym("x", 4), ca.SX.sym("u", 2)
+    h = dt / substeps
+    y, J = x, 0.0
+    for i in range(substeps):
+        t = t0 + i * h
+        k1, l1 = f(t, y, u)
+        k2, l2 = f(t + h / 2, y + h / 2 * k1, u)
+        k3, l3 = f(t + h / 2, y + h / 2 * k2, u)
+        k4, l4 = f(t + h, y + h * k3, u)
+        y = y + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        J = J + h / 6 * (l1 + 2 * l2 + 2 * l3 + l4)
+    return ca.Function("F", [t0, x, u], [y, J], ["t0", "x", "u"], ["xf", "J"])
+
+
+def substeps_for(dt: float, disturbance: str) -> int:
+    return max(1, math.ceil(dt / H_MAX[disturbance] - 1e-9))
+
+
+class Grid(NamedTuple):
+    """K equal control intervals over [0, t1], each integrated by `substeps` RK4 steps."""
+
+    t1: float
+    K: int
+    substeps: int
+
+    @property
+    def t(self) -> np.ndarray:
+        return np.linspace(0.0, self.t1, self.K + 1)
+
+
+def rollout(
+    plant: TwoLinkArm, x0, u, t1: float, *, disturbance: str = "full", substeps: int | None = None
+) -> tuple[np.ndarray, float]:
+    """Integrate a piecewise-constant torque u (K, 2) with the NLP's own integrator.
+
+    Returns the states at the K + 1 nodes (K+1, 4) and the ISE.
+    """
+    ca = import_casadi()
+    u = np.asarray(u, dtype=float)
+    K = u.shape[0]
+    dt = t1 / K
+    F = casadi_interval(ca, casadi_vector_field(ca, plant, disturbance), dt, substeps or substeps_for(dt, disturbance))
+    xs, J, x = [np.asarray(x0, dtype=float)], 0.0, ca.DM(np.asarray(x0, dtype=float))
+    for k in range(K):
+        x, j = F(k * dt, x, u[k])
+        xs.append(np.asarray(x).ravel())
+        J += float(j)
+    return np.stack(xs), J
+
+
+def solve_grid(ca, plant, x0, grid: Grid, u_max: float, disturbance: str, u_guess, x_guess, ipopt: dict):
+    """One multiple-shooting NLP on `grid`: (ISE, u (K, 2), x (K+1, 4), IPOPT status, iterations)."""
+    K, dt = grid.K, grid.t1 / grid.K
+    F = casadi_interval(ca, casadi_vector_field(ca, plant, disturbance), dt, grid.substeps).map(K)
+    X = ca.MX.sym("X", 4, K + 1)
+    U = ca.MX.sym("U", 2, K)
+    xf, J = F(ca.DM(grid.t[:-1]).T, X[:, :-1], U)
+    nlp = {"x": ca.vertcat(ca.vec(X), ca.vec(U)), "f": ca.sum2(J), "g": ca.vec(xf - X[:, 1:])}
+    opts = {"expand": True, "print_time": False, "ipopt": {"print_level": 0, "sb": "yes", **ipopt}}
+    solver = ca.nlpsol("bound", "ipopt", nlp, opts)
+    x0 = np.asarray(x0, dtype=float)
+    lbX, ubX = np.full((4, K + 1), -np.inf), np.full((4, K + 1), np.inf)
+    lbX[:, 0] = ubX[:, 0] = x0
+    lbx = np.concatenate([lbX.ravel(order="F"), np.full(2 * K, -u_max)])
+    ubx = np.concatenate([ubX.ravel(order="F"), np.full(2 * K, u_max)])
+    w0 = np.concatenate([np.asarray(x_guess, dtype=float).T.ravel(order="F"), np.asarray(u_guess).T.ravel(order="F")])
+    w0 = np.clip(w0, lbx, ubx)
+    sol = solver(x0=w0, lbx=lbx, ubx=ubx, lbg=0.0, ubg=0.0)
+    stats = solver.stats()
+    w = np.asarray(sol["x"]).ravel()
+    x = w[: 4 * (K + 1)].reshape(K + 1, 4)
+    u = w[4 * (K + 1) :].reshape(K, 2)
+    return float(sol["f"]), u, x, stats["return_status"], int(stats.get("iter_count", -1))
+
+
+def warm_start_on_grid(t_grid: np.ndarray, warm_start, x0, u_max: float) -> tuple[np.ndarray, np.ndarray]:
+    """(u (K, 2), x (K+1, 4)) on the grid from a sampled trajectory (t, u, x) or zero torque."""
+    K = t_grid.size - 1
+    if warm_start is None:
+        return np.zeros((K, 2)), np.tile(np.asarray(x0, dtype=float), (K + 1, 1))
+    ts, us, xs = (np.asarray(a, dtype=float) for a in warm_start)
+    mid = 0.5 * (t_grid[:-1] + t_grid[1:])
+    u = np.stack([np.interp(mid, ts, us[:, i]) for i in range(2)], axis=1)
+    x = np.stack([np.interp(t_grid, ts, xs[:, i]) for i in range(4)], axis=1)
+    return np.clip(u, -u_max, u_max), x
+
+
+def ise_lower_bound(
+    x0,
+    plant: TwoLinkArm | None = None,
+    t1: float = 10.0,
+    u_max: float = 30.0,
+    *,
+    disturbance: str = "slow",
+    warm_start: tuple | None = None,
+    rel_tol: float = 5e-3,
+    coarsest_dt: float = COARSEST_DT,
+    max_refinements: int = 3,
+    ipopt: dict | None = None,
+) -> BoundResult:
+    """The least ISE over [0, t1] found for |u_i| <= u_max on `plant` from x0 = [q1, q2, qd1, qd2].
+
+    warm_start: (t (S,), u (S, 2), x (S, 4)) of a trajectory to start from (e.g. a controller's
+    rollout), interpolated onto the first grid; None starts from zero torque at rest at x0. The
+    first grid has ceil(t1 / coarsest_dt) intervals; each refinement doubles them, warm-started
+    from the previous solution (which is feasible on the finer grid), until ISE* moves by less than
+    rel_tol (relative) or max_refinements doublings are spent. disturbance: "full", "slow" (default:
+    the 100 Hz term left out, docs/bound.md) or "none". ipopt: extra IPOPT options.
+
+    Raises ValueError for an infeasible problem statement (non-finite x0, u_max <= 0 or not
+    finite, t1 <= 0) or an NLP whose starting point does not evaluate; a non-converged NLP is not
+    an error: `converged` is False and ise_star is NaN.
+    """
+    ca = import_casadi()
+    plant = TwoLinkArm() if plant is None else plant
+    x0 = np.asarray(x0, dtype=float)
+    if x0.shape != (4,) or not np.all(np.isfinite(x0)):
+        raise ValueError(f"the initial state must be 4 finite numbers [q1, q2, qd1, qd2], got {x0.tolist()}")
+    if not (math.isfinite(u_max) and u_max > 0):
+        raise ValueError(f"u_max must be a finite number > 0, got {u_max}")
+    if not (math.isfinite(t1) and t1 > 0):
+        raise ValueError(f"t1 must be a finite number > 0, got {t1}")
+    if disturbance not in DISTURBANCES:
+        raise ValueError(f"disturbance must be one of {sorted(DISTURBANCES)}, got {disturbance!r}")
+    ipopt = {"tol": 1e-8, "max_iter": 1000, **(ipopt or {})}
+
+    K = max(1, math.ceil(t1 / coarsest_dt - 1e-9))
+    grid = Grid(t1, K, substeps_for(t1 / K, disturbance))
+    u_guess, x_guess = warm_start_on_grid(grid.t, warm_start, x0, u_max)
+    history, start = [], time.perf_counter()
+    while True:
+        ise, u, x, status, iters = solve_grid(ca, plant, x0, grid, u_max, disturbance, u_guess, x_guess, ipopt)
+        history.append((grid.K, ise, status, iters))
+        if status == "Invalid_Number_Detected" and iters == 0:
+            raise ValueError(f"the NLP from x0 = {x0.tolist()} cannot start: its first point does not evaluate")
+        if status not in SUCCESS:
+            converged, reason = False, f"IPOPT: {status} on {grid.K} intervals"
+            break
+        if len(history) > 1 and abs(ise - history[-2][1]) < rel_tol * abs(ise):
+            converged, reason = True, status
+            break
+        if len(history) > max_refinements:
+            converged, reason = False, f"ISE* still moved by more than {rel_tol:.2%} on {grid.K} intervals"
+            break
+        # Piecewise-constant torque on K intervals is the same torque on 2K: the next start is feasible.
+        u_guess = np.repeat(u, 2, axis=0)
+        grid = Grid(t1, 2 * grid.K, substeps_for(t1 / (2 * grid.K), disturbance))
+        x_guess = rollout_nodes(ca, plant, x0, u_guess, grid, disturbance)
+    return BoundResult(
+        ise_star=ise if converged else math.nan,
+        converged=converged,
+        status=reason,
+        t=grid.t,
+        u=u,
+        q=x[:, :2],
+        qd=x[:, 2:],
+        history=tuple(history),
+        solve_s=time.perf_counter() - start,
+    )
+
+
+def rollout_nodes(ca, plant, x0, u, grid: Grid, disturbance: str) -> np.ndarray:
+    """The node states (K+1, 4) of u (K, 2) on `grid`, by one mapaccum of the interval map."""
+    dt = grid.t1 / grid.K
+    F = casadi_interval(ca, casadi_vector_field(ca, plant, disturbance), dt, grid.substeps)
+    t0, x, uk = ca.SX.sym("t0"), ca.SX.sym("x", 4), ca.SX.sym("u", 2)
+    step = ca.Function("step", [x, ca.vertcat(t0, uk)], [F(t0, x, uk)[0]])
+    xs = step.mapaccum(grid.K)(ca.DM(x0), ca.DM(np.column_stack([grid.t[:-1], u]).T))
+    return np.vstack([np.asarray(x0, dtype=float), np.asarray(xs).T])
