@@ -12,7 +12,7 @@ import sys
 from .gains import GainsError
 from .io import OutputError
 
-COMMANDS = ("simulate", "reproduce", "montecarlo")
+COMMANDS = ("simulate", "reproduce", "montecarlo", "bound")
 """Submodules of sfftac_jax.commands, in --help order."""
 
 

@@ -163,23 +163,25 @@ class Grid(NamedTuple):
 
 
 def rollout(
-    plant: TwoLinkArm, x0, u, t1: float, *, disturbance: str = "full", substeps: int | None = None
+    plant: TwoLinkArm, x0, u, t1: float, *, disturbance: str = "slow", substeps: int | None = None
 ) -> tuple[np.ndarray, float]:
-    """Integrate a piecewise-constant torque u (K, 2) with the NLP's own integrator.
+    """Integrate a piecewise-constant torque u (K, 2) on K equal intervals of [0, t1] with the
+    NLP's own integrator (`substeps` RK4 steps per interval; default: steps of at most H_MAX).
 
-    Returns the states at the K + 1 nodes (K+1, 4) and the ISE.
+    Returns the states at the K + 1 nodes (K+1, 4) and the ISE [rad^2 s].
     """
     ca = import_casadi()
     u = np.asarray(u, dtype=float)
     K = u.shape[0]
     dt = t1 / K
     F = casadi_interval(ca, casadi_vector_field(ca, plant, disturbance), dt, substeps or substeps_for(dt, disturbance))
-    xs, J, x = [np.asarray(x0, dtype=float)], 0.0, ca.DM(np.asarray(x0, dtype=float))
-    for k in range(K):
-        x, j = F(k * dt, x, u[k])
-        xs.append(np.asarray(x).ravel())
-        J += float(j)
-    return np.stack(xs), J
+    # One mapaccum over the intervals, the running ISE carried as a fifth state.
+    t0, y, uk = ca.SX.sym("t0"), ca.SX.sym("y", 5), ca.SX.sym("u", 2)
+    xf, J = F(t0, y[:4], uk)
+    step = ca.Function("step", [y, ca.vertcat(t0, uk)], [ca.vertcat(xf, y[4] + J)])
+    y0 = np.concatenate([np.asarray(x0, dtype=float), [0.0]])
+    ys = np.asarray(step.mapaccum(K)(y0, np.column_stack([np.arange(K) * dt, u]).T)).T
+    return np.vstack([y0[:4], ys[:, :4]]), float(ys[-1, 4])
 
 
 def solve_grid(ca, plant, x0, grid: Grid, u_max: float, disturbance: str, u_guess, x_guess, ipopt: dict):
@@ -190,7 +192,7 @@ def solve_grid(ca, plant, x0, grid: Grid, u_max: float, disturbance: str, u_gues
     U = ca.MX.sym("U", 2, K)
     xf, J = F(ca.DM(grid.t[:-1]).T, X[:, :-1], U)
     nlp = {"x": ca.vertcat(ca.vec(X), ca.vec(U)), "f": ca.sum2(J), "g": ca.vec(xf - X[:, 1:])}
-    opts = {"expand": True, "print_time": False, "ipopt": {"print_level": 0, "sb": "yes", **ipopt}}
+    opts = {"print_time": False, "ipopt": {"print_level": 0, "sb": "yes", **ipopt}}
     solver = ca.nlpsol("bound", "ipopt", nlp, opts)
     x0 = np.asarray(x0, dtype=float)
     lbX, ubX = np.full((4, K + 1), -np.inf), np.full((4, K + 1), np.inf)
@@ -279,7 +281,7 @@ def ise_lower_bound(
         # Piecewise-constant torque on K intervals is the same torque on 2K: the next start is feasible.
         u_guess = np.repeat(u, 2, axis=0)
         grid = Grid(t1, 2 * grid.K, substeps_for(t1 / (2 * grid.K), disturbance))
-        x_guess = rollout_nodes(ca, plant, x0, u_guess, grid, disturbance)
+        x_guess = rollout(plant, x0, u_guess, t1, disturbance=disturbance, substeps=grid.substeps)[0]
     return BoundResult(
         ise_star=ise if converged else math.nan,
         converged=converged,
@@ -291,13 +293,3 @@ def ise_lower_bound(
         history=tuple(history),
         solve_s=time.perf_counter() - start,
     )
-
-
-def rollout_nodes(ca, plant, x0, u, grid: Grid, disturbance: str) -> np.ndarray:
-    """The node states (K+1, 4) of u (K, 2) on `grid`, by one mapaccum of the interval map."""
-    dt = grid.t1 / grid.K
-    F = casadi_interval(ca, casadi_vector_field(ca, plant, disturbance), dt, grid.substeps)
-    t0, x, uk = ca.SX.sym("t0"), ca.SX.sym("x", 4), ca.SX.sym("u", 2)
-    step = ca.Function("step", [x, ca.vertcat(t0, uk)], [F(t0, x, uk)[0]])
-    xs = step.mapaccum(grid.K)(ca.DM(x0), ca.DM(np.column_stack([grid.t[:-1], u]).T))
-    return np.vstack([np.asarray(x0, dtype=float), np.asarray(xs).T])

@@ -1,0 +1,219 @@
+"""`bound`: the least ISE any torque |u_i| <= u_max achieves from each initial state (docs/bound.md)."""
+
+import argparse
+import math
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .. import PAPER_CASES
+from ..cli import UsageError, positive_float, positive_int
+from ..closed_loop import paper_closed_loop
+from ..gains import SFFTACGains
+from ..initial_states import sample_initial_states
+from ..io import prepare_out_dir, write_json, write_npz
+from ..metrics import ise
+from ..optimal_control import (
+    COARSEST_DT,
+    DISTURBANCE_TERMS,
+    DISTURBANCES,
+    H_MAX,
+    CasadiMissing,
+    import_casadi,
+    ise_lower_bound,
+    rollout,
+)
+from ..plant import paper_true_arm
+from ..simulate import simulate
+from .montecarlo import load_ics
+from .simulate import check_horizon
+
+CONTROLLERS = ("sfftac", "nsftsmc")
+DEFAULT_REL_TOL = 5e-3
+DEFAULT_MAX_REFINEMENTS = 3
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser(
+        "bound",
+        help="optimal-control lower estimate of the ISE: bound.npz, summary.json",
+        description=(
+            "For each initial state, the least ISE over [0, t1] found for any torque |u_i| <= u_max on the "
+            "true plant with the disturbance known in advance (direct multiple shooting, CasADi + IPOPT, "
+            "warm-started from the better of SFFTAC and NSFTSMC). Initial states: the paper's two cases "
+            "(default), the rows [q1, q2, qd1, qd2] of --ics, or --n states drawn as montecarlo draws them. "
+            "Writes DIR/bound.npz and DIR/summary.json (docs/bound.md). Needs casadi: pip install -e \".[bound]\"."
+        ),
+    )
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--n", type=positive_int, default=None,
+                     help="number of states drawn from the default distribution (q in [-pi, pi]^2, qd in [-1, 1]^2)")
+    src.add_argument("--ics", metavar="FILE.npy", help="initial states: an (N, 4) array of rows [q1, q2, qd1, qd2]")
+    p.add_argument("--seed", type=int, default=0, help="with --n: PRNG seed of the draw (default 0)")
+    p.add_argument("--t1", type=positive_float, default=10.0, help="horizon [s], a multiple of 0.01 (default 10)")
+    p.add_argument("--u-max", type=positive_float, default=30.0, help="torque limit on each joint [N m] (default 30)")
+    p.add_argument("--disturbance", choices=sorted(DISTURBANCES), default="slow",
+                   help="terms of d(t) the optimiser knows: slow (default: 2 sin t, cos 2t; the 100 Hz term changes "
+                        "ISE* by < 1e-4, docs/bound.md), full (all, 20x slower), none")
+    p.add_argument("--rel-tol", type=positive_float, default=DEFAULT_REL_TOL,
+                   help=f"refine until ISE* moves by less than this fraction (default {DEFAULT_REL_TOL:g})")
+    p.add_argument("--max-refinements", type=int, default=DEFAULT_MAX_REFINEMENTS,
+                   help=f"doublings of the {COARSEST_DT:g} s control grid at most (default {DEFAULT_MAX_REFINEMENTS})")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder (created if missing)")
+    p.set_defaults(run=run)
+
+
+def initial_states(args) -> tuple[np.ndarray, dict]:
+    if args.ics is not None:
+        return load_ics(args.ics), {"source": "file", "file": args.ics}
+    if args.n is not None:
+        x0s = np.asarray(sample_initial_states(jax.random.PRNGKey(args.seed), args.n))
+        return x0s, {"source": "uniform", "seed": args.seed, "q_range": [-math.pi, math.pi], "qd_range": [-1.0, 1.0]}
+    cases = sorted(PAPER_CASES)
+    return np.array([PAPER_CASES[c] for c in cases]), {"source": "paper cases", "cases": cases}
+
+
+def check_args(args) -> None:
+    check_horizon(args.t1)
+    if not math.isfinite(args.rel_tol) or not 0 < args.rel_tol < 1:
+        raise UsageError(f"--rel-tol must lie in (0, 1), got {args.rel_tol:g}")
+    if args.max_refinements < 1:
+        raise UsageError(f"--max-refinements must be >= 1 (refinement needs two grids), got {args.max_refinements}")
+    try:
+        import_casadi()
+    except CasadiMissing as e:
+        raise UsageError(str(e)) from None
+
+
+def controller_rollouts(x0s: np.ndarray, t1: float, u_max: float) -> dict:
+    """ISE (NaN where the solve failed) and the rollouts of both controllers (paper gains, the same u_max)."""
+    gains = SFFTACGains(u_max=u_max)
+    out = {}
+    for name in CONTROLLERS:
+        loop = paper_closed_loop(name, gains)
+        trajs = [simulate(loop, jnp.asarray(x0), t1) for x0 in x0s]
+        out[name] = {
+            "ise": np.array([float(ise(tr.t, tr.z1)) if bool(tr.success) else math.nan for tr in trajs]),
+            "trajectories": trajs,
+        }
+    return out
+
+
+def warm_start(rollouts: dict, i: int):
+    """(t, u, x) of the controller with the lower ISE from state i, or None if both failed."""
+    ises = {name: r["ise"][i] for name, r in rollouts.items() if math.isfinite(r["ise"][i])}
+    if not ises:
+        return None, None
+    name = min(ises, key=ises.get)
+    tr = rollouts[name]["trajectories"][i]
+    return (np.asarray(tr.t), np.asarray(tr.u), np.concatenate([np.asarray(tr.q), np.asarray(tr.qd)], axis=1)), name
+
+
+def on_common_grid(result, K: int, x0, t1: float, disturbance: str) -> tuple[np.ndarray, np.ndarray]:
+    """u (K, 2) and x (K+1, 4) of `result` on K intervals (a multiple of its own): u repeated, the
+    nodes in between from the NLP's integrator."""
+    k = result.u.shape[0]
+    if k == K:
+        return result.u, np.concatenate([result.q, result.qd], axis=1)
+    u = np.repeat(result.u, K // k, axis=0)
+    return u, rollout(paper_true_arm(), x0, u, t1, disturbance=disturbance)[0]
+
+
+def run(args: argparse.Namespace) -> int:
+    check_args(args)
+    x0s, source = initial_states(args)
+    out = prepare_out_dir(args.out)
+    from tqdm import tqdm
+
+    start = time.perf_counter()
+    rollouts = controller_rollouts(x0s, args.t1, args.u_max)
+    rollouts_s = time.perf_counter() - start
+    results, warm_names = [], []
+    for i, x0 in enumerate(tqdm(x0s, desc="bound", unit="state", disable=args.no_progress)):
+        ws, name = warm_start(rollouts, i)
+        try:
+            results.append(ise_lower_bound(
+                x0, paper_true_arm(), args.t1, args.u_max, disturbance=args.disturbance, warm_start=ws,
+                rel_tol=args.rel_tol, max_refinements=args.max_refinements,
+            ))
+        except ValueError as e:
+            raise UsageError(f"state {i}: {e}") from None
+        warm_names.append(name)
+
+    K = max(r.u.shape[0] for r in results)
+    grids = [on_common_grid(r, K, x0, args.t1, args.disturbance) for r, x0 in zip(results, x0s, strict=True)]
+    ise_star = np.array([r.ise_star for r in results])
+    converged = np.array([r.converged for r in results])
+    arrays = {
+        "x0": x0s,
+        "ise_star": ise_star,
+        "converged": converged,
+        "t": np.linspace(0.0, args.t1, K + 1),
+        "u": np.stack([u for u, _ in grids]),
+        "q": np.stack([x[:, :2] for _, x in grids]),
+        "qd": np.stack([x[:, 2:] for _, x in grids]),
+        "intervals": np.array([r.u.shape[0] for r in results]),
+    }
+    for name in CONTROLLERS:
+        arrays[f"{name}_ise"] = rollouts[name]["ise"]
+        arrays[f"{name}_ratio"] = rollouts[name]["ise"] / ise_star
+
+    rows = [
+        {
+            "x0": x0,
+            "ise_star": r.ise_star,
+            "converged": r.converged,
+            "status": r.status,
+            "intervals": r.u.shape[0],
+            "dt": args.t1 / r.u.shape[0],
+            "history": [{"intervals": k, "ise": j, "ipopt_status": s, "iterations": it} for k, j, s, it in r.history],
+            "solve_s": r.solve_s,
+            "warm_start": warm_names[i],
+            **{f"{name}_ise": rollouts[name]["ise"][i] for name in CONTROLLERS},
+            **{f"{name}_ratio": arrays[f"{name}_ratio"][i] for name in CONTROLLERS},
+        }
+        for i, (x0, r) in enumerate(zip(x0s, results, strict=True))
+    ]
+    solve_s = np.array([r.solve_s for r in results])
+    ok = converged
+    summary = {
+        "n": int(x0s.shape[0]),
+        "initial_states": source,
+        "settings": {
+            "t1": args.t1,
+            "u_max": args.u_max,
+            "disturbance": args.disturbance,
+            "disturbance_terms": DISTURBANCE_TERMS[args.disturbance],
+            "plant": "paper_true_arm (m1 = 1.5, m2 = 0.5, J1 = J2 = 5, l1 = 1, l2 = 0.8, g = 9.8)",
+            "solver": f"direct multiple shooting, CasADi {import_casadi().__version__} + IPOPT (MUMPS), exact Hessian",
+            "control": "piecewise constant on equal intervals",
+            "integrator": f"fixed-step RK4, steps <= {H_MAX[args.disturbance]:g} s, ISE integrand as a fifth state",
+            "coarsest_dt": COARSEST_DT,
+            "refinement": "intervals doubled until |ISE*(2K) - ISE*(K)| < rel_tol ISE*(2K)",
+            "rel_tol": args.rel_tol,
+            "max_refinements": args.max_refinements,
+            "ipopt_tol": 1e-8,
+            "warm_start": "the rollout of the controller with the lower ISE (paper gains, the same u_max)",
+            "controllers": "paper gains, full disturbance, saturation at u_max; ISE by the trapezoid rule on 0.01 s",
+        },
+        "mean_ise_star": float(np.mean(ise_star[ok])) if ok.any() else None,
+        "n_converged": int(ok.sum()),
+        "n_not_converged": int((~ok).sum()),
+        "not_converged": [i for i in range(len(results)) if not ok[i]],
+        **{f"mean_{name}_ratio": float(np.mean(arrays[f"{name}_ratio"][ok])) if ok.any() else None
+           for name in CONTROLLERS},
+        "timing": {
+            "total_s": time.perf_counter() - start,
+            "controller_rollouts_s": rollouts_s,
+            "solve_s_mean": float(solve_s.mean()),
+            "solve_s_max": float(solve_s.max()),
+        },
+        "states": rows,
+    }
+    write_npz(out / "bound.npz", **arrays)
+    write_json(out / "summary.json", summary)
+    print(f"wrote {out / 'bound.npz'} and {out / 'summary.json'}: {int(ok.sum())} of {len(results)} converged")
+    return 0
