@@ -9,15 +9,15 @@ import sys
 
 import jax.numpy as jnp
 import numpy as np
+import numpy_reference as ref
 import pytest
+from scipy.integrate import solve_ivp
+from test_cli import assert_refused, files_under, run_cli
 
-pytest.importorskip("casadi")
-import casadi as ca  # noqa: E402
-from scipy.integrate import solve_ivp  # noqa: E402
-
-from sfftac_jax import PAPER_CASES, PaperDisturbance, PaperReference, TwoLinkArm, paper_closed_loop, simulate  # noqa: E402
-from sfftac_jax.metrics import ise  # noqa: E402
-from sfftac_jax.optimal_control import (  # noqa: E402
+from sfftac_jax import PAPER_CASES, PaperDisturbance, PaperReference, TwoLinkArm, paper_closed_loop, simulate
+from sfftac_jax.gains import SFFTACGains
+from sfftac_jax.metrics import ise
+from sfftac_jax.optimal_control import (
     casadi_bias,
     casadi_mass_matrix,
     casadi_reference,
@@ -27,15 +27,13 @@ from sfftac_jax.optimal_control import (  # noqa: E402
     rollout,
 )
 
-from .test_cli import assert_refused, files_under, run_cli  # noqa: E402
+ca = pytest.importorskip("casadi")
 
 T1 = 1.0
 PERTURBED = TwoLinkArm(m1=1.8, m2=0.9, J1=4.0, J2=6.5, l1=1.1, l2=0.7)
 
 
 def controller_run(name: str, x0, t1: float, u_max: float = 30.0):
-    from sfftac_jax.gains import SFFTACGains
-
     tr = simulate(paper_closed_loop(name, SFFTACGains(u_max=u_max)), jnp.asarray(x0), t1)
     assert bool(tr.success)
     return float(ise(tr.t, tr.z1)), (np.asarray(tr.t), np.asarray(tr.u), np.concatenate([tr.q, tr.qd], axis=1))
@@ -90,15 +88,16 @@ def test_refinement_history_converges(case1):
     assert r.u.shape == (ks[-1], 2) and r.q.shape == r.qd.shape == (ks[-1] + 1, 2) and r.t.shape == (ks[-1] + 1,)
 
 
-def scipy_ise(plant: TwoLinkArm, x0, u, t1: float) -> tuple[float, np.ndarray]:
-    """ISE and x(t1) of the piecewise-constant u (K, 2), by DOP853 at rtol 1e-12 one interval at a time."""
-    ref, dist = PaperReference(), PaperDisturbance()
+def scipy_ise(x0, u, t1: float) -> tuple[float, np.ndarray]:
+    """ISE and x(t1) of the piecewise-constant u (K, 2) on the true plant of numpy_reference (the
+    slow disturbance terms, as the bound keeps them), by DOP853 at rtol 1e-12 one interval at a time."""
 
     def rhs(t, y, uk):
         q, qd = y[:2], y[2:4]
-        d = np.asarray(dist(t)) - 0.5 * np.sin(200 * np.pi * t)  # the slow terms, as the bound keeps them
-        qdd = np.asarray(plant.forward_dynamics(jnp.asarray(q), jnp.asarray(qd), jnp.asarray(uk + d)))
-        return np.concatenate([qd, qdd, [np.sum((q - np.asarray(ref(t)[0])) ** 2)]])
+        d = ref.disturbance(t) - 0.5 * np.sin(200 * np.pi * t)
+        tau = uk + d - ref.coriolis(q, qd, ref.TRUE_MASSES) @ qd - ref.gravity(q, ref.TRUE_MASSES)
+        qdd = ref.inv2(ref.mass_matrix(q, ref.TRUE_MASSES)) @ tau
+        return np.concatenate([qd, qdd, [np.sum((q - ref.reference(t)[0]) ** 2)]])
 
     K = u.shape[0]
     y = np.concatenate([x0, [0.0]])
@@ -110,7 +109,7 @@ def scipy_ise(plant: TwoLinkArm, x0, u, t1: float) -> tuple[float, np.ndarray]:
 
 def test_ise_matches_an_independent_integration(case1):
     x0, _, r = case1
-    J, x1 = scipy_ise(TwoLinkArm(), x0, r.u, T1)
+    J, x1 = scipy_ise(x0, r.u, T1)
     assert abs(J - r.ise_star) < 1e-6 * J
     np.testing.assert_allclose(x1, np.concatenate([r.q[-1], r.qd[-1]]), atol=1e-6)
     xs, J_rollout = rollout(TwoLinkArm(), x0, r.u, T1)
@@ -128,10 +127,15 @@ def test_bound_rises_when_u_max_falls(case1):
 
 
 def test_bound_uses_the_plant_it_is_given():
-    x0 = np.array(PAPER_CASES[2])
-    light, heavy = (ise_lower_bound(x0, TwoLinkArm(m2=m2), 0.5, 30.0) for m2 in (0.5, 2.0))
-    assert light.converged and heavy.converged
-    assert heavy.ise_star > light.ise_star
+    """Each plant's optimal torque does better on it than the other plant's optimal torque."""
+    x0, t1 = np.array(PAPER_CASES[2]), 0.5
+    plants = (TwoLinkArm(), PERTURBED)
+    results = [ise_lower_bound(x0, p, t1, 30.0) for p in plants]
+    assert all(r.converged for r in results)
+    assert abs(results[0].ise_star - results[1].ise_star) > 1e-3 * results[0].ise_star
+    for plant, own, other in ((plants[0], *results), (plants[1], *results[::-1])):
+        assert rollout(plant, x0, own.u, t1)[1] == pytest.approx(own.ise_star, rel=1e-9)
+        assert rollout(plant, x0, other.u, t1)[1] > own.ise_star
 
 
 def test_non_convergence_is_reported_not_raised():
@@ -160,12 +164,13 @@ def test_cli_writes_documented_fields(tmp_path):
     ics = tmp_path / "ics.npy"
     np.save(ics, np.array([PAPER_CASES[2], [0.3, -1.0, 0.5, -0.5]]))
     out = tmp_path / "out"
-    assert run_cli(["bound", "--ics", str(ics), "--t1", "0.5", "--no-progress", "--out", str(out)]) == 0
+    # T1 as in case1, so that the controllers' rollouts reuse its compiled solve.
+    assert run_cli(["bound", "--ics", str(ics), "--t1", str(T1), "--no-progress", "--out", str(out)]) == 0
     assert sorted(p.name for p in files_under(out)) == ["bound.npz", "summary.json"]
     z = np.load(out / "bound.npz")
     N, K = 2, z["u"].shape[1]
     assert z["x0"].shape == (N, 4) and z["ise_star"].shape == (N,) and z["converged"].dtype == bool
-    assert z["t"].shape == (K + 1,) and z["t"][-1] == pytest.approx(0.5)
+    assert z["t"].shape == (K + 1,) and z["t"][-1] == pytest.approx(T1)
     assert z["q"].shape == z["qd"].shape == (N, K + 1, 2)
     np.testing.assert_allclose(z["q"][:, 0], z["x0"][:, :2])
     assert np.all(z["converged"])
@@ -174,11 +179,11 @@ def test_cli_writes_documented_fields(tmp_path):
         np.testing.assert_allclose(z[f"{name}_ratio"], z[f"{name}_ise"] / z["ise_star"])
     # The stored torque, integrated again, gives the stored ISE*.
     for i in range(N):
-        _, J = rollout(TwoLinkArm(), z["x0"][i], z["u"][i], 0.5)
+        _, J = rollout(TwoLinkArm(), z["x0"][i], z["u"][i], T1)
         assert J == pytest.approx(z["ise_star"][i], rel=1e-4)
     s = json.loads((out / "summary.json").read_text())
     assert s["n"] == N and s["n_converged"] == N and s["n_not_converged"] == 0
-    assert s["settings"]["t1"] == 0.5 and s["settings"]["u_max"] == 30.0 and s["settings"]["disturbance"] == "slow"
+    assert s["settings"]["t1"] == T1 and s["settings"]["u_max"] == 30.0 and s["settings"]["disturbance"] == "slow"
     assert s["mean_ise_star"] == pytest.approx(float(np.mean(z["ise_star"])))
     row = s["states"][0]
     assert {"x0", "ise_star", "converged", "status", "history", "solve_s", "sfftac_ise", "nsftsmc_ratio"} <= set(row)
