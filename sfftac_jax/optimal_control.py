@@ -14,6 +14,7 @@ and it is open-loop with perfect knowledge, so no causal controller of the same 
 limit can do better than the infimum. casadi is imported on first use, never by the simulator.
 """
 
+import functools
 import math
 import time
 from typing import NamedTuple
@@ -42,6 +43,9 @@ H_MAX = {"full": 5e-4, "slow": 0.01, "none": 0.01}
 """Largest RK4 step [s] (docs/bound.md, "Accuracy"): 5e-4 s resolves the 100 Hz term (20 steps
 per period: ISE within 2e-6 of DOP853 at rtol 1e-12), 0.01 s is enough for the smooth terms
 (within 2e-6)."""
+
+IPOPT_TOL = 1e-8
+"""IPOPT's relative convergence tolerance (its `tol`)."""
 
 SUCCESS = ("Solve_Succeeded",)
 """IPOPT return statuses counted as converged (not Solved_To_Acceptable_Level: looser tolerances)."""
@@ -184,23 +188,47 @@ def rollout(
     return np.vstack([y0[:4], ys[:, :4]]), float(ys[-1, 4])
 
 
-def solve_grid(ca, plant, x0, grid: Grid, u_max: float, disturbance: str, u_guess, x_guess, ipopt: dict):
-    """One multiple-shooting NLP on `grid`: (ISE, u (K, 2), x (K+1, 4), IPOPT status, iterations)."""
+@functools.lru_cache(maxsize=32)
+def nlp_solver(params: tuple, disturbance: str, grid: Grid, jit: bool, ipopt: tuple):
+    """The IPOPT solver of the multiple-shooting NLP on `grid`, for the plant TwoLinkArm(**dict(params)).
+
+    x0 and u_max enter as variable bounds at call time, so one solver (and, with jit, one
+    compilation) serves every initial state and torque limit on the same plant and grid.
+    """
+    ca = import_casadi()
     K, dt = grid.K, grid.t1 / grid.K
-    F = casadi_interval(ca, casadi_vector_field(ca, plant, disturbance), dt, grid.substeps).map(K)
+    f = casadi_vector_field(ca, TwoLinkArm(**dict(params)), disturbance)
+    F = casadi_interval(ca, f, dt, grid.substeps).map(K)
     X = ca.MX.sym("X", 4, K + 1)
     U = ca.MX.sym("U", 2, K)
     xf, J = F(ca.DM(grid.t[:-1]).T, X[:, :-1], U)
     nlp = {"x": ca.vertcat(ca.vec(X), ca.vec(U)), "f": ca.sum2(J), "g": ca.vec(xf - X[:, 1:])}
-    opts = {"print_time": False, "ipopt": {"print_level": 0, "sb": "yes", **ipopt}}
-    solver = ca.nlpsol("bound", "ipopt", nlp, opts)
-    x0 = np.asarray(x0, dtype=float)
+    opts = {"print_time": False, "show_eval_warnings": False, "ipopt": {"print_level": 0, "sb": "yes", **dict(ipopt)}}
+    if jit:
+        opts |= {"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O1"], "verbose": False}}
+    return ca.nlpsol("bound", "ipopt", nlp, opts), ca.Function("fg", [nlp["x"]], [nlp["f"], nlp["g"]])
+
+
+def start_point(fg, x0, grid: Grid, u_max: float, u_guess, x_guess):
+    """The NLP's starting point and bounds (w0, lbx, ubx); ValueError if f or g is not finite there."""
+    K = grid.K
     lbX, ubX = np.full((4, K + 1), -np.inf), np.full((4, K + 1), np.inf)
     lbX[:, 0] = ubX[:, 0] = x0
     lbx = np.concatenate([lbX.ravel(order="F"), np.full(2 * K, -u_max)])
     ubx = np.concatenate([ubX.ravel(order="F"), np.full(2 * K, u_max)])
     w0 = np.concatenate([np.asarray(x_guess, dtype=float).T.ravel(order="F"), np.asarray(u_guess).T.ravel(order="F")])
     w0 = np.clip(w0, lbx, ubx)
+    if not all(np.all(np.isfinite(np.asarray(v))) for v in fg(w0)):
+        raise ValueError(f"the NLP from x0 = {np.asarray(x0).tolist()} cannot start: its first point does not evaluate")
+    return w0, lbx, ubx
+
+
+def solve_grid(solver, fg, x0, grid: Grid, u_max: float, u_guess, x_guess):
+    """One NLP solve: (ISE, u (K, 2), x (K+1, 4), IPOPT status, iterations).
+
+    Raises ValueError if the objective or the defects are not finite at the starting point."""
+    K = grid.K
+    w0, lbx, ubx = start_point(fg, x0, grid, u_max, u_guess, x_guess)
     sol = solver(x0=w0, lbx=lbx, ubx=ubx, lbg=0.0, ubg=0.0)
     stats = solver.stats()
     w = np.asarray(sol["x"]).ravel()
@@ -215,10 +243,30 @@ def warm_start_on_grid(t_grid: np.ndarray, warm_start, x0, u_max: float) -> tupl
     if warm_start is None:
         return np.zeros((K, 2)), np.tile(np.asarray(x0, dtype=float), (K + 1, 1))
     ts, us, xs = (np.asarray(a, dtype=float) for a in warm_start)
+    if not all(np.all(np.isfinite(a)) for a in (ts, us, xs)):
+        raise ValueError("the warm start holds NaN or inf")
     mid = 0.5 * (t_grid[:-1] + t_grid[1:])
     u = np.stack([np.interp(mid, ts, us[:, i]) for i in range(2)], axis=1)
     x = np.stack([np.interp(t_grid, ts, xs[:, i]) for i in range(4)], axis=1)
     return np.clip(u, -u_max, u_max), x
+
+
+def first_grid(t1: float, coarsest_dt: float, disturbance: str) -> Grid:
+    K = max(1, math.ceil(t1 / coarsest_dt - 1e-9))
+    return Grid(t1, K, substeps_for(t1 / K, disturbance))
+
+
+def check_startable(
+    x0, plant: TwoLinkArm, t1: float, u_max: float, *, disturbance: str = "slow", coarsest_dt: float = COARSEST_DT
+) -> None:
+    """Raise ValueError if the NLP of `ise_lower_bound` cannot start from zero torque at rest at x0
+    (what a command checks for every state before it writes anything)."""
+    grid = first_grid(t1, coarsest_dt, disturbance)
+    params = tuple(sorted(plant_parameters(plant).items()))
+    ipopt = tuple(sorted({"tol": IPOPT_TOL, "max_iter": 0}.items()))
+    _, fg = nlp_solver(params, disturbance, grid, False, ipopt)
+    u, x = warm_start_on_grid(grid.t, None, x0, u_max)
+    start_point(fg, x0, grid, u_max, u, x)
 
 
 def ise_lower_bound(
@@ -233,6 +281,7 @@ def ise_lower_bound(
     coarsest_dt: float = COARSEST_DT,
     max_refinements: int = 3,
     ipopt: dict | None = None,
+    jit: bool = False,
 ) -> BoundResult:
     """The least ISE over [0, t1] found for |u_i| <= u_max on `plant` from x0 = [q1, q2, qd1, qd2].
 
@@ -241,13 +290,16 @@ def ise_lower_bound(
     first grid has ceil(t1 / coarsest_dt) intervals; each refinement doubles them, warm-started
     from the previous solution (which is feasible on the finer grid), until ISE* moves by less than
     rel_tol (relative) or max_refinements doublings are spent. disturbance: "full", "slow" (default:
-    the 100 Hz term left out, docs/bound.md) or "none". ipopt: extra IPOPT options.
+    the 100 Hz term left out, docs/bound.md) or "none". ipopt: extra IPOPT options. jit: compile
+    the NLP's functions with the system C compiler (gcc): ~6 s once per plant and grid, then each
+    solve ~4x faster; solvers are cached, so it pays from a handful of states on one plant.
 
-    Raises ValueError for an infeasible problem statement (non-finite x0, u_max <= 0 or not
-    finite, t1 <= 0) or an NLP whose starting point does not evaluate; a non-converged NLP is not
-    an error: `converged` is False and ise_star is NaN.
+    Raises ValueError for an infeasible problem statement (non-finite x0 or warm start, u_max <= 0
+    or not finite, t1 <= 0) or an NLP whose starting point does not evaluate (e.g. qd(0) so large
+    that the first grid's RK4 overflows); a non-converged NLP is not an error: `converged` is
+    False, ise_star is NaN and `status` says why.
     """
-    ca = import_casadi()
+    import_casadi()
     plant = TwoLinkArm() if plant is None else plant
     x0 = np.asarray(x0, dtype=float)
     if x0.shape != (4,) or not np.all(np.isfinite(x0)):
@@ -258,17 +310,16 @@ def ise_lower_bound(
         raise ValueError(f"t1 must be a finite number > 0, got {t1}")
     if disturbance not in DISTURBANCES:
         raise ValueError(f"disturbance must be one of {sorted(DISTURBANCES)}, got {disturbance!r}")
-    ipopt = {"tol": 1e-8, "max_iter": 1000, **(ipopt or {})}
+    params = tuple(sorted(plant_parameters(plant).items()))
+    ipopt = tuple(sorted({"tol": IPOPT_TOL, "max_iter": 1000, **(ipopt or {})}.items()))
 
-    K = max(1, math.ceil(t1 / coarsest_dt - 1e-9))
-    grid = Grid(t1, K, substeps_for(t1 / K, disturbance))
+    grid = first_grid(t1, coarsest_dt, disturbance)
     u_guess, x_guess = warm_start_on_grid(grid.t, warm_start, x0, u_max)
     history, start = [], time.perf_counter()
     while True:
-        ise, u, x, status, iters = solve_grid(ca, plant, x0, grid, u_max, disturbance, u_guess, x_guess, ipopt)
+        solver, fg = nlp_solver(params, disturbance, grid, jit, ipopt)
+        ise, u, x, status, iters = solve_grid(solver, fg, x0, grid, u_max, u_guess, x_guess)
         history.append((grid.K, ise, status, iters))
-        if status == "Invalid_Number_Detected" and iters == 0:
-            raise ValueError(f"the NLP from x0 = {x0.tolist()} cannot start: its first point does not evaluate")
         if status not in SUCCESS:
             converged, reason = False, f"IPOPT: {status} on {grid.K} intervals"
             break

@@ -4,6 +4,7 @@ non-convergence, and the `bound` command's files and error paths."""
 
 import json
 import math
+import shutil
 import subprocess
 import sys
 
@@ -198,14 +199,26 @@ def test_cli_writes_documented_fields(tmp_path):
         (["--ics", "MALFORMED"], ["--ics", "shape"]),
         (["--ics", "NAN"], ["--ics", "NaN"]),
         (["--rel-tol", "2"], ["--rel-tol"]),
+        (["--ics", "HUGE"], ["state 1", "cannot start"]),
     ],
 )
 def test_cli_bad_input(tmp_path, capsys, argv, needles):
     np.save(tmp_path / "bad.npy", np.zeros((3, 5)))
     np.save(tmp_path / "nan.npy", np.array([[0.0, np.nan, 0.0, 0.0]]))
-    argv = [a.replace("MALFORMED", str(tmp_path / "bad.npy")).replace("NAN", str(tmp_path / "nan.npy")) for a in argv]
+    np.save(tmp_path / "huge.npy", np.array([[1.0, 0.5, 0.0, 0.0], [0.0, 0.0, 1e5, 0.0]]))
+    files = {"MALFORMED": "bad.npy", "NAN": "nan.npy", "HUGE": "huge.npy"}
+    argv = [str(tmp_path / files[a]) if a in files else a for a in argv]
     out = tmp_path / "out"
     assert_refused(["bound", *argv, "--out", str(out)], out, capsys, *needles)
+
+
+@pytest.mark.skipif(shutil.which("gcc") is None, reason="jit needs gcc")
+def test_jit_gives_the_same_bound():
+    # One grid of one-RK4-step intervals: the compile time grows with the unrolled substeps.
+    kw = dict(coarsest_dt=0.01, max_refinements=0)
+    plain, compiled = (ise_lower_bound(PAPER_CASES[1], TwoLinkArm(), 0.2, 30.0, jit=jit, **kw) for jit in (False, True))
+    assert compiled.history[-1][2] == "Solve_Succeeded"
+    assert compiled.history[-1][1] == pytest.approx(plain.history[-1][1], rel=1e-9)
 
 
 def test_cli_without_casadi(tmp_path, capsys, monkeypatch):

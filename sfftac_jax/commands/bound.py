@@ -2,6 +2,7 @@
 
 import argparse
 import math
+import shutil
 import time
 
 import jax
@@ -20,7 +21,9 @@ from ..optimal_control import (
     DISTURBANCE_TERMS,
     DISTURBANCES,
     H_MAX,
+    IPOPT_TOL,
     CasadiMissing,
+    check_startable,
     import_casadi,
     ise_lower_bound,
     rollout,
@@ -61,6 +64,9 @@ def add_parser(sub) -> None:
                    help=f"refine until ISE* moves by less than this fraction (default {DEFAULT_REL_TOL:g})")
     p.add_argument("--max-refinements", type=int, default=DEFAULT_MAX_REFINEMENTS,
                    help=f"doublings of the {COARSEST_DT:g} s control grid at most (default {DEFAULT_MAX_REFINEMENTS})")
+    p.add_argument("--jit", action="store_true",
+                   help="compile the NLP with the system C compiler: ~6 s once per grid, then ~4x faster per state "
+                        "(pays from about 5 states at t1 = 10)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder (created if missing)")
     p.set_defaults(run=run)
@@ -86,6 +92,8 @@ def check_args(args) -> None:
         import_casadi()
     except CasadiMissing as e:
         raise UsageError(str(e)) from None
+    if args.jit and shutil.which("gcc") is None:
+        raise UsageError("--jit needs a C compiler (gcc) on the PATH")
 
 
 def controller_rollouts(x0s: np.ndarray, t1: float, u_max: float) -> dict:
@@ -125,6 +133,11 @@ def on_common_grid(result, K: int, x0, t1: float, disturbance: str) -> tuple[np.
 def run(args: argparse.Namespace) -> int:
     check_args(args)
     x0s, source = initial_states(args)
+    for i, x0 in enumerate(x0s):
+        try:
+            check_startable(x0, paper_true_arm(), args.t1, args.u_max, disturbance=args.disturbance)
+        except ValueError as e:
+            raise UsageError(f"state {i}: {e}") from None
     out = prepare_out_dir(args.out)
     from tqdm import tqdm
 
@@ -137,7 +150,7 @@ def run(args: argparse.Namespace) -> int:
         try:
             results.append(ise_lower_bound(
                 x0, paper_true_arm(), args.t1, args.u_max, disturbance=args.disturbance, warm_start=ws,
-                rel_tol=args.rel_tol, max_refinements=args.max_refinements,
+                rel_tol=args.rel_tol, max_refinements=args.max_refinements, jit=args.jit,
             ))
         except ValueError as e:
             raise UsageError(f"state {i}: {e}") from None
@@ -195,7 +208,8 @@ def run(args: argparse.Namespace) -> int:
             "refinement": "intervals doubled until |ISE*(2K) - ISE*(K)| < rel_tol ISE*(2K)",
             "rel_tol": args.rel_tol,
             "max_refinements": args.max_refinements,
-            "ipopt_tol": 1e-8,
+            "ipopt_tol": IPOPT_TOL,
+            "jit": args.jit,
             "warm_start": "the rollout of the controller with the lower ISE (paper gains, the same u_max)",
             "controllers": "paper gains, full disturbance, saturation at u_max; ISE by the trapezoid rule on 0.01 s",
         },
