@@ -70,8 +70,9 @@ class BoundResult(NamedTuple):
     every NLP solved (IPOPT Solve_Succeeded) and the last refinement moved ISE* by < rel_tol;
     status: IPOPT's status of the last solve, or why refinement stopped; t (K+1,) the nodes of the
     final grid [s]; u (K, 2) the torque on [t_k, t_k+1) [N m]; q, qd (K+1, 2) the trajectory at the
-    nodes; history: (intervals, ISE, IPOPT status, IPOPT iterations) of each grid; solve_s: wall
-    time of every solve together [s].
+    nodes; history: (intervals, ISE, IPOPT status, IPOPT iterations) of each grid, the first one
+    the best of `starts`, (label, ISE, IPOPT status) of each start on the first grid; solve_s: wall
+    time of every solve together, solver construction (and jit compilation) included [s].
     """
 
     ise_star: float
@@ -82,6 +83,7 @@ class BoundResult(NamedTuple):
     q: np.ndarray
     qd: np.ndarray
     history: tuple[tuple[int, float, str, int], ...]
+    starts: tuple[tuple[str, float, str], ...]
     solve_s: float
 
 
@@ -276,7 +278,8 @@ def ise_lower_bound(
     u_max: float = 30.0,
     *,
     disturbance: str = "slow",
-    warm_start: tuple | None = None,
+    warm_start: tuple | list[tuple] | None = None,
+    zero_start: bool = True,
     rel_tol: float = 5e-3,
     coarsest_dt: float = COARSEST_DT,
     max_refinements: int = 3,
@@ -286,10 +289,12 @@ def ise_lower_bound(
     """The least ISE over [0, t1] found for |u_i| <= u_max on `plant` from x0 = [q1, q2, qd1, qd2].
 
     warm_start: (t (S,), u (S, 2), x (S, 4)) of a trajectory to start from (e.g. a controller's
-    rollout), interpolated onto the first grid; None starts from zero torque at rest at x0. The
-    first grid has ceil(t1 / coarsest_dt) intervals; each refinement doubles them, warm-started
-    from the previous solution (which is feasible on the finer grid), until ISE* moves by less than
-    rel_tol (relative) or max_refinements doublings are spent. disturbance: "full", "slow" (default:
+    rollout), interpolated onto the first grid, or a list of them; with zero_start, zero torque
+    at rest at x0 is a start too. The first grid has ceil(t1 / coarsest_dt) intervals and is
+    solved from every start (the NLP has local optima: docs/bound.md); the best converged
+    solution is refined: each refinement doubles the intervals, warm-started from the previous
+    solution (which is feasible on the finer grid), until ISE* moves by less than rel_tol
+    (relative) or max_refinements doublings are spent. disturbance: "full", "slow" (default:
     the 100 Hz term left out, docs/bound.md) or "none". ipopt: extra IPOPT options. jit: compile
     the NLP's functions with the system C compiler (gcc): ~6 s once per plant and grid, then each
     solve ~4x faster; solvers are cached, so it pays from a handful of states on one plant.
@@ -314,11 +319,18 @@ def ise_lower_bound(
     ipopt = tuple(sorted({"tol": IPOPT_TOL, "max_iter": 1000, **(ipopt or {})}.items()))
 
     grid = first_grid(t1, coarsest_dt, disturbance)
-    u_guess, x_guess = warm_start_on_grid(grid.t, warm_start, x0, u_max)
-    history, start = [], time.perf_counter()
+    warm = [] if warm_start is None else list(warm_start) if isinstance(warm_start, list) else [warm_start]
+    guesses = [(f"warm_start[{i}]", *warm_start_on_grid(grid.t, w, x0, u_max)) for i, w in enumerate(warm)]
+    if zero_start or not guesses:
+        guesses.append(("zero", *warm_start_on_grid(grid.t, None, x0, u_max)))
+    history, starts, start = [], [], time.perf_counter()
     while True:
         solver, fg = nlp_solver(params, disturbance, grid, jit, ipopt)
-        ise, u, x, status, iters = solve_grid(solver, fg, x0, grid, u_max, u_guess, x_guess)
+        solved = [solve_grid(solver, fg, x0, grid, u_max, u_guess, x_guess) for _, u_guess, x_guess in guesses]
+        if not history:
+            starts = [(label, r[0], r[3]) for (label, _, _), r in zip(guesses, solved, strict=True)]
+        ok = [r for r in solved if r[3] in SUCCESS]
+        ise, u, x, status, iters = min(ok, key=lambda r: r[0]) if ok else solved[0]
         history.append((grid.K, ise, status, iters))
         if status not in SUCCESS:
             converged, reason = False, f"IPOPT: {status} on {grid.K} intervals"
@@ -333,6 +345,7 @@ def ise_lower_bound(
         u_guess = np.repeat(u, 2, axis=0)
         grid = Grid(t1, 2 * grid.K, substeps_for(t1 / (2 * grid.K), disturbance))
         x_guess = rollout(plant, x0, u_guess, t1, disturbance=disturbance, substeps=grid.substeps)[0]
+        guesses = [("refined", u_guess, x_guess)]
     return BoundResult(
         ise_star=ise if converged else math.nan,
         converged=converged,
@@ -342,5 +355,6 @@ def ise_lower_bound(
         q=x[:, :2],
         qd=x[:, 2:],
         history=tuple(history),
+        starts=tuple(starts),
         solve_s=time.perf_counter() - start,
     )

@@ -45,8 +45,7 @@ def case1():
     """Both controllers and the bound from paper case 1 over T1 = 1 s (u_max = 30)."""
     x0 = np.array(PAPER_CASES[1])
     runs = {name: controller_run(name, x0, T1) for name in ("sfftac", "nsftsmc")}
-    best = min(runs, key=lambda n: runs[n][0])
-    return x0, runs, ise_lower_bound(x0, TwoLinkArm(), T1, 30.0, warm_start=runs[best][1])
+    return x0, runs, ise_lower_bound(x0, TwoLinkArm(), T1, 30.0, warm_start=[ws for _, ws in runs.values()])
 
 
 @pytest.mark.parametrize("plant", [TwoLinkArm(), PERTURBED], ids=["true", "perturbed"])
@@ -86,6 +85,8 @@ def test_refinement_history_converges(case1):
     assert all(h[2] == "Solve_Succeeded" for h in r.history)
     assert abs(r.history[-1][1] - r.history[-2][1]) < 5e-3 * r.ise_star
     assert r.ise_star == r.history[-1][1]
+    assert [label for label, _, _ in r.starts] == ["warm_start[0]", "warm_start[1]", "zero"]
+    assert r.history[0][1] == min(j for _, j, status in r.starts if status == "Solve_Succeeded")
     assert r.u.shape == (ks[-1], 2) and r.q.shape == r.qd.shape == (ks[-1] + 1, 2) and r.t.shape == (ks[-1] + 1,)
 
 
@@ -166,7 +167,7 @@ def test_cli_writes_documented_fields(tmp_path):
     np.save(ics, np.array([PAPER_CASES[2], [0.3, -1.0, 0.5, -0.5]]))
     out = tmp_path / "out"
     # T1 as in case1, so that the controllers' rollouts reuse its compiled solve.
-    assert run_cli(["bound", "--ics", str(ics), "--t1", str(T1), "--no-progress", "--out", str(out)]) == 0
+    assert run_cli(["bound", "--ics", str(ics), "--t1", str(T1), "--no-jit", "--no-progress", "--out", str(out)]) == 0
     assert sorted(p.name for p in files_under(out)) == ["bound.npz", "summary.json"]
     z = np.load(out / "bound.npz")
     N, K = 2, z["u"].shape[1]
@@ -188,6 +189,7 @@ def test_cli_writes_documented_fields(tmp_path):
     assert s["mean_ise_star"] == pytest.approx(float(np.mean(z["ise_star"])))
     row = s["states"][0]
     assert {"x0", "ise_star", "converged", "status", "history", "solve_s", "sfftac_ise", "nsftsmc_ratio"} <= set(row)
+    assert [start["start"] for start in row["starts"]] == ["sfftac", "nsftsmc", "zero torque"]
 
 
 @pytest.mark.parametrize(

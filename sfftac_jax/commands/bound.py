@@ -45,7 +45,7 @@ def add_parser(sub) -> None:
         description=(
             "For each initial state, the least ISE over [0, t1] found for any torque |u_i| <= u_max on the "
             "true plant with the disturbance known in advance (direct multiple shooting, CasADi + IPOPT, "
-            "warm-started from the better of SFFTAC and NSFTSMC). Initial states: the paper's two cases "
+            "started from SFFTAC's and NSFTSMC's rollouts and from zero torque). Initial states: the paper's two cases "
             "(default), the rows [q1, q2, qd1, qd2] of --ics, or --n states drawn as montecarlo draws them. "
             "Writes DIR/bound.npz and DIR/summary.json (docs/bound.md). Needs casadi: pip install -e \".[bound]\"."
         ),
@@ -64,9 +64,9 @@ def add_parser(sub) -> None:
                    help=f"refine until ISE* moves by less than this fraction (default {DEFAULT_REL_TOL:g})")
     p.add_argument("--max-refinements", type=int, default=DEFAULT_MAX_REFINEMENTS,
                    help=f"doublings of the {COARSEST_DT:g} s control grid at most (default {DEFAULT_MAX_REFINEMENTS})")
-    p.add_argument("--jit", action="store_true",
-                   help="compile the NLP with the system C compiler: ~6 s once per grid, then ~4x faster per state "
-                        "(pays from about 5 states at t1 = 10)")
+    p.add_argument("--jit", action=argparse.BooleanOptionalAction, default=None,
+                   help="compile the NLP with the system C compiler: ~7 s once per grid, then ~5x faster per state "
+                        "(default: on when gcc is on the PATH)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder (created if missing)")
     p.set_defaults(run=run)
@@ -92,7 +92,9 @@ def check_args(args) -> None:
         import_casadi()
     except CasadiMissing as e:
         raise UsageError(str(e)) from None
-    if args.jit and shutil.which("gcc") is None:
+    if args.jit is None:
+        args.jit = shutil.which("gcc") is not None
+    elif args.jit and shutil.which("gcc") is None:
         raise UsageError("--jit needs a C compiler (gcc) on the PATH")
 
 
@@ -110,14 +112,16 @@ def controller_rollouts(x0s: np.ndarray, t1: float, u_max: float) -> dict:
     return out
 
 
-def warm_start(rollouts: dict, i: int):
-    """(t, u, x) of the controller with the lower ISE from state i, or None if both failed."""
-    ises = {name: r["ise"][i] for name, r in rollouts.items() if math.isfinite(r["ise"][i])}
-    if not ises:
-        return None, None
-    name = min(ises, key=ises.get)
-    tr = rollouts[name]["trajectories"][i]
-    return (np.asarray(tr.t), np.asarray(tr.u), np.concatenate([np.asarray(tr.q), np.asarray(tr.qd)], axis=1)), name
+def warm_starts(rollouts: dict, i: int) -> tuple[list, list[str]]:
+    """The (t, u, x) of every controller whose rollout from state i succeeded, and their names."""
+    starts, names = [], []
+    for name, r in rollouts.items():
+        if math.isfinite(r["ise"][i]):
+            tr = r["trajectories"][i]
+            x = np.concatenate([np.asarray(tr.q), np.asarray(tr.qd)], axis=1)
+            starts.append((np.asarray(tr.t), np.asarray(tr.u), x))
+            names.append(name)
+    return starts, names
 
 
 def on_common_grid(result, K: int, x0, t1: float, disturbance: str) -> tuple[np.ndarray, np.ndarray]:
@@ -144,9 +148,9 @@ def run(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     rollouts = controller_rollouts(x0s, args.t1, args.u_max)
     rollouts_s = time.perf_counter() - start
-    results, warm_names = [], []
+    results, start_names = [], []
     for i, x0 in enumerate(tqdm(x0s, desc="bound", unit="state", disable=args.no_progress)):
-        ws, name = warm_start(rollouts, i)
+        ws, names = warm_starts(rollouts, i)
         try:
             results.append(ise_lower_bound(
                 x0, paper_true_arm(), args.t1, args.u_max, disturbance=args.disturbance, warm_start=ws,
@@ -154,7 +158,7 @@ def run(args: argparse.Namespace) -> int:
             ))
         except ValueError as e:
             raise UsageError(f"state {i}: {e}") from None
-        warm_names.append(name)
+        start_names.append({f"warm_start[{j}]": name for j, name in enumerate(names)} | {"zero": "zero torque"})
 
     K = max(r.u.shape[0] for r in results)
     grids = [on_common_grid(r, K, x0, args.t1, args.disturbance) for r, x0 in zip(results, x0s, strict=True)]
@@ -184,7 +188,7 @@ def run(args: argparse.Namespace) -> int:
             "dt": args.t1 / r.u.shape[0],
             "history": [{"intervals": k, "ise": j, "ipopt_status": s, "iterations": it} for k, j, s, it in r.history],
             "solve_s": r.solve_s,
-            "warm_start": warm_names[i],
+            "starts": [{"start": start_names[i][label], "ise": j, "ipopt_status": st} for label, j, st in r.starts],
             **{f"{name}_ise": rollouts[name]["ise"][i] for name in CONTROLLERS},
             **{f"{name}_ratio": arrays[f"{name}_ratio"][i] for name in CONTROLLERS},
         }
@@ -210,7 +214,8 @@ def run(args: argparse.Namespace) -> int:
             "max_refinements": args.max_refinements,
             "ipopt_tol": IPOPT_TOL,
             "jit": args.jit,
-            "warm_start": "the rollout of the controller with the lower ISE (paper gains, the same u_max)",
+            "starts": "the first grid is solved from each controller's rollout (paper gains, the same u_max) and from "
+            "zero torque at rest; the best converged solution is refined",
             "controllers": "paper gains, full disturbance, saturation at u_max; ISE by the trapezoid rule on 0.01 s",
         },
         "mean_ise_star": float(np.mean(ise_star[ok])) if ok.any() else None,
