@@ -339,7 +339,7 @@ def ise_lower_bound(
             converged, reason = True, status
             break
         if len(history) > max_refinements:
-            converged, reason = False, f"ISE* still moved by more than {rel_tol:.2%} on {grid.K} intervals"
+            converged, reason = False, f"ISE* still moved by more than {rel_tol * 100:.3g} % on {grid.K} intervals"
             break
         # Piecewise-constant torque on K intervals is the same torque on 2K: the next start is feasible.
         u_guess = np.repeat(u, 2, axis=0)
