@@ -191,12 +191,9 @@ def rollout(
 
 
 @functools.lru_cache(maxsize=32)
-def nlp_solver(params: tuple, disturbance: str, grid: Grid, jit: bool, ipopt: tuple):
-    """The IPOPT solver of the multiple-shooting NLP on `grid`, for the plant TwoLinkArm(**dict(params)).
-
-    x0 and u_max enter as variable bounds at call time, so one solver (and, with jit, one
-    compilation) serves every initial state and torque limit on the same plant and grid.
-    """
+def nlp_problem(params: tuple, disturbance: str, grid: Grid) -> tuple[dict, object]:
+    """The multiple-shooting NLP on `grid` for the plant TwoLinkArm(**dict(params)): casadi's nlp
+    dict (x = [vec(X (4, K+1)), vec(U (2, K))], f = ISE, g = defects) and fg(x) -> (f, g)."""
     ca = import_casadi()
     K, dt = grid.K, grid.t1 / grid.K
     f = casadi_vector_field(ca, TwoLinkArm(**dict(params)), disturbance)
@@ -205,10 +202,19 @@ def nlp_solver(params: tuple, disturbance: str, grid: Grid, jit: bool, ipopt: tu
     U = ca.MX.sym("U", 2, K)
     xf, J = F(ca.DM(grid.t[:-1]).T, X[:, :-1], U)
     nlp = {"x": ca.vertcat(ca.vec(X), ca.vec(U)), "f": ca.sum2(J), "g": ca.vec(xf - X[:, 1:])}
+    return nlp, ca.Function("fg", [nlp["x"]], [nlp["f"], nlp["g"]])
+
+
+@functools.lru_cache(maxsize=32)
+def nlp_solver(params: tuple, disturbance: str, grid: Grid, jit: bool, ipopt: tuple):
+    """IPOPT on `nlp_problem`. x0 and u_max enter as variable bounds at call time, so one solver
+    (and, with jit, one compilation) serves every initial state and torque limit on a plant and grid."""
+    ca = import_casadi()
+    nlp, _ = nlp_problem(params, disturbance, grid)
     opts = {"print_time": False, "show_eval_warnings": False, "ipopt": {"print_level": 0, "sb": "yes", **dict(ipopt)}}
     if jit:
         opts |= {"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O1"], "verbose": False}}
-    return ca.nlpsol("bound", "ipopt", nlp, opts), ca.Function("fg", [nlp["x"]], [nlp["f"], nlp["g"]])
+    return ca.nlpsol("bound", "ipopt", nlp, opts)
 
 
 def start_point(fg, x0, grid: Grid, u_max: float, u_guess, x_guess):
@@ -264,9 +270,7 @@ def check_startable(
     """Raise ValueError if the NLP of `ise_lower_bound` cannot start from zero torque at rest at x0
     (what a command checks for every state before it writes anything)."""
     grid = first_grid(t1, coarsest_dt, disturbance)
-    params = tuple(sorted(plant_parameters(plant).items()))
-    ipopt = tuple(sorted({"tol": IPOPT_TOL, "max_iter": 0}.items()))
-    _, fg = nlp_solver(params, disturbance, grid, False, ipopt)
+    _, fg = nlp_problem(tuple(sorted(plant_parameters(plant).items())), disturbance, grid)
     u, x = warm_start_on_grid(grid.t, None, x0, u_max)
     start_point(fg, x0, grid, u_max, u, x)
 
@@ -325,7 +329,7 @@ def ise_lower_bound(
         guesses.append(("zero", *warm_start_on_grid(grid.t, None, x0, u_max)))
     history, starts, start = [], [], time.perf_counter()
     while True:
-        solver, fg = nlp_solver(params, disturbance, grid, jit, ipopt)
+        solver, (_, fg) = nlp_solver(params, disturbance, grid, jit, ipopt), nlp_problem(params, disturbance, grid)
         solved = [solve_grid(solver, fg, x0, grid, u_max, u_guess, x_guess) for _, u_guess, x_guess in guesses]
         if not history:
             starts = [(label, r[0], r[3]) for (label, _, _), r in zip(guesses, solved, strict=True)]
