@@ -192,6 +192,17 @@ def test_cli_writes_documented_fields(tmp_path):
     assert [start["start"] for start in row["starts"]] == ["sfftac", "nsftsmc", "zero torque"]
 
 
+def test_cli_reports_a_state_that_did_not_converge(tmp_path):
+    out = tmp_path / "out"
+    argv = ["bound", "--t1", str(T1), "--rel-tol", "1e-12", "--max-refinements", "1", "--no-jit", "--no-progress"]
+    assert run_cli([*argv, "--out", str(out)]) == 0
+    z = np.load(out / "bound.npz")
+    assert not z["converged"].any() and np.all(np.isnan(z["ise_star"])) and np.all(np.isnan(z["sfftac_ratio"]))
+    s = json.loads((out / "summary.json").read_text())
+    assert s["n_converged"] == 0 and s["not_converged"] == [0, 1] and s["mean_ise_star"] is None
+    assert all("still moved" in row["status"] and row["ise_star"] is None for row in s["states"])
+
+
 @pytest.mark.parametrize(
     "argv, needles",
     [

@@ -8,6 +8,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+from tqdm import tqdm
 
 from .. import PAPER_CASES
 from ..cli import UsageError, positive_float, positive_int
@@ -26,6 +27,7 @@ from ..optimal_control import (
     check_startable,
     import_casadi,
     ise_lower_bound,
+    plant_parameters,
     rollout,
 )
 from ..plant import paper_true_arm
@@ -134,6 +136,12 @@ def on_common_grid(result, K: int, x0, t1: float, disturbance: str) -> tuple[np.
     return u, rollout(paper_true_arm(), x0, u, t1, disturbance=disturbance)[0]
 
 
+def mean_where_finite(x: np.ndarray) -> float | None:
+    """The mean over the finite entries (converged states, successful rollouts); None if there are none."""
+    finite = np.isfinite(x)
+    return float(np.mean(x[finite])) if finite.any() else None
+
+
 def run(args: argparse.Namespace) -> int:
     check_args(args)
     x0s, source = initial_states(args)
@@ -143,8 +151,6 @@ def run(args: argparse.Namespace) -> int:
         except ValueError as e:
             raise UsageError(f"state {i}: {e}") from None
     out = prepare_out_dir(args.out)
-    from tqdm import tqdm
-
     start = time.perf_counter()
     rollouts = controller_rollouts(x0s, args.t1, args.u_max)
     rollouts_s = time.perf_counter() - start
@@ -204,7 +210,7 @@ def run(args: argparse.Namespace) -> int:
             "u_max": args.u_max,
             "disturbance": args.disturbance,
             "disturbance_terms": DISTURBANCE_TERMS[args.disturbance],
-            "plant": "paper_true_arm (m1 = 1.5, m2 = 0.5, J1 = J2 = 5, l1 = 1, l2 = 0.8, g = 9.8)",
+            "plant": {"name": "paper_true_arm", **plant_parameters(paper_true_arm())},
             "solver": f"direct multiple shooting, CasADi {import_casadi().__version__} + IPOPT (MUMPS), exact Hessian",
             "control": "piecewise constant on equal intervals",
             "integrator": f"fixed-step RK4, steps <= {H_MAX[args.disturbance]:g} s, ISE integrand as a fifth state",
@@ -218,12 +224,11 @@ def run(args: argparse.Namespace) -> int:
             "zero torque at rest; the best converged solution is refined",
             "controllers": "paper gains, full disturbance, saturation at u_max; ISE by the trapezoid rule on 0.01 s",
         },
-        "mean_ise_star": float(np.mean(ise_star[ok])) if ok.any() else None,
+        "mean_ise_star": mean_where_finite(ise_star),
         "n_converged": int(ok.sum()),
         "n_not_converged": int((~ok).sum()),
         "not_converged": [i for i in range(len(results)) if not ok[i]],
-        **{f"mean_{name}_ratio": float(np.mean(arrays[f"{name}_ratio"][ok])) if ok.any() else None
-           for name in CONTROLLERS},
+        **{f"mean_{name}_ratio": mean_where_finite(arrays[f"{name}_ratio"]) for name in CONTROLLERS},
         "timing": {
             "total_s": time.perf_counter() - start,
             "controller_rollouts_s": rollouts_s,
