@@ -237,7 +237,8 @@ def test_jit_gives_the_same_bound():
 def test_cli_without_casadi(tmp_path, capsys, monkeypatch):
     monkeypatch.setitem(sys.modules, "casadi", None)
     out = tmp_path / "out"
-    assert_refused(["bound", "--t1", "0.5", "--out", str(out)], out, capsys, 'pip install -e ".[bound]"')
+    line = assert_refused(["bound", "--t1", "0.5", "--out", str(out)], out, capsys)
+    assert line == 'error: the bound command needs casadi: pip install -e ".[bound]"'
     assert not out.exists()
 
 
