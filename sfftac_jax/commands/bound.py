@@ -61,7 +61,7 @@ def add_parser(sub) -> None:
     p.add_argument("--u-max", type=positive_float, default=30.0, help="torque limit on each joint [N m] (default 30)")
     p.add_argument("--disturbance", choices=sorted(DISTURBANCES), default="slow",
                    help="terms of d(t) the optimiser knows: slow (default: 2 sin t, cos 2t; the 100 Hz term changes "
-                        "ISE* by < 1e-4, docs/bound.md), full (all, 20x slower), none")
+                        "ISE* by < 1e-4, docs/bound.md), full (all, 25-40x slower), none")
     p.add_argument("--rel-tol", type=positive_float, default=DEFAULT_REL_TOL,
                    help=f"refine until ISE* moves by less than this fraction (default {DEFAULT_REL_TOL:g})")
     p.add_argument("--max-refinements", type=int, default=DEFAULT_MAX_REFINEMENTS,
