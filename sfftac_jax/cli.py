@@ -13,7 +13,7 @@ from .gains import GainsError
 from .io import OutputError
 from .uncertainty import check_spread, parse_payload
 
-COMMANDS = ("simulate", "reproduce", "montecarlo")
+COMMANDS = ("simulate", "reproduce", "montecarlo", "bound")
 """Submodules of sfftac_jax.commands, in --help order."""
 
 
