@@ -8,6 +8,7 @@ import shutil
 import subprocess
 import sys
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import numpy_reference as ref
@@ -27,6 +28,7 @@ from sfftac_jax.optimal_control import (
     plant_parameters,
     rollout,
 )
+from sfftac_jax.uncertainty import PlantSpread, sample_plants
 
 ca = pytest.importorskip("casadi")
 
@@ -192,6 +194,29 @@ def test_cli_writes_documented_fields(tmp_path):
     assert [start["start"] for start in row["starts"]] == ["sfftac", "nsftsmc", "zero torque"]
 
 
+def test_cli_bounds_each_state_on_its_own_true_plant(tmp_path):
+    ics = tmp_path / "ics.npy"
+    np.save(ics, np.array([PAPER_CASES[2], PAPER_CASES[2]]))
+    out = tmp_path / "out"
+    argv = ["bound", "--ics", str(ics), "--t1", str(T1), "--no-jit", "--no-progress", "--plant-spread", "0.3",
+            "--payload", "0:0.5", "--plant-seed", "4", "--out", str(out)]
+    assert run_cli(argv) == 0
+    z = np.load(out / "bound.npz")
+    plants = sample_plants(jax.random.PRNGKey(4), 2, PlantSpread(0.3, (0.0, 0.5)))
+    for f in ("m1", "m2", "J1", "J2", "l1"):
+        np.testing.assert_array_equal(z[f"plant_{f}"], np.asarray(getattr(plants, f)))
+    # the same state on two different plants: two different bounds, each that of its plant
+    assert abs(z["ise_star"][0] - z["ise_star"][1]) > 1e-4 * z["ise_star"][0]
+    for i in range(2):
+        plant = TwoLinkArm(**{f: float(z[f"plant_{f}"][i]) for f in ("l1", "l2", "m1", "m2", "J1", "J2", "g")})
+        _, J = rollout(plant, z["x0"][i], z["u"][i], T1)
+        assert J == pytest.approx(z["ise_star"][i], rel=1e-4)
+        assert z["sfftac_ratio"][i] > 1.0 and z["nsftsmc_ratio"][i] > 1.0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["settings"]["plants"]["plant_spread"] == 0.3 and s["settings"]["plants"]["seed"] == 4
+    assert s["states"][1]["plant"]["m1"] == pytest.approx(float(z["plant_m1"][1]))
+
+
 def test_cli_reports_a_state_that_did_not_converge(tmp_path):
     out = tmp_path / "out"
     argv = ["bound", "--t1", str(T1), "--rel-tol", "1e-12", "--max-refinements", "1", "--no-jit", "--no-progress"]
@@ -212,6 +237,8 @@ def test_cli_reports_a_state_that_did_not_converge(tmp_path):
         (["--ics", "MALFORMED"], ["--ics", "shape"]),
         (["--ics", "NAN"], ["--ics", "NaN"]),
         (["--rel-tol", "2"], ["--rel-tol"]),
+        (["--plant-spread", "1"], ["--plant-spread", "[0, 1)"]),
+        (["--payload", "0.5:0.1"], ["--payload", "reversed"]),
         (["--ics", "HUGE"], ["state 1", "cannot start"]),
     ],
 )

@@ -11,7 +11,7 @@ import numpy as np
 from tqdm import tqdm
 
 from .. import PAPER_CASES
-from ..cli import UsageError, positive_float, positive_int
+from ..cli import UsageError, add_plant_arguments, positive_float, positive_int
 from ..closed_loop import paper_closed_loop
 from ..gains import SFFTACGains
 from ..initial_states import sample_initial_states
@@ -30,8 +30,9 @@ from ..optimal_control import (
     plant_parameters,
     rollout,
 )
-from ..plant import paper_true_arm
+from ..plant import TwoLinkArm
 from ..simulate import simulate
+from ..uncertainty import PLANT_FIELDS, PlantSpread, plants_to_arrays, sample_plants
 from .montecarlo import load_ics
 from .simulate import check_horizon
 
@@ -69,6 +70,10 @@ def add_parser(sub) -> None:
     p.add_argument("--jit", action=argparse.BooleanOptionalAction, default=None,
                    help="compile the NLP with the system C compiler: ~7 s once per grid, then ~5x faster per state "
                         "(default: on when gcc is on the PATH)")
+    add_plant_arguments(p)
+    p.add_argument("--plant-seed", type=int, default=0,
+                   help="with a plant spread or payload: PRNG seed of the true plants, one per state, drawn as "
+                        "sample_plants(PRNGKey(seed), N) (the tuner's held-out plants: 2000; default 0)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder (created if missing)")
     p.set_defaults(run=run)
@@ -100,13 +105,21 @@ def check_args(args) -> None:
         raise UsageError("--jit needs a C compiler (gcc) on the PATH")
 
 
-def controller_rollouts(x0s: np.ndarray, t1: float, u_max: float) -> dict:
-    """ISE (NaN where the solve failed) and the rollouts of both controllers (paper gains, the same u_max)."""
+def true_plants(args, n: int) -> tuple[TwoLinkArm, list[TwoLinkArm]]:
+    """The true plant of each state, as a batch and one by one: the paper's, or drawn from --plant-spread /
+    --payload with --plant-seed."""
+    batch = sample_plants(jax.random.PRNGKey(args.plant_seed), n, PlantSpread(args.plant_spread, args.payload))
+    return batch, [TwoLinkArm(**{f: float(getattr(batch, f)[i]) for f in PLANT_FIELDS}) for i in range(n)]
+
+
+def controller_rollouts(x0s: np.ndarray, plants: list[TwoLinkArm], t1: float, u_max: float) -> dict:
+    """ISE (NaN where the solve failed) and the rollouts of both controllers (paper gains, the same u_max),
+    each state on its true plant."""
     gains = SFFTACGains(u_max=u_max)
     out = {}
     for name in CONTROLLERS:
         loop = paper_closed_loop(name, gains)
-        trajs = [simulate(loop, jnp.asarray(x0), t1) for x0 in x0s]
+        trajs = [simulate(loop.with_plant(plant), jnp.asarray(x0), t1) for x0, plant in zip(x0s, plants, strict=True)]
         out[name] = {
             "ise": np.array([float(ise(tr.t, tr.z1)) if bool(tr.success) else math.nan for tr in trajs]),
             "trajectories": trajs,
@@ -126,14 +139,14 @@ def warm_starts(rollouts: dict, i: int) -> tuple[list, list[str]]:
     return starts, names
 
 
-def on_common_grid(result, K: int, x0, t1: float, disturbance: str) -> tuple[np.ndarray, np.ndarray]:
+def on_common_grid(result, K: int, x0, plant: TwoLinkArm, t1: float, disturbance: str) -> tuple[np.ndarray, np.ndarray]:
     """u (K, 2) and x (K+1, 4) of `result` on K intervals (a multiple of its own): u repeated, the
     nodes in between from the NLP's integrator."""
     k = result.u.shape[0]
     if k == K:
         return result.u, np.concatenate([result.q, result.qd], axis=1)
     u = np.repeat(result.u, K // k, axis=0)
-    return u, rollout(paper_true_arm(), x0, u, t1, disturbance=disturbance)[0]
+    return u, rollout(plant, x0, u, t1, disturbance=disturbance)[0]
 
 
 def mean_where_finite(x: np.ndarray) -> float | None:
@@ -145,21 +158,22 @@ def mean_where_finite(x: np.ndarray) -> float | None:
 def run(args: argparse.Namespace) -> int:
     check_args(args)
     x0s, source = initial_states(args)
-    for i, x0 in enumerate(x0s):
+    plant_batch, plants = true_plants(args, len(x0s))
+    for i, (x0, plant) in enumerate(zip(x0s, plants, strict=True)):
         try:
-            check_startable(x0, paper_true_arm(), args.t1, args.u_max, disturbance=args.disturbance)
+            check_startable(x0, plant, args.t1, args.u_max, disturbance=args.disturbance)
         except ValueError as e:
             raise UsageError(f"state {i}: {e}") from None
     out = prepare_out_dir(args.out)
     start = time.perf_counter()
-    rollouts = controller_rollouts(x0s, args.t1, args.u_max)
+    rollouts = controller_rollouts(x0s, plants, args.t1, args.u_max)
     rollouts_s = time.perf_counter() - start
     results, start_names = [], []
     for i, x0 in enumerate(tqdm(x0s, desc="bound", unit="state", disable=args.no_progress)):
         ws, names = warm_starts(rollouts, i)
         try:
             results.append(ise_lower_bound(
-                x0, paper_true_arm(), args.t1, args.u_max, disturbance=args.disturbance, warm_start=ws,
+                x0, plants[i], args.t1, args.u_max, disturbance=args.disturbance, warm_start=ws,
                 rel_tol=args.rel_tol, max_refinements=args.max_refinements, jit=args.jit,
             ))
         except ValueError as e:
@@ -167,7 +181,8 @@ def run(args: argparse.Namespace) -> int:
         start_names.append({f"warm_start[{j}]": name for j, name in enumerate(names)} | {"zero": "zero torque"})
 
     K = max(r.u.shape[0] for r in results)
-    grids = [on_common_grid(r, K, x0, args.t1, args.disturbance) for r, x0 in zip(results, x0s, strict=True)]
+    grids = [on_common_grid(r, K, x0, plant, args.t1, args.disturbance)
+             for r, x0, plant in zip(results, x0s, plants, strict=True)]
     ise_star = np.array([r.ise_star for r in results])
     converged = np.array([r.converged for r in results])
     arrays = {
@@ -179,6 +194,7 @@ def run(args: argparse.Namespace) -> int:
         "q": np.stack([x[:, :2] for _, x in grids]),
         "qd": np.stack([x[:, 2:] for _, x in grids]),
         "intervals": np.array([r.u.shape[0] for r in results]),
+        **plants_to_arrays(plant_batch),
     }
     for name in CONTROLLERS:
         arrays[f"{name}_ise"] = rollouts[name]["ise"]
@@ -187,6 +203,7 @@ def run(args: argparse.Namespace) -> int:
     rows = [
         {
             "x0": x0,
+            "plant": plant_parameters(plants[i]),
             "ise_star": r.ise_star,
             "converged": r.converged,
             "status": r.status,
@@ -210,7 +227,8 @@ def run(args: argparse.Namespace) -> int:
             "u_max": args.u_max,
             "disturbance": args.disturbance,
             "disturbance_terms": DISTURBANCE_TERMS[args.disturbance],
-            "plant": {"name": "paper_true_arm", **plant_parameters(paper_true_arm())},
+            "plant": {"name": "paper_true_arm", **plant_parameters(TwoLinkArm())},
+            "plants": {**PlantSpread(args.plant_spread, args.payload).describe(), "seed": args.plant_seed},
             "solver": f"direct multiple shooting, CasADi {import_casadi().__version__} + IPOPT (MUMPS), exact Hessian",
             "control": "piecewise constant on equal intervals",
             "integrator": f"fixed-step RK4, steps <= {H_MAX[args.disturbance]:g} s, ISE integrand as a fifth state",
