@@ -21,8 +21,9 @@ from hypothesis import strategies as st
 from sfftac_jax import PAPER_CASES
 from sfftac_jax.bounds import t_max
 from sfftac_jax.gains import ADMISSIBLE, SFFTACGains, check_admissible, load_gains
+from sfftac_jax.plant import paper_true_arm
 from sfftac_jax.simulate import SolverConfig
-from sfftac_jax.uncertainty import PlantSpread, plant_row, sample_plants
+from sfftac_jax.uncertainty import PLANT_FIELDS, PlantSpread, batch_of, plant_row, sample_plants
 from tuning import compare, optimize_gains
 from tuning.objective import CostWeights, batch_gradient, robust_mean, rollout_cost
 from tuning.params import THETA_MAX, TUNABLE, Reparam, parse_freeze
@@ -166,10 +167,33 @@ def assert_no_nan(folder):
         assert "nan" not in text.lower() and "infinity" not in text.lower(), name
 
 
+ISE_STAR = {"nominal": np.array([0.5, 0.25]), "uncertain": np.array([0.2, 0.4])}
+
+
 @pytest.fixture(scope="module")
-def quick_run(tmp_path_factory):
+def bound_file(tmp_path_factory):
+    """A bound.npz holding the quick run's held-out rows (2 states; nominal plant and held-out plants),
+    with made-up ISE*, among unrelated rows and in another order: the tuner must find its rows by
+    state and plant."""
+    x0s = optimize_gains.heldout.heldout_states(1000, 2)
+    sets = {"nominal": batch_of(paper_true_arm(), 2),
+            "uncertain": sample_plants(jax.random.PRNGKey(2000), 2, PlantSpread(0.2, (0.0, 0.5))),
+            "unrelated": sample_plants(jax.random.PRNGKey(9), 2, PlantSpread(0.2, (0.0, 0.5)))}
+    stars = {**ISE_STAR, "unrelated": np.array([9.0, 9.0])}
+    rows = [(name, i) for name in ("unrelated", "uncertain", "nominal") for i in (1, 0)]
+    data = {"x0": np.array([x0s[i] for _, i in rows]), "ise_star": np.array([stars[n][i] for n, i in rows]),
+            "converged": np.ones(len(rows), bool)}
+    for f in PLANT_FIELDS:
+        data[f"plant_{f}"] = np.array([float(np.asarray(getattr(sets[n], f))[i]) for n, i in rows])
+    path = tmp_path_factory.mktemp("bound") / "bound.npz"
+    np.savez(path, **data)
+    return path
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory, bound_file):
     out = tmp_path_factory.mktemp("tuned")
-    assert optimize_gains.main(QUICK + ["--out", str(out)]) == 0
+    assert optimize_gains.main(QUICK + ["--bound", str(bound_file), "--out", str(out)]) == 0
     return out
 
 
@@ -211,6 +235,16 @@ def test_quick_run_writes_every_output(quick_run):
     bound = report["certificate"]["max_t_max"]
     assert bound == pytest.approx(t_max(SFFTACGains(), 0.5))
     assert np.all(compare.load_history(out)["t_max"] <= bound)
+    # the optimality gap: each held-out row matched with its ISE* by state and plant
+    assert (out / "tuning_gap.png").is_file()
+    for name in ("nominal", "uncertain"):
+        g = report["optimality_gap"][name]
+        assert g["n"] == g["n_bound_converged"] == 2
+        for part in ("before", "after", "nsftsmc"):
+            ise = np.array([r[f"{part}_ise"] for r in g["rows"]])
+            assert np.mean(ise) == pytest.approx(report[part][name]["mean_ise"], rel=1e-12)
+            np.testing.assert_allclose([r[f"{part}_ratio"] for r in g["rows"]], ise / ISE_STAR[name], rtol=1e-12)
+            assert g["mean_ratio"][part] == pytest.approx(np.mean(ise / ISE_STAR[name]), rel=1e-12)
     history = compare.load_history(out)
     assert history["iteration"].tolist() == [0, 1, 2]
     assert history["rollouts"].tolist() == [0, 3, 6]  # batch 1 + the 2 paper cases per iteration
@@ -291,6 +325,7 @@ def snapshot(folder):
         (["--horizon", "0.005"], "--horizon"),
         (["--init", '{"gamma2": 1.05}', "--max-t-max", "17.57"], "already exceeds --max-t-max 17.57 s"),
         (["--max-t-max", "10"], "the starting gains' T_max = 17.57 s (zeta = 0.5) already exceeds"),
+        (["--bound", "{not an npz}"], "is not a readable bound.npz"),
     ],
 )
 def test_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, extra, message):
@@ -298,10 +333,10 @@ def test_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, extra, message):
     out.mkdir()
     (out / "gains.json").write_text("{}\n")
     before = snapshot(out)
-    if extra[0] == "--init":
-        path = tmp_path / "init.json"
+    if extra[0] in ("--init", "--bound"):
+        path = tmp_path / "file"
         path.write_text(extra[1])
-        extra = ["--init", str(path), *extra[2:]]
+        extra = [extra[0], str(path), *extra[2:]]
     assert optimize_gains.main(extra + ["--out", str(out)]) == 2
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1

@@ -45,7 +45,7 @@ from sfftac_jax.plant import paper_true_arm  # noqa: E402
 from sfftac_jax.simulate import ACCURATE, SAVE_DT, save_grid  # noqa: E402
 from sfftac_jax.uncertainty import PlantSpread, batch_of, sample_plants  # noqa: E402
 
-from . import checkpoint, figures, heldout  # noqa: E402
+from . import checkpoint, figures, gap, heldout  # noqa: E402
 from .certificate import Certificate  # noqa: E402
 from .methods import METHODS, make_method  # noqa: E402
 from .objective import CostWeights  # noqa: E402
@@ -152,6 +152,10 @@ def build_parser() -> argparse.ArgumentParser:
     h.add_argument("--heldout-plant-seed", type=int, default=2000,
                    help="seed of the held-out plants, one per held-out state (2000)")
     h.add_argument("--heldout-t1", type=positive_float, default=heldout.HELDOUT_T1, help="their horizon [s] (10)")
+    h.add_argument("--bound", action="append", metavar="FILE.npz",
+                   help="bound.npz of `python -m sfftac_jax bound` for the optimality gap ISE / ISE* of a held-out "
+                        "set whose states and plants it holds exactly (repeatable; default: the bounds shipped "
+                        "for the default held-out sets, tuning/heldout_bound_*.npz)")
     h.add_argument("--eval-every", type=positive_int, default=5, help="held-out evaluation period, iterations (5)")
     h.add_argument("--checkpoint-every", type=positive_int, default=5, help="checkpoint period, iterations (5)")
     return p
@@ -218,8 +222,13 @@ class Evaluator:
         self.sets = {"nominal": (x_nominal, batch_of(paper_true_arm(), len(x_nominal)))}
         if plants_heldout is not None:
             self.sets["uncertain"] = (x_heldout, plants_heldout)
+        self.n_heldout = len(x_heldout)
         self.t1, self.weights = t1, weights
         self.t = save_grid(t1, SAVE_DT)
+
+    def heldout_rows(self, name: str) -> tuple:
+        """(x0s, plants) of a set without the paper cases (the rows of its statistics)."""
+        return jax.tree.map(lambda a: np.asarray(a)[: self.n_heldout], self.sets[name])
 
     def __call__(self, gains: SFFTACGains, controller: str = "sfftac") -> dict:
         stats, settle, ise, traces = {}, {}, {}, None
@@ -287,6 +296,8 @@ def check_inputs(args: argparse.Namespace):
             f"--max-t-max {max_t_max:g} s; start from certified gains (--init) or allow a larger bound"
         )
     certificate = Certificate(max_t_max, args.zeta)
+    paths = args.bound if args.bound is not None else [p for p in gap.DEFAULT_BOUND_FILES if p.is_file()]
+    bounds = [gap.load_bound(p) for p in paths]
     reparam = Reparam(init, free, args.varpi2_floor)
     method = make_method(args.method, args.lr, args.sigma0, certificate)
     config = configuration(args, init, free, max_t_max)
@@ -302,7 +313,7 @@ def check_inputs(args: argparse.Namespace):
         raise UsageError("--out DIR is required (or --resume DIR)")
     else:
         out_arg = args.out
-    return init, reparam, certificate, method, config, state, out_arg
+    return init, reparam, certificate, bounds, method, config, state, out_arg
 
 
 def write_gains(out: Path, gains: dict, zeta: float) -> None:
@@ -311,7 +322,7 @@ def write_gains(out: Path, gains: dict, zeta: float) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    init, reparam, certificate, method, config, state, out_arg = check_inputs(args)
+    init, reparam, certificate, bounds, method, config, state, out_arg = check_inputs(args)
     out = prepare_out_dir(out_arg)
     t_start = time.perf_counter()
     weights = CostWeights(args.w_time, args.w_band, args.w_effort, args.w_chatter)
@@ -392,9 +403,10 @@ def run(args: argparse.Namespace) -> int:
     say("evaluating NSFTSMC (paper parameters) on the held-out set ...")
     nsftsmc = evaluate(init, controller="nsftsmc")
     wall = wall0 + time.perf_counter() - t_start
-    write_outputs(out, args, state, nsftsmc, evaluate.t, float(init.u_max), wall)
+    gaps = optimality_gaps(evaluate, bounds, state, nsftsmc)
+    write_outputs(out, args, state, nsftsmc, gaps, evaluate.t, float(init.u_max), wall)
     checkpoint.save(out, dict(state, wall_s=wall))
-    _print_summary(out, state, nsftsmc, args.zeta)
+    _print_summary(out, state, nsftsmc, gaps, args.zeta)
     return 0
 
 
@@ -407,8 +419,26 @@ def _with_wall(state: dict, t_start: float) -> dict:
     return dict(state, wall_s=state["wall_s"] + time.perf_counter() - t_start)
 
 
-def write_outputs(out: Path, args, state: dict, nsftsmc: dict, t: np.ndarray, u_max: float, wall: float) -> None:
-    """report.json and the three figures (gains.json and history.csv are kept current by the loop)."""
+def optimality_gaps(evaluate: Evaluator, bounds: list[dict], state: dict, nsftsmc: dict) -> dict:
+    """{set: tuning.gap.optimality_gap, or None if no bound holds its rows} for before, after and NSFTSMC."""
+    gaps = {}
+    for name in evaluate.sets:
+        x0s, plants = evaluate.heldout_rows(name)
+        ise = {"before": state["before"]["ise"][name], "after": state["best"]["ise"][name],
+               "nsftsmc": nsftsmc["ise"][name]}
+        gaps[name] = None
+        for b in bounds:
+            idx = gap.matching_rows(b, x0s, plants)
+            if idx is not None:
+                gaps[name] = gap.optimality_gap(x0s, ise, b, idx)
+                break
+    return gaps
+
+
+def write_outputs(
+    out: Path, args, state: dict, nsftsmc: dict, gaps: dict, t: np.ndarray, u_max: float, wall: float
+) -> None:
+    """report.json and the figures (gains.json and history.csv are kept current by the loop)."""
     before, best = state["before"], state["best"]
     init, after = gains_from_dict(state["config"]["init"]), gains_from_dict(best["gains"])
     spread = PlantSpread(args.plant_spread, tuple(args.payload))
@@ -435,6 +465,7 @@ def write_outputs(out: Path, args, state: dict, nsftsmc: dict, t: np.ndarray, u_
                   "bounds": bounds_summary(after, args.zeta), "heldout_cost": best["cost"], **best["stats"]},
         "nsftsmc": {"parameters": "the paper's (eq. 58-59), same u_max", **nsftsmc["stats"]},
         "targets": targets(before["stats"], best["stats"], nsftsmc["stats"], t_max(after, args.zeta), u_max),
+        "optimality_gap": gaps,
     }
     write_json(out / "report.json", report)
     history = state["history"]
@@ -447,9 +478,12 @@ def write_outputs(out: Path, args, state: dict, nsftsmc: dict, t: np.ndarray, u_
         for name in before["settle"]
     }
     save_figure(figures.settling(panels, args.heldout_t1, TOL), out / figures.FILENAMES[2])
+    found = {name: g for name, g in gaps.items() if g is not None}
+    if found:
+        save_figure(gap.figure(found), out / gap.FIGURE)
 
 
-def _print_summary(out: Path, state: dict, nsftsmc: dict, zeta: float) -> None:
+def _print_summary(out: Path, state: dict, nsftsmc: dict, gaps: dict, zeta: float) -> None:
     it = state["best"]["iteration"]
     where = f"iteration {it}" if it is not None else "the --init gains (no iterate beat them)"
     print(f"best held-out cost {state['best']['cost']:.4g}: {where}")
@@ -464,6 +498,11 @@ def _print_summary(out: Path, state: dict, nsftsmc: dict, zeta: float) -> None:
               f"{n['settle_time_p95']:.3g} s); steady-state error {b['steady_state_error']:.3g} -> "
               f"{a['steady_state_error']:.3g} rad; not settled {b['n_not_settled']} -> {a['n_not_settled']} "
               f"of {a['n']}")  # fmt: skip
+        g = gaps.get(name)
+        if g is not None:
+            r = g["mean_ratio"]
+            print(f"  optimality gap, mean ISE / ISE* over {g['n_bound_converged']} states: paper gains "
+                  f"{r['before']:.3f}, tuned {r['after']:.3f}, NSFTSMC {r['nsftsmc']:.3f}")  # fmt: skip
     print(f"wrote {out}: gains.json, history.csv, report.json, {', '.join(figures.FILENAMES)}")
 
 

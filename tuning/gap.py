@@ -1,0 +1,107 @@
+"""The optimality gap on the held-out sets: each controller's ISE over the least ISE any torque reaches.
+
+ISE* of a held-out (state, plant) row comes from a bound.npz of `python -m sfftac_jax bound`
+(docs/bound.md): an open-loop optimum with the plant and the disturbance known in advance, so no
+causal controller reaches it and ISE / ISE* >= 1 says how much headroom is left. The bound is
+expensive (seconds per state), so the tuner does not compute it: it reads bound files and uses the
+one whose states and plants are exactly those of a held-out set. The committed files cover the
+default held-out sets (64 states, seed 1000; nominal plant, and held-out plants of seed 2000):
+
+    python -m sfftac_jax bound --n 64 --seed 1000 --out DIR
+    python -m sfftac_jax bound --n 64 --seed 1000 --plant-spread 0.2 --payload 0:0.5 --plant-seed 2000 \
+        --no-jit --out DIR
+"""
+
+from pathlib import Path
+
+import numpy as np
+from matplotlib.figure import Figure
+
+from sfftac_jax.montecarlo import initial_error_norm
+from sfftac_jax.plant import paper_true_arm
+from sfftac_jax.reference import PaperReference
+from sfftac_jax.uncertainty import PLANT_FIELDS
+
+HERE = Path(__file__).parent
+DEFAULT_BOUND_FILES = (HERE / "heldout_bound_nominal.npz", HERE / "heldout_bound_uncertain.npz")
+"""The bounds of the default held-out sets (the commands above), shipped with the package."""
+
+FIGURE = "tuning_gap.png"
+
+
+def load_bound(path: str | Path) -> dict[str, np.ndarray]:
+    """x0 (N, 4), ise_star (N,), converged (N,) and plant_<field> (N,) of a bound.npz; a file written
+    without plant fields is on the paper's true plant. ValueError if it is not a bound file."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: np.asarray(z[k]) for k in z.files}
+    except (OSError, ValueError) as e:
+        raise ValueError(f"--bound: {str(path)!r} is not a readable bound.npz ({e})") from None
+    missing = {"x0", "ise_star", "converged"} - set(data)
+    if missing:
+        raise ValueError(f"--bound: {str(path)!r} has no {', '.join(sorted(missing))}: not a bound.npz")
+    n = len(data["x0"])
+    for f in PLANT_FIELDS:
+        data.setdefault(f"plant_{f}", np.full(n, float(getattr(paper_true_arm(), f))))
+    return data
+
+
+def matching_rows(bound: dict, x0s: np.ndarray, plants) -> np.ndarray | None:
+    """Index into the bound's rows of each (x0, plant) row, or None unless every row is there exactly."""
+    keys = {}
+    for i in range(len(bound["x0"])):
+        key = tuple(bound["x0"][i]) + tuple(float(bound[f"plant_{f}"][i]) for f in PLANT_FIELDS)
+        keys.setdefault(key, i)
+    idx = []
+    for i in range(len(x0s)):
+        key = tuple(np.asarray(x0s[i], float)) + tuple(float(np.asarray(getattr(plants, f))[i]) for f in PLANT_FIELDS)
+        if key not in keys:
+            return None
+        idx.append(keys[key])
+    return np.asarray(idx)
+
+
+def optimality_gap(x0s: np.ndarray, ise: dict[str, np.ndarray], bound: dict, idx: np.ndarray) -> dict:
+    """ISE / ISE* per row for each controller in `ise` ({name: (N,)}), their means over the rows whose
+    bound converged, and the rows themselves (x0, ||z1(0)||, ISE*, each ISE and ratio)."""
+    ise_star = np.where(bound["converged"][idx], bound["ise_star"][idx], np.nan)
+    ok = np.isfinite(ise_star)
+    norm = initial_error_norm(x0s, np.asarray(PaperReference()(0.0)[0]))
+    ratios = {name: np.asarray(v, float) / ise_star for name, v in ise.items()}
+    return {
+        "n": int(len(x0s)),
+        "n_bound_converged": int(ok.sum()),
+        "mean_ise_star": float(np.mean(ise_star[ok])) if ok.any() else None,
+        "mean_ratio": {name: float(np.mean(r[ok])) if ok.any() else None for name, r in ratios.items()},
+        "ratio_of_means": {name: float(np.mean(np.asarray(ise[name])[ok]) / np.mean(ise_star[ok])) if ok.any()
+                           else None for name in ise},
+        "min_ratio": {name: float(np.min(r[ok])) if ok.any() else None for name, r in ratios.items()},
+        "rows": [
+            {"x0": x0s[i].tolist(), "z1_0_norm": float(norm[i]), "ise_star": float(ise_star[i]),
+             **{f"{name}_ise": float(ise[name][i]) for name in ise},
+             **{f"{name}_ratio": float(ratios[name][i]) for name in ise}}
+            for i in range(len(x0s))
+        ],
+    }
+
+
+def figure(gaps: dict[str, dict]) -> Figure:
+    """ISE / ISE* against ||z1(0)||, one panel per held-out set, one colour per controller."""
+    titles = {"nominal": "nominal plant", "uncertain": "held-out plants"}
+    styles = {"before": ("C0", "o"), "after": ("C3", "s"), "nsftsmc": ("0.4", "^")}
+    labels = {"before": "paper gains", "after": "tuned", "nsftsmc": "NSFTSMC"}
+    fig = Figure(figsize=(6 * len(gaps), 4), layout="constrained")
+    axes = np.atleast_1d(fig.subplots(1, len(gaps), sharey=True))
+    for ax, (name, g) in zip(axes, gaps.items(), strict=True):
+        norm = np.array([r["z1_0_norm"] for r in g["rows"]])
+        for ctrl, (color, marker) in styles.items():
+            ratio = np.array([r[f"{ctrl}_ratio"] for r in g["rows"]])
+            ax.scatter(norm, ratio, s=12, color=color, marker=marker,
+                       label=f"{labels[ctrl]} (mean {g['mean_ratio'][ctrl]:.3f})")
+        ax.axhline(1.0, color="k", lw=0.8, ls="--", label="ISE* (open-loop optimum)")
+        ax.set_xlabel("||z1(0)|| [rad]")
+        ax.set_title(f"Optimality gap, held-out states, {titles.get(name, name)}")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    axes[0].set_ylabel("ISE / ISE*")
+    return fig
