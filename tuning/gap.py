@@ -28,6 +28,9 @@ DEFAULT_BOUND_FILES = (HERE / "heldout_bound_nominal.npz", HERE / "heldout_bound
 
 FIGURE = "tuning_gap.png"
 
+SHIPPED_FIELDS = ("x0", "ise_star", "converged", "intervals", "sfftac_ise", "nsftsmc_ise")
+"""The fields of a bound.npz kept in the shipped files, with every plant_<field>."""
+
 
 def load_bound(path: str | Path) -> dict[str, np.ndarray]:
     """x0 (N, 4), ise_star (N,), converged (N,) and plant_<field> (N,) of a bound.npz; a file written
@@ -105,3 +108,27 @@ def figure(gaps: dict[str, dict]) -> Figure:
         ax.legend(fontsize=8)
     axes[0].set_ylabel("ISE / ISE*")
     return fig
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+    import sys
+
+    from sfftac_jax.io import write_npz
+
+    p = argparse.ArgumentParser(prog="python -m tuning.gap",
+                                description="Copy a bound.npz keeping only the fields the optimality gap reads.")
+    p.add_argument("bound", metavar="BOUND.npz")
+    p.add_argument("out", metavar="OUT.npz")
+    args = p.parse_args(argv)
+    try:
+        data = load_bound(args.bound)
+        write_npz(args.out, **{k: v for k, v in data.items() if k in SHIPPED_FIELDS or k.startswith("plant_")})
+    except (ValueError, OSError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
