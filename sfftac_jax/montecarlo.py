@@ -37,7 +37,7 @@ from .metrics import TOL
 from .plant import AbstractManipulator
 from .queue import queue_metrics
 from .simulate import ACCURATE, SAVE_DT, SolverConfig, _as_arrays, save_grid
-from .uncertainty import batch_of, plant_row
+from .uncertainty import batch_of
 
 AXIS = "rollouts"
 """The mesh axis the batch is split over."""
@@ -207,7 +207,7 @@ def run_rollouts(
     q_d0 = np.asarray(loop.reference(jnp.asarray(0.0))[0])
     order = np.argsort(-initial_error_norm(x0s, q_d0), kind="stable")
 
-    loop = _replicated(_as_arrays(loop.with_plant(plant_row(rows[1], 0))), mesh)
+    loop = _replicated(_as_arrays(loop), mesh)  # its plant is replaced by each row's inside the compiled function
     row_sharding = NamedSharding(mesh, PartitionSpec(AXIS))
     t_start = time.perf_counter()
     compiled = _compile(loop, mesh, chunk, rows, t1, solver, tol, lanes, engine)

@@ -297,7 +297,21 @@ def test_cmaes_runs_on_the_same_objective(tmp_path):
     popsize = 4 + int(3 * math.log(len(TUNABLE)))  # cma's default
     assert history["rollouts"].tolist() == [0, (popsize + 1) * 3]  # candidates + the mean, 3 states each
     assert np.isnan(history["grad_norm"]).all()  # empty fields: no gradient
+    assert np.all(history["t_max"] <= t_max(SFFTACGains(), 0.5))
     check_admissible(load_gains(out / "gains.json"))
+    assert_no_nan(out)
+
+
+def test_random_search_keeps_the_certificate(tmp_path):
+    out = tmp_path / "random"
+    args = ["--iters", "1"] + QUICK[2:] + ["--method", "random", "--sigma0", "1.0", "--out", str(out)]
+    assert optimize_gains.main(args) == 0
+    history = compare.load_history(out)
+    assert history["rollouts"].tolist() == [0, 13 * 3]  # 12 candidates + the iterate, 3 states each
+    # the start sits on T_max = 17.57 s, so about half the candidates land outside: each is restored first
+    assert np.all(history["t_max"] <= t_max(SFFTACGains(), 0.5))
+    report = strict_json(out / "report.json")
+    assert report["after"]["bounds"]["T_max"] <= t_max(SFFTACGains(), 0.5)
     assert_no_nan(out)
 
 

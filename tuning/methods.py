@@ -78,11 +78,11 @@ class CMAES(NamedTuple):
         es = opt_state["es"]
         np.random.set_state(opt_state["np_random"])  # cma samples from NumPy's global generator
         candidates = np.asarray(es.ask())
-        pulled = np.asarray([self.certificate.restore(reparam, c, theta) for c in candidates])
+        restored = np.asarray([self.certificate.restore(reparam, c, theta) for c in candidates])
         # The current iterate is evaluated alongside, on the same batch, for the train-cost column.
-        costs = candidate_costs(np.vstack([pulled, theta[None]]), reparam, batch, t1, weights)
+        costs = candidate_costs(np.vstack([restored, theta[None]]), reparam, batch, t1, weights)
         told = np.where(np.isfinite(costs[:-1]), costs[:-1], CMA_PENALTY)
-        told = told * (1.0 + np.sum((candidates - pulled) ** 2, axis=1))
+        told = told * (1.0 + np.sum((candidates - restored) ** 2, axis=1))
         es.tell(list(candidates), told.tolist())
         state = {"es": es, "np_random": np.random.get_state()}
         n_bad = int(np.sum(~np.isfinite(costs[:-1])))
