@@ -1,0 +1,195 @@
+"""Rosenbrock methods for diffrax: linearly implicit, L-stable, with the exact Jacobian from `jax.jacfwd`.
+
+Why: the boundary layer of rho (varpi2 = 1e-3) gives the closed loop a fast mode, about
+-vbar^2 / varpi2, that caps an explicit step by stability, not by accuracy (benchmarks/RESULTS.md).
+An L-stable method takes that mode implicitly. A Rosenbrock method does so without Newton
+iterations: each step solves s linear systems with one matrix, I / (h gamma) - J, where
+J = df/dy at the step's start. For the 7-state loop J costs one forward-mode pass with 8
+tangents (7 for y and 1 for t, since the loop is non-autonomous) and the matrix is 7 x 7.
+
+Form of the step (Hairer & Wanner, Solving ODEs II, sec. IV.7, the transformed variables of
+their RODAS code): for stages i = 1..s,
+
+    (I / (h gamma) - J) k_i = f(t0 + c_i h, y0 + sum_{j<i} a_ij k_j) + h d_i df/dt + sum_{j<i} (C_ij / h) k_j,
+
+and y1 = y0 + sum_i m_i k_i, error estimate sum_i e_i k_i. Every coefficient is a field of
+`RosenbrockTableau`; the methods are final subclasses of `AbstractRosenbrock`.
+
+The closed loop is not smooth everywhere (the clip of the saturation, sig^p near 0). A Rosenbrock
+method assumes a smooth f; its error estimate rejects the steps that straddle a kink, and
+tests/test_rosenbrock.py checks the loop against the DOP853 reference.
+
+Forward-mode differentiable (diffrax.ForwardMode, jax.jacfwd through the solve): the step is
+ordinary JAX code, including the LU factorisation.
+"""
+
+from collections.abc import Callable
+from typing import ClassVar
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import jax.scipy.linalg as jsl
+import numpy as np
+from diffrax import AbstractTerm
+from jax.flatten_util import ravel_pytree
+
+
+class RosenbrockTableau(eqx.Module):
+    """Coefficients of an s-stage Rosenbrock method in the transformed form of the module docstring.
+
+    a, C (s, s) strictly lower triangular; c, d, m, e (s,); gamma the diagonal. The dense output is
+    y(theta) = (1 - theta) y0 + theta (y1 + (1 - theta) (K1 + theta K2)) with K = H @ k, H (2, s).
+    """
+
+    gamma: float
+    a: np.ndarray
+    C: np.ndarray
+    c: np.ndarray
+    d: np.ndarray
+    m: np.ndarray
+    e: np.ndarray
+    H: np.ndarray
+
+    def __check_init__(self):
+        s = len(self.c)
+        for name in ("a", "C"):
+            M = getattr(self, name)
+            if M.shape != (s, s) or np.any(np.triu(M) != 0):
+                raise ValueError(f"{name} must be strictly lower triangular, ({s}, {s})")
+        if not all(getattr(self, k).shape == (s,) for k in ("d", "m", "e")) or self.H.shape != (2, s):
+            raise ValueError("d, m, e must have shape (s,) and H shape (2, s)")
+
+
+def _stiffly_accurate(gamma, a_rows, C_rows, c, d, H) -> RosenbrockTableau:
+    """A RODAS-type tableau: the last two stages start from y0 + sum a_sj k_j at t0 + h, y1 adds the
+    last two increments, and the error estimate is the last increment."""
+    s = len(C_rows) + 1
+    a = np.zeros((s, s))
+    C = np.zeros((s, s))
+    for i, row in enumerate(a_rows, start=1):
+        a[i, : len(row)] = row
+    a[s - 1, : s - 2] = a[s - 2, : s - 2]
+    a[s - 1, s - 2] = 1.0
+    for i, row in enumerate(C_rows, start=1):
+        C[i, : len(row)] = row
+    m = np.concatenate([a[s - 2, : s - 2], [1.0, 1.0]])
+    e = np.zeros(s)
+    e[-1] = 1.0
+    c = np.concatenate([[0.0], c, [1.0, 1.0]])
+    d = np.concatenate([d, np.zeros(s - len(d))])
+    return RosenbrockTableau(gamma=gamma, a=a, C=C, c=c, d=d, m=m, e=e, H=np.array(H, dtype=float))
+
+
+# Hairer & Wanner's RODAS (order 4(3), L-stable, stiffly accurate): the coefficients of their Fortran
+# code RODAS (METH = 1), with its third-order dense output.
+_RODAS4 = _stiffly_accurate(
+    gamma=0.25,
+    a_rows=[
+        [1.544000000000000],
+        [0.9466785280815826, 0.2557011698983284],
+        [3.314825187068521, 2.896124015972201, 0.9986419139977817],
+        [1.221224509226641, 6.019134481288629, 12.53708332932087, -0.6878860361058950],
+    ],
+    C_rows=[
+        [-5.668800000000000],
+        [-2.430093356833875, -0.2063599157091915],
+        [-0.1073529058151375, -9.594562251023355, -20.47028614809616],
+        [7.496443313967647, -10.24680431464352, -33.99990352819905, 11.70890893206160],
+        [8.083246795921522, -7.981132988064893, -31.52159432874371, 16.31930543123136, -6.058818238834054],
+    ],
+    c=[0.386, 0.21, 0.63],
+    d=[0.25, -0.1043, 0.1035, -0.03620000000000023],
+    H=[
+        [10.12623508344586, -7.487995877610167, -34.80091861555747, -7.992771707568823, 1.025137723295662, 0.0],
+        [-0.6762803392801253, 6.087714651680015, 16.43084320892478, 24.76722511418386, -6.594389125716872, 0.0],
+    ],
+)
+
+
+class RosenbrockInterpolation(diffrax.AbstractLocalInterpolation):
+    """The dense output of a Rosenbrock step: y0, y1 and the two combinations K1, K2 of its stages."""
+
+    t0: float
+    t1: float
+    y0: object
+    y1: object
+    k: object  # y's pytree with a leading axis of 2 on every leaf
+
+    def evaluate(self, t0, t1=None, left: bool = True):
+        del left
+        if t1 is not None:
+            return self.evaluate(t1) - self.evaluate(t0)
+        theta = (t0 - self.t0) / (self.t1 - self.t0)
+        return jax.tree.map(
+            lambda y0, y1, k: (1 - theta) * y0 + theta * (y1 + (1 - theta) * (k[0] + theta * k[1])), self.y0, self.y1, self.k
+        )
+
+
+class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
+    """A Rosenbrock method for an ODETerm whose state is one array (or a pytree, flattened inside).
+
+    The Jacobian and df/dt are recomputed at the start of every step, exactly, by forward mode;
+    the matrix I / (h gamma) - J is LU-factorised once per step.
+    """
+
+    tableau: eqx.AbstractClassVar[RosenbrockTableau]
+    term_structure: ClassVar = AbstractTerm
+    interpolation_cls: ClassVar[Callable[..., RosenbrockInterpolation]] = RosenbrockInterpolation
+
+    def init(self, terms, t0, t1, y0, args):
+        return None
+
+    def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
+        del solver_state, made_jump
+        tab = self.tableau
+        y0_flat, unravel = ravel_pytree(y0)
+        n = y0_flat.shape[0]
+        h = t1 - t0
+
+        def f(t, y):
+            return ravel_pytree(terms.vf(t, unravel(y), args))[0]
+
+        def f_ty(ty):
+            return f(ty[0], ty[1:])
+
+        # One forward pass with n + 1 tangents: df/dt, J = df/dy, and f(t0, y0) as the primal.
+        ty0 = jnp.concatenate([jnp.asarray(t0, y0_flat.dtype)[None], y0_flat])
+        f0, jac = jax.vmap(lambda v: jax.jvp(f_ty, (ty0,), (v,)), out_axes=(None, 1))(jnp.eye(n + 1, dtype=ty0.dtype))
+        f_t, J = jac[:, 0], jac[:, 1:]
+        lu = jsl.lu_factor(jnp.eye(n, dtype=J.dtype) / (h * tab.gamma) - J)
+
+        ks = []
+        for i in range(len(tab.c)):
+            if i == 0:
+                fi = f0
+            else:
+                yi = y0_flat + sum(tab.a[i, j] * ks[j] for j in range(i) if tab.a[i, j] != 0)
+                fi = f(t0 + tab.c[i] * h, yi)
+            rhs = fi
+            if tab.d[i] != 0:
+                rhs = rhs + (h * tab.d[i]) * f_t
+            if i > 0:
+                rhs = rhs + sum((tab.C[i, j] / h) * ks[j] for j in range(i) if tab.C[i, j] != 0)
+            ks.append(jsl.lu_solve(lu, rhs))
+        y1 = y0_flat + sum(tab.m[j] * ks[j] for j in range(len(ks)) if tab.m[j] != 0)
+        y_err = sum(tab.e[j] * ks[j] for j in range(len(ks)) if tab.e[j] != 0)
+        K = jnp.stack([sum(tab.H[r, j] * ks[j] for j in range(len(ks)) if tab.H[r, j] != 0) for r in range(2)])
+        finite = jnp.all(jnp.isfinite(y1))
+        result = diffrax.RESULTS.where(finite, diffrax.RESULTS.successful, diffrax.RESULTS.singular)
+        dense_info = dict(y0=y0, y1=unravel(y1), k=jax.vmap(unravel)(K))
+        return unravel(y1), unravel(y_err), dense_info, None, result
+
+    def func(self, terms, t0, y0, args):
+        return terms.vf(t0, y0, args)
+
+
+class Rodas4(AbstractRosenbrock):
+    """Hairer & Wanner's RODAS: 6 stages, order 4 with an embedded order-3 estimate, L-stable,
+    stiffly accurate, third-order dense output."""
+
+    tableau: ClassVar[RosenbrockTableau] = _RODAS4
+
+    def order(self, terms):
+        return 4
