@@ -20,7 +20,7 @@ method assumes a smooth f; its error estimate rejects the steps that straddle a 
 tests/test_rosenbrock.py checks the loop against the DOP853 reference.
 
 Forward-mode differentiable (diffrax.ForwardMode, jax.jacfwd through the solve): the step is
-ordinary JAX code, including the LU factorisation.
+ordinary JAX code, including the matrix inverse.
 """
 
 from collections.abc import Callable
@@ -30,7 +30,6 @@ import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import jax.scipy.linalg as jsl
 import numpy as np
 from diffrax import AbstractTerm
 from jax.flatten_util import ravel_pytree
@@ -40,7 +39,8 @@ class RosenbrockTableau(eqx.Module):
     """Coefficients of an s-stage Rosenbrock method in the transformed form of the module docstring.
 
     a, C (s, s) strictly lower triangular; c, d, m, e (s,); gamma the diagonal. The dense output is
-    y(theta) = (1 - theta) y0 + theta (y1 + (1 - theta) (K1 + theta K2)) with K = H @ k, H (2, s).
+    y(theta) = (1 - theta) y0 + theta (y1 + (1 - theta) (K1 + theta (K2 + theta (K3 + ...)))) with
+    K = H @ k, H (r, s).
     """
 
     gamma: float
@@ -58,28 +58,30 @@ class RosenbrockTableau(eqx.Module):
             M = getattr(self, name)
             if M.shape != (s, s) or np.any(np.triu(M) != 0):
                 raise ValueError(f"{name} must be strictly lower triangular, ({s}, {s})")
-        if not all(getattr(self, k).shape == (s,) for k in ("d", "m", "e")) or self.H.shape != (2, s):
-            raise ValueError("d, m, e must have shape (s,) and H shape (2, s)")
+        if not all(getattr(self, k).shape == (s,) for k in ("d", "m", "e")) or self.H.ndim != 2 or self.H.shape[1] != s:
+            raise ValueError("d, m, e must have shape (s,) and H shape (r, s)")
 
 
 def _stiffly_accurate(gamma, a_rows, C_rows, c, d, H) -> RosenbrockTableau:
-    """A RODAS-type tableau: the last two stages start from y0 + sum a_sj k_j at t0 + h, y1 adds the
-    last two increments, and the error estimate is the last increment."""
+    """A RODAS-type tableau from the published rows: stage p (the last of `a_rows`) starts at t0 + h,
+    every later stage adds the previous increment, y1 adds the last one, and the error estimate is
+    the last increment. a_rows: stages 2..p; C_rows: stages 2..s; c: c_2..c_(p-1); d: d_1..d_(p-1)."""
     s = len(C_rows) + 1
-    a = np.zeros((s, s))
+    p = len(a_rows) + 1
+    a = np.zeros((s + 1, s))  # row s: the weights m of y1
     C = np.zeros((s, s))
     for i, row in enumerate(a_rows, start=1):
         a[i, : len(row)] = row
-    a[s - 1, : s - 2] = a[s - 2, : s - 2]
-    a[s - 1, s - 2] = 1.0
+    for i in range(p, s + 1):
+        a[i, : i - 1] = a[i - 1, : i - 1]
+        a[i, i - 1] = 1.0
     for i, row in enumerate(C_rows, start=1):
         C[i, : len(row)] = row
-    m = np.concatenate([a[s - 2, : s - 2], [1.0, 1.0]])
     e = np.zeros(s)
     e[-1] = 1.0
-    c = np.concatenate([[0.0], c, [1.0, 1.0]])
+    c = np.concatenate([[0.0], c, np.ones(s - p + 1)])
     d = np.concatenate([d, np.zeros(s - len(d))])
-    return RosenbrockTableau(gamma=gamma, a=a, C=C, c=c, d=d, m=m, e=e, H=np.array(H, dtype=float))
+    return RosenbrockTableau(gamma=gamma, a=a[:s], C=C, c=c, d=d, m=a[s], e=e, H=np.array(H, dtype=float))
 
 
 # Hairer & Wanner's RODAS (order 4(3), L-stable, stiffly accurate): the coefficients of their Fortran
@@ -107,31 +109,89 @@ _RODAS4 = _stiffly_accurate(
     ],
 )
 
+# Steinebach's Rodas5P (2023; order 5(4), L-stable, stiffly accurate, 8 stages), with its
+# fourth-order dense output.
+_RODAS5P = _stiffly_accurate(
+    gamma=0.21193756319429014,
+    a_rows=[
+        [3.0],
+        [2.849394379747939, 0.45842242204463923],
+        [-6.954028509809101, 2.489845061869568, -10.358996098473584],
+        [2.8029986275628964, 0.5072464736228206, -0.3988312541770524, -0.04721187230404641],
+        [-7.502846399306121, 2.561846144803919, -11.627539656261098, -0.18268767659942256, 0.030198172008377946],
+    ],
+    C_rows=[
+        [-14.155112264123755],
+        [-17.97296035885952, -2.859693295451294],
+        [147.12150275711716, -1.41221402718213, 71.68940251302358],
+        [165.43517024871676, -0.4592823456491126, 42.90938336958603, -5.961986721573306],
+        [24.854864614690072, -3.0009227002832186, 47.4931110020768, 5.5814197821558125, -0.6610691825249471],
+        [30.91273214028599, -3.1208243349937974, 77.79954646070892, 34.28646028294783, -19.097331116725623,
+         -28.087943162872662],
+        [37.80277123390563, -3.2571969029072276, 112.26918849496327, 66.9347231244047, -40.06618937091002,
+         -54.66780262877968, -9.48861652309627],
+    ],
+    c=[0.6358126895828704, 0.4095798393397535, 0.9769306725060716, 0.4288403609558664],
+    d=[0.21193756319429014, -0.42387512638858027, -0.3384627126235924, 1.8046452872882734, 2.325825639765069],
+    H=[
+        [25.948786856663858, -2.5579724845846235, 10.433815404888879, -2.3679251022685204, 0.524948541321073,
+         1.1241088310450404, 0.4272876194431874, -0.17202221070155493],
+        [-9.91568850695171, -0.9689944594115154, 3.0438037242978453, -24.495224566215796, 20.176138334709044,
+         15.98066361424651, -6.789040303419874, -6.710236069923372],
+        [11.419903575922262, 2.8879645146136994, 72.92137995996029, 80.12511834622643, -52.072871366152654,
+         -59.78993625266729, -0.15582684282751913, 4.883087185713722],
+    ],
+)
+
+
+def inverse(A: jax.Array) -> jax.Array:
+    """A^-1 of a small square matrix by Gauss-Jordan elimination with partial pivoting, unrolled.
+
+    Why not LAPACK (jax.scipy.linalg.lu_factor / lu_solve): for a 7 x 7 matrix per lane the custom
+    calls cost more than the arithmetic; unrolled, XLA fuses the elimination, and a Rosenbrock step
+    of the closed loop ran 1.8x faster over 32 vmapped lanes (benchmarks/RESULTS.md). A singular A
+    gives non-finite entries, which the step's error estimate turns into a rejected step.
+    """
+    n = A.shape[0]
+    M = jnp.concatenate([A, jnp.eye(n, dtype=A.dtype)], axis=1)
+    rows = jnp.arange(n)
+    for k in range(n):
+        p = jnp.argmax(jnp.where(rows >= k, jnp.abs(M[:, k]), -1.0))
+        row_k, row_p = M[k], M[p]
+        M = M.at[p].set(row_k).at[k].set(row_p)
+        pivot_row = M[k] / M[k, k]
+        M = (M - M[:, k : k + 1] * pivot_row[None, :]).at[k].set(pivot_row)
+    return M[:, n:]
+
 
 class RosenbrockInterpolation(diffrax.AbstractLocalInterpolation):
-    """The dense output of a Rosenbrock step: y0, y1 and the two combinations K1, K2 of its stages."""
+    """The dense output of a Rosenbrock step: y0, y1 and the combinations K = H @ k of its stages."""
 
     t0: float
     t1: float
     y0: object
     y1: object
-    k: object  # y's pytree with a leading axis of 2 on every leaf
+    k: object  # y's pytree with a leading axis of r (rows of H) on every leaf
 
     def evaluate(self, t0, t1=None, left: bool = True):
         del left
         if t1 is not None:
             return self.evaluate(t1) - self.evaluate(t0)
         theta = (t0 - self.t0) / (self.t1 - self.t0)
-        return jax.tree.map(
-            lambda y0, y1, k: (1 - theta) * y0 + theta * (y1 + (1 - theta) * (k[0] + theta * k[1])), self.y0, self.y1, self.k
-        )
+        def horner(y0, y1, k):
+            inner = k[-1]
+            for r in range(k.shape[0] - 2, -1, -1):
+                inner = k[r] + theta * inner
+            return (1 - theta) * y0 + theta * (y1 + (1 - theta) * inner)
+
+        return jax.tree.map(horner, self.y0, self.y1, self.k)
 
 
 class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
     """A Rosenbrock method for an ODETerm whose state is one array (or a pytree, flattened inside).
 
     The Jacobian and df/dt are recomputed at the start of every step, exactly, by forward mode;
-    the matrix I / (h gamma) - J is LU-factorised once per step.
+    the matrix I / (h gamma) - J is inverted once per step (`inverse`).
     """
 
     tableau: eqx.AbstractClassVar[RosenbrockTableau]
@@ -158,7 +218,7 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
         ty0 = jnp.concatenate([jnp.asarray(t0, y0_flat.dtype)[None], y0_flat])
         f0, jac = jax.vmap(lambda v: jax.jvp(f_ty, (ty0,), (v,)), out_axes=(None, 1))(jnp.eye(n + 1, dtype=ty0.dtype))
         f_t, J = jac[:, 0], jac[:, 1:]
-        lu = jsl.lu_factor(jnp.eye(n, dtype=J.dtype) / (h * tab.gamma) - J)
+        W_inv = inverse(jnp.eye(n, dtype=J.dtype) / (h * tab.gamma) - J)
 
         ks = []
         for i in range(len(tab.c)):
@@ -172,10 +232,10 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
                 rhs = rhs + (h * tab.d[i]) * f_t
             if i > 0:
                 rhs = rhs + sum((tab.C[i, j] / h) * ks[j] for j in range(i) if tab.C[i, j] != 0)
-            ks.append(jsl.lu_solve(lu, rhs))
+            ks.append(jnp.sum(W_inv * rhs[None, :], axis=1))  # a matvec XLA fuses, unlike a dot on a CPU
         y1 = y0_flat + sum(tab.m[j] * ks[j] for j in range(len(ks)) if tab.m[j] != 0)
         y_err = sum(tab.e[j] * ks[j] for j in range(len(ks)) if tab.e[j] != 0)
-        K = jnp.stack([sum(tab.H[r, j] * ks[j] for j in range(len(ks)) if tab.H[r, j] != 0) for r in range(2)])
+        K = jnp.stack([sum(tab.H[r, j] * ks[j] for j in range(len(ks)) if tab.H[r, j] != 0) for r in range(len(tab.H))])
         finite = jnp.all(jnp.isfinite(y1))
         result = diffrax.RESULTS.where(finite, diffrax.RESULTS.successful, diffrax.RESULTS.singular)
         dense_info = dict(y0=y0, y1=unravel(y1), k=jax.vmap(unravel)(K))
@@ -193,3 +253,13 @@ class Rodas4(AbstractRosenbrock):
 
     def order(self, terms):
         return 4
+
+
+class Rodas5P(AbstractRosenbrock):
+    """Steinebach's Rodas5P: 8 stages, order 5 with an embedded order-4 estimate, L-stable, stiffly
+    accurate, fourth-order dense output."""
+
+    tableau: ClassVar[RosenbrockTableau] = _RODAS5P
+
+    def order(self, terms):
+        return 5
