@@ -106,3 +106,17 @@ def cvodes_final_states(x0s: np.ndarray, P: np.ndarray, t1: float, threads: int 
     mapped = F.map(B, "thread", threads)
     out = mapped(x0=X0, p=np.repeat(P[:, None], B, axis=1))
     return np.asarray(out["xf"]).T
+
+
+def cvodes_stats(x0s: np.ndarray, P: np.ndarray, t1: float, **kwargs) -> dict:
+    """Mean steps, RHS calls and linear-solver setups per rollout of CVODES over the rows of x0s (B, 4), one
+    at a time (CasADi keeps the statistics of the last call of an unmapped integrator)."""
+    F = cvodes_integrator(t1, **kwargs)
+    keys = {"nsteps": "steps_per_rollout", "nfevals": "rhs_per_rollout", "nlinsetups": "linear_setups_per_rollout"}
+    sums = dict.fromkeys(keys.values(), 0.0)
+    for x0 in np.asarray(x0s, dtype=np.float64):
+        F(x0=np.concatenate([x0, np.zeros(3)]), p=P)
+        st = F.stats()
+        for k, name in keys.items():
+            sums[name] += float(st[k])
+    return {name: v / len(x0s) for name, v in sums.items()}

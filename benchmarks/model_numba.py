@@ -146,3 +146,26 @@ def rk4_batch(x0s, P, t1, n_steps):
     for b in numba.prange(x0s.shape[0]):
         _rk4_one(x0s[b], P, t1, n_steps, out[b])
     return out
+
+
+def lsoda_final_states(x0s, P, t1, rtol=1e-8, atol=1e-8):
+    """Final states (B, 7) and per-rollout steps, RHS calls and Jacobians (B,) of SciPy's LSODA (`odeint`, the
+    Fortran ODEPACK code) with this module's compiled vector field, one row of x0s (B, 7) at a time."""
+    from scipy.integrate import odeint
+
+    out = np.empty(7)
+
+    def rhs(x, t):
+        vector_field(t, x, P, out)
+        return out.copy()
+
+    finals, nst, nfe, nje = [], [], [], []
+    for x0 in np.asarray(x0s, dtype=np.float64):
+        y, info = odeint(rhs, x0, [0.0, t1], rtol=rtol, atol=atol, mxstep=10_000_000, full_output=True)
+        if info["message"] != "Integration successful.":
+            raise RuntimeError(f"LSODA failed from x0 = {x0.tolist()}: {info['message']}")
+        finals.append(y[-1])
+        nst.append(int(info["nst"][-1]))
+        nfe.append(int(info["nfe"][-1]))
+        nje.append(int(info["nje"][-1]))
+    return np.array(finals), np.array(nst), np.array(nfe), np.array(nje)

@@ -1,13 +1,24 @@
-"""The same initial states through this project, a SciPy solve_ivp loop and a Numba RK4 loop, at equal accuracy.
+"""The same initial states through this project, CasADi + CVODES, SciPy (LSODA, solve_ivp) and Numba, at equal accuracy.
 
-    python -m benchmarks.side_by_side [--n 1024] [--t1 10] [--scipy-subset 8] [--scipy-method RK45]
-                                      [--numba-dt 1e-5] [--numba-subset N] [--out FILE.json]
+    python -m benchmarks.side_by_side [--n 1024] [--t1 10] [--project-solvers accurate,stiff]
+                                      [--cvodes-rtols 1e-6,1e-7,1e-8] [--lsoda-subset 32] [--lsoda-rtols 1e-7,1e-8]
+                                      [--scipy-subset 8] [--scipy-method RK45] [--numba-dt 1e-5] [--numba-subset N]
+                                      [--out FILE.json]
 
 (a) the project: its Monte-Carlo function `sfftac_jax.montecarlo.run_rollouts` (sharded over every CPU
-    device) with the default accurate solve; it computes the metrics on the 0.01 s grid, the others only
-    final states;
-(b) SciPy: `solve_ivp` over the states one at a time, NumPy vector field (benchmarks/model_numpy.py);
-(c) Numba: fixed-step classic RK4, `prange` over the states on every core (benchmarks/model_numba.py).
+    device), once per solver tier of --project-solvers; it computes the metrics on the 0.01 s grid, the
+    others only final states;
+(b) CasADi + SUNDIALS CVODES (benchmarks/model_casadi.py): BDF and Adams, both with Newton iteration and
+    CasADi's exact Jacobian, `Function.map` over one thread per core; each at the loosest tolerance of
+    --cvodes-rtols (rtol = atol, tried loosest first) that meets the accuracy criterion;
+(c) SciPy LSODA (`scipy.integrate.odeint`, the Fortran LSODA) with the Numba-compiled vector field, one state
+    at a time, at the loosest of --lsoda-rtols that meets the criterion, on the first --lsoda-subset states;
+(d) SciPy: `solve_ivp` over the states one at a time, NumPy vector field (benchmarks/model_numpy.py);
+(e) Numba: fixed-step classic RK4, `prange` over the states on every core (benchmarks/model_numba.py).
+
+Steps and right-hand-side calls per rollout come from the solvers' own statistics on the first
+--stats-sample states (CVODES: CasADi's `stats()`; LSODA: odeint's `nst`, `nfe`; the project: accepted
+steps of `simulate`).
 
 Accuracy is checked, not assumed: every method's final q(t1) is compared with a much finer solve (adaptive
 Tsit5 at rtol = atol = --reference-rtol, default 1e-11) of the same states, and the script fails (exit 1,
@@ -25,16 +36,31 @@ from sfftac_jax.devices import use_all_cpu_cores
 use_all_cpu_cores()
 
 import diffrax  # noqa: E402
+import equinox as eqx  # noqa: E402
 import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from sfftac_jax.cli import positive_float, positive_int  # noqa: E402
-from sfftac_jax.closed_loop import paper_closed_loop  # noqa: E402
+from sfftac_jax.closed_loop import initial_state, paper_closed_loop  # noqa: E402
 from sfftac_jax.initial_states import sample_initial_states  # noqa: E402
 from sfftac_jax.simulate import SolverConfig  # noqa: E402
 
-from .common import add_common_args, check_out, final_q, rollouts, save, solver_from_args, table, timed  # noqa: E402
-from .model_numba import rk4_batch  # noqa: E402
+from sfftac_jax.simulate import _as_arrays, _vector_field  # noqa: E402
+
+from .common import (  # noqa: E402
+    SOLVERS,
+    add_common_args,
+    check_out,
+    final_q,
+    float_list,
+    rollouts,
+    save,
+    solver_from_args,
+    table,
+    timed,
+)
+from .model_numba import lsoda_final_states, rk4_batch  # noqa: E402
 from .model_numpy import loop_parameters, solve_ivp_final_states  # noqa: E402
 
 ENGINES = ("queue", "map")
@@ -47,8 +73,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--n", type=positive_int, default=1024, help="initial states (default 1024)")
     p.add_argument("--t1", type=positive_float, default=10.0, help="horizon [s] (default 10)")
+    p.add_argument("--project-solvers", default="accurate,stiff",
+                   help="the project's solver tiers, comma-separated (default accurate,stiff)")
     p.add_argument("--project-rtol", type=positive_float, default=None,
-                   help="rtol = atol of the project's adaptive solve (default: ACCURATE's tolerances)")
+                   help="rtol = atol of the project's adaptive solves (default: each tier's tolerances)")
     p.add_argument("--chunk", type=positive_int, default=None, help="rollouts per compiled call (default: all n)")
     p.add_argument("--pi", action="store_true",
                    help="PI step-size control (pcoeff 0.4, icoeff 0.3) instead of ACCURATE's I control")
@@ -58,6 +86,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="rollouts vmapped together per device (default: run_rollouts' choice)")
     p.add_argument("--reference-rtol", type=positive_float, default=1e-11,
                    help="rtol = atol of the reference Tsit5 solve (default 1e-11)")
+    p.add_argument("--cvodes-rtols", type=float_list, default=[1e-6, 1e-7, 1e-8],
+                   help="CVODES rtol = atol values, tried loosest first (default 1e-6,1e-7,1e-8)")
+    p.add_argument("--cvodes-methods", default="bdf,adams", help="CVODES methods (default bdf,adams; Newton iteration)")
+    p.add_argument("--threads", type=positive_int, default=None,
+                   help="threads of CasADi's map (default: one per core)")
+    p.add_argument("--lsoda-rtols", type=float_list, default=[1e-7, 1e-8],
+                   help="LSODA rtol = atol values, tried loosest first (default 1e-7,1e-8)")
+    p.add_argument("--lsoda-subset", type=positive_int, default=32, help="states run through LSODA (default 32)")
+    p.add_argument("--stats-sample", type=positive_int, default=8,
+                   help="states whose step and RHS counts are read from the solvers (default 8)")
     p.add_argument("--scipy-subset", type=positive_int, default=8, help="states run through SciPy (default 8)")
     p.add_argument("--scipy-method", default="RK45", choices=("RK45", "DOP853", "LSODA", "Radau", "BDF"),
                    help="solve_ivp method (default RK45, solve_ivp's default)")
@@ -77,20 +115,33 @@ def main(argv=None) -> int:
     n_steps = int(round(args.t1 / args.numba_dt))
     if abs(n_steps * args.numba_dt - args.t1) > 1e-9 * args.t1:
         parser.error(f"--numba-dt {args.numba_dt} does not divide --t1 {args.t1}")
+    tiers = [t.strip() for t in args.project_solvers.split(",") if t.strip()]
+    if not tiers or any(t not in SOLVERS or not SOLVERS[t].adaptive for t in tiers):
+        parser.error(f"--project-solvers {args.project_solvers!r}: choose from accurate, stiff")
+    methods = [m.strip() for m in args.cvodes_methods.split(",") if m.strip()]
+    if any(m not in ("bdf", "adams") for m in methods):
+        parser.error(f"--cvodes-methods {args.cvodes_methods!r}: choose from bdf, adams")
     out = check_out(args.out)
     loop = paper_closed_loop()
     x0s = np.asarray(sample_initial_states(jax.random.PRNGKey(args.seed), args.n))
     n_dev = len(jax.devices())
-    rows = []
+    threads = args.threads or n_dev
+    sample = x0s[: min(args.stats_sample, args.n)]
+    rows, finals, attempts = [], [], []
 
-    project_solver = solver_from_args("accurate", rtol=args.project_rtol, pi=args.pi)
-    runs = [rollouts(args.engine, loop, x0s, args.t1, project_solver, n_dev, args.chunk, args.lanes)
-            for _ in range(args.repeats)]
-    q_project = final_q(runs[0].metrics, args.t1)
-    rows.append(_row(f"project (montecarlo.run_rollouts, engine {args.engine})",
-                     f"Tsit5 rtol={project_solver.rtol:g} atol={project_solver.atol:g}{' PI' if args.pi else ''}, "
-                     f"{n_dev} devices, "
-                     f"lanes={runs[0].lanes}", args.n, args.n, [r.run_s for r in runs], min(r.compile_s for r in runs)))
+    project_runs = []
+    for tier in tiers:
+        solver = solver_from_args(tier, rtol=args.project_rtol, pi=args.pi)
+        runs = [rollouts(args.engine, loop, x0s, args.t1, solver, n_dev, args.chunk, args.lanes, desc=tier)
+                for _ in range(args.repeats)]
+        project_runs.append(runs[0])
+        row = _row(f"project {tier} (montecarlo.run_rollouts, engine {args.engine})",
+                   f"{type(solver.solver).__name__} rtol={solver.rtol:g} atol={solver.atol:g}{' PI' if args.pi else ''}, "
+                   f"{n_dev} devices, lanes={runs[0].lanes}", args.n, args.n, [r.run_s for r in runs],
+                   min(r.compile_s for r in runs))
+        row.update(_project_stats(loop, sample, args.t1, solver))
+        rows.append(row)
+        finals.append(final_q(runs[0].metrics, args.t1))
 
     reference_solver = SolverConfig(diffrax.Tsit5(), rtol=args.reference_rtol, atol=args.reference_rtol, dt=1e-4,
                                     max_steps=4_000_000)
@@ -98,53 +149,123 @@ def main(argv=None) -> int:
                          desc="reference")
     reference_s = reference.run_s
     q_ref = final_q(reference.metrics, args.t1)
-    if not (np.all(reference.metrics["success"]) and np.all(runs[0].metrics["success"])):
-        failed = np.flatnonzero(~(reference.metrics["success"] & runs[0].metrics["success"]))
-        print(f"error: the project or reference rollout failed from initial state(s) {failed.tolist()}; "
+    ok = reference.metrics["success"].copy()
+    for run in project_runs:
+        ok &= run.metrics["success"]
+    if not np.all(ok):
+        print(f"error: the project or reference rollout failed from initial state(s) {np.flatnonzero(~ok).tolist()}; "
               "nothing written", file=sys.stderr)
         return 2
 
+    def error_of(q, n):
+        return np.abs(q[:, :2] - q_ref[:n]).max(axis=1)
+
     P = loop_parameters(loop)
     X = np.hstack([x0s, np.zeros((args.n, 3))])
+    from .model_casadi import cvodes_final_states, cvodes_stats
+
+    for method in methods:
+        for rtol in sorted(args.cvodes_rtols, reverse=True):
+            times, y = timed(lambda m=method, r=rtol: cvodes_final_states(x0s, P, args.t1, threads, method=m, rtol=r),
+                             args.repeats)
+            row = _row(f"CasADi + CVODES {method.upper()}", f"Newton, rtol=atol={rtol:g}, map over {threads} threads",
+                       args.n, args.n, times, 0.0)
+            row.update(cvodes_stats(sample, P, args.t1, method=method, rtol=rtol))
+            err = error_of(y, args.n)
+            if err.max() <= args.tol_final or rtol == min(args.cvodes_rtols):
+                rows.append(row)
+                finals.append(y)
+                break
+            attempts.append({**row, "max_final_error": float(err.max())})
+
+    n_lsoda = min(args.lsoda_subset, args.n)
+    for rtol in sorted(args.lsoda_rtols, reverse=True):
+        start = time.perf_counter()
+        y, nst, nfe, nje = lsoda_final_states(X[:n_lsoda], P, args.t1, rtol=rtol, atol=rtol)
+        row = _row("SciPy LSODA (odeint), Numba RHS, loop (1 core)", f"rtol=atol={rtol:g}", n_lsoda, args.n,
+                   [time.perf_counter() - start], 0.0)
+        row.update(steps_per_rollout=float(nst.mean()), rhs_per_rollout=float(nfe.mean()),
+                   jacobians_per_rollout=float(nje.mean()))
+        err = error_of(y, n_lsoda)
+        if err.max() <= args.tol_final or rtol == min(args.lsoda_rtols):
+            rows.append(row)
+            finals.append(y)
+            break
+        attempts.append({**row, "max_final_error": float(err.max())})
+
     n_numba = min(args.numba_subset or args.n, args.n)
     start = time.perf_counter()
     rk4_batch(X[:1], P, args.numba_dt, 1)  # compile (or load Numba's cache)
     numba_compile_s = time.perf_counter() - start
     times, y_numba = timed(lambda: rk4_batch(X[:n_numba], P, args.t1, n_steps), args.repeats)
-    rows.append(_row("numba RK4 (prange)", f"dt={args.numba_dt:g}, {numba_threads()} threads", n_numba, args.n,
-                     times, numba_compile_s))
+    row = _row("numba RK4 (prange)", f"dt={args.numba_dt:g}, {numba_threads()} threads", n_numba, args.n,
+               times, numba_compile_s)
+    row.update(steps_per_rollout=float(n_steps), rhs_per_rollout=4.0 * n_steps)
+    rows.append(row)
+    finals.append(y_numba)
 
     n_scipy = min(args.scipy_subset, args.n)
     start = time.perf_counter()
     y_scipy, nfev = solve_ivp_final_states(x0s[:n_scipy], P, args.t1, method=args.scipy_method,
                                            rtol=args.scipy_rtol, atol=args.scipy_rtol)
-    rows.append(_row("scipy solve_ivp loop", f"{args.scipy_method} rtol=atol={args.scipy_rtol:g}", n_scipy, args.n,
-                     [time.perf_counter() - start], 0.0))
+    row = _row("scipy solve_ivp loop", f"{args.scipy_method} rtol=atol={args.scipy_rtol:g}", n_scipy, args.n,
+               [time.perf_counter() - start], 0.0)
+    row.update(rhs_per_rollout=float(nfev.mean()))
+    rows.append(row)
+    finals.append(y_scipy)
 
-    errors = [np.abs(q_project - q_ref).max(axis=1), np.abs(y_numba[:, :2] - q_ref[:n_numba]).max(axis=1),
-              np.abs(y_scipy[:, :2] - q_ref[:n_scipy]).max(axis=1)]
-    for row, err in zip(rows, errors, strict=True):
+    for row, q in zip(rows, finals, strict=True):
+        err = error_of(q, row["states_run"])
         row["max_final_error"] = float(err.max())
         row["final_errors"] = err
         row["accurate"] = bool(err.max() <= args.tol_final)
+    cvodes = [r for r in rows if r["method"].startswith("CasADi") and r["accurate"]]
+    peak = max((r["rollouts_per_s"] for r in cvodes), default=None)
     for row in rows:
         row["project_speedup"] = rows[0]["rollouts_per_s"] / row["rollouts_per_s"]
+        row["x_cvodes"] = row["rollouts_per_s"] / peak if peak else None
 
     print(table(rows, [("method", "method", ""), ("setting", "setting", ""), ("states_run", "states", "d"),
                        ("best_s", "run s", ".2f"), ("extrapolated_s", f"s for {args.n}", ".1f"),
-                       ("rollouts_per_s", "rollouts/s", ".2f"), ("max_final_error", "max |dq(t1)|", ".1e"),
-                       ("accurate", "<= tol", ""), ("project_speedup", "project x", ".1f")]))
-    print(f"reference ({reference_solver.rtol:g}) took {reference_s:.1f} s; SciPy used {int(nfev.sum())} RHS calls "
-          f"for {n_scipy} states; times for subsets are extrapolated per rollout to n = {args.n}")
+                       ("rollouts_per_s", "rollouts/s", ".2f"), ("steps_per_rollout", "steps", ".0f"),
+                       ("rhs_per_rollout", "RHS", ".0f"), ("max_final_error", "max |dq(t1)|", ".1e"),
+                       ("accurate", "<= tol", ""), ("x_cvodes", "x CVODES", ".2f")]))
+    print(f"reference ({reference_solver.rtol:g}) took {reference_s:.1f} s; times for subsets are extrapolated per "
+          f"rollout to n = {args.n}; steps and RHS calls: mean over the first {len(sample)} states (project: "
+          "accepted steps; LSODA, RK4, solve_ivp: over the states they ran)")
     accurate = all(r["accurate"] for r in rows)
     config = {k: v for k, v in vars(args).items() if k != "out"}
     save(out, "side_by_side", config, rows, reference={"rtol": args.reference_rtol, "seconds": reference_s},
-         accuracy_met=accurate, x0=x0s)
+         attempts=attempts, accuracy_met=accurate, x0=x0s)
     if not accurate:
         failed = ", ".join(r["method"] for r in rows if not r["accurate"])
         print(f"ACCURACY NOT MET (> {args.tol_final:g} rad): {failed}")
         return 1
     return 0
+
+
+def _project_stats(loop, x0s, t1, solver) -> dict:
+    """Steps (accepted, and attempted) and vector-field calls per rollout of the project's solve, from diffrax's
+    own statistics one state at a time. A Tsit5 step calls the vector field 6 times (FSAL); a Rosenbrock step
+    s - 1 times plus one forward-mode Jacobian (n + 1 tangents, whose primal is the first stage)."""
+    stats = [_solve_stats(loop, jnp.asarray(x0), t1, solver) for x0 in x0s]
+    accepted = np.array([int(a) for a, _ in stats])
+    attempted = np.array([int(b) for _, b in stats])
+    tableau = getattr(solver.solver, "tableau", None)
+    per_step = 6 if tableau is None else len(tableau.c) - 1
+    row = {"steps_per_rollout": float(accepted.mean()), "attempted_steps_per_rollout": float(attempted.mean()),
+           "rhs_per_rollout": float(per_step * attempted.mean()), "steps": accepted.tolist()}
+    if tableau is not None:
+        row["jacobians_per_rollout"] = float(attempted.mean())
+    return row
+
+
+@eqx.filter_jit
+def _solve_stats(loop, x0, t1, solver):
+    sol = diffrax.diffeqsolve(diffrax.ODETerm(_vector_field), solver.solver, 0.0, t1, solver.dt, initial_state(x0),
+                              args=_as_arrays(loop), stepsize_controller=solver.stepsize_controller(),
+                              max_steps=solver.max_steps, saveat=diffrax.SaveAt(t1=True))
+    return sol.stats["num_accepted_steps"], sol.stats["num_steps"]
 
 
 def _row(method, setting, states_run, n, times, compile_s) -> dict:

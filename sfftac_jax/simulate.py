@@ -12,6 +12,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from .closed_loop import ClosedLoop, initial_state
+from .rosenbrock import Rodas5P
 
 SAVE_DT = 0.01
 """The saved grid [s] on which every metric is defined (DESIGN.md)."""
@@ -51,6 +52,16 @@ class SolverConfig(eqx.Module):
     pcoeff: float = eqx.field(static=True, default=0.0)
     icoeff: float = eqx.field(static=True, default=1.0)
 
+    def __check_init__(self):
+        for name in ("rtol", "atol"):
+            tol = getattr(self, name)
+            if tol is not None and not (np.isfinite(tol) and tol > 0):
+                raise ValueError(f"{name} must be a finite number > 0, got {tol}")
+        if self.adaptive and self.atol is None:
+            raise ValueError("an adaptive solve needs both rtol and atol")
+        if not (np.isfinite(self.dt) and self.dt > 0):
+            raise ValueError(f"dt must be a finite number > 0, got {self.dt}")
+
     @property
     def adaptive(self) -> bool:
         return self.rtol is not None
@@ -66,6 +77,11 @@ class SolverConfig(eqx.Module):
 # misses it by 1.5x, 1e-9 costs ~2% more steps). See benchmarks/RESULTS.md ("Accuracy against cost").
 ACCURATE = SolverConfig(solver=diffrax.Tsit5(), rtol=1e-9, atol=1e-8, dt=1e-4)
 FAST = SolverConfig(solver=RK4(), dt=2e-4, max_steps=100_000)
+# STIFF: Rodas5P (sfftac_jax/rosenbrock.py), L-stable, so the fast mode of rho does not cap its step; the
+# loosest tolerance at which 1024 states of the default distribution keep q(t1) within 1e-6 rad of a
+# reference solve and reproduce ACCURATE's Monte-Carlo statistics (python -m benchmarks.validate_tier,
+# benchmarks/results/validate_tier.json). Not validated on the whole grid: mid-trajectory it is looser.
+STIFF = SolverConfig(solver=Rodas5P(), rtol=1e-6, atol=1e-6, dt=1e-4)
 
 
 class Trajectory(eqx.Module):

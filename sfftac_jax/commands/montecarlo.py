@@ -78,7 +78,9 @@ def add_parser(sub) -> None:
     p.add_argument("--no-saturation", action="store_true", help="apply v unclipped (and drop the auxiliary system)")
     p.add_argument("--no-disturbance", action="store_true", help="switch the paper's d(t) off")
     p.add_argument("--solver", choices=sorted(SOLVERS), default="accurate",
-                   help="accurate: adaptive Tsit5 rtol 1e-9 (default; see docs/montecarlo.md); fast: RK4 dt=2e-4")
+                   help="accurate: adaptive Tsit5 rtol 1e-9 (default; see docs/montecarlo.md); stiff: Rodas5P rtol 1e-6, "
+                        "validated with saturation and disturbance on (benchmarks/results/validate_tier.json); "
+                        "fast: RK4 dt=2e-4")
     p.add_argument("--chunk", type=positive_int, default=DEFAULT_CHUNK,
                    help=f"rollouts per compiled call (default {DEFAULT_CHUNK}), made a multiple of the devices")
     p.add_argument("--engine", choices=ENGINES, default="queue",
@@ -128,6 +130,13 @@ def load_ics(path: str) -> np.ndarray:
     return x
 
 
+def check_solver_covered(args) -> None:
+    """The stiff tier reproduces ACCURATE's statistics only where its validation ran (benchmarks.validate_tier)."""
+    if args.solver == "stiff" and (args.no_saturation or args.no_disturbance):
+        raise UsageError("--solver stiff is validated only with saturation and disturbance on "
+                         "(python -m benchmarks.validate_tier); use --solver accurate")
+
+
 def check_distributed(args) -> None:
     given = [args.coordinator is not None, args.num_processes is not None, args.process_id is not None]
     if any(given) and not all(given):
@@ -151,6 +160,7 @@ def run(args: argparse.Namespace) -> int:
     q_range = check_range("--q-range", args.q_range)
     qd_range = check_range("--qd-range", args.qd_range)
     check_distributed(args)
+    check_solver_covered(args)
     ics = load_ics(args.ics) if args.ics is not None else None
     if args.coordinator is not None:
         start_distributed(args)

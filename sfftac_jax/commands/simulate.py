@@ -11,9 +11,9 @@ from ..closed_loop import paper_closed_loop
 from ..gains import SFFTACGains, gains_to_dict, load_gains
 from ..io import prepare_out_dir, write_json, write_npz
 from ..metrics import TOL, summarize
-from ..simulate import ACCURATE, FAST, SAVE_DT, Trajectory, save_grid, simulate
+from ..simulate import ACCURATE, FAST, SAVE_DT, STIFF, Trajectory, save_grid, simulate
 
-SOLVERS = {"accurate": ACCURATE, "fast": FAST}
+SOLVERS = {"accurate": ACCURATE, "fast": FAST, "stiff": STIFF}
 
 
 def add_parser(sub) -> None:
@@ -31,7 +31,8 @@ def add_parser(sub) -> None:
     p.add_argument("--gains", metavar="FILE.json", help="gains JSON (DESIGN.md format); default: the paper's")
     p.add_argument("--t1", type=positive_float, default=10.0, help="horizon [s], a multiple of 0.01 (default 10)")
     p.add_argument("--no-disturbance", action="store_true", help="switch the paper's d(t) off")
-    p.add_argument("--solver", choices=sorted(SOLVERS), default="accurate", help="default: accurate (adaptive Tsit5)")
+    p.add_argument("--solver", choices=sorted(SOLVERS), default="accurate", help="accurate: adaptive Tsit5 (default); stiff: Rodas5P rtol 1e-6, several times faster, "
+                        "looser mid-trajectory (README, Solver); fast: RK4 dt=2e-4, quick looks only")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder (created if missing)")
     p.set_defaults(run=run)
 
