@@ -179,6 +179,7 @@ def main(argv=None) -> int:
             attempts.append({**row, "max_final_error": float(err.max())})
 
     n_lsoda = min(args.lsoda_subset, args.n)
+    lsoda_final_states(X[:1], P, 0.01)  # load the compiled vector field from Numba's cache before timing
     for rtol in sorted(args.lsoda_rtols, reverse=True):
         start = time.perf_counter()
         y, nst, nfe, nje = lsoda_final_states(X[:n_lsoda], P, args.t1, rtol=rtol, atol=rtol)

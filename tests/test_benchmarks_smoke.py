@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 from benchmarks import accuracy, gradient_cost, profile_step, side_by_side, throughput, tuner
-from benchmarks.model_numba import rk4_batch
+from benchmarks.model_casadi import cvodes_final_states, vector_field_function
+from benchmarks.model_numba import lsoda_final_states, rk4_batch
 from benchmarks.model_numba import vector_field as numba_vector_field
 from benchmarks.model_numpy import loop_parameters
 from benchmarks.model_numpy import vector_field as numpy_vector_field
@@ -55,6 +56,33 @@ def test_models_match_the_project_vector_field():
         np.testing.assert_allclose(out, expected, rtol=1e-12, atol=1e-12)
 
 
+def test_casadi_model_matches_the_project_vector_field():
+    loop = paper_closed_loop()
+    P = loop_parameters(loop)
+    f = vector_field_function()
+    rng = np.random.default_rng(2)
+    for _ in range(20):
+        x = rng.uniform(-2, 2, 7)
+        x[4] = abs(x[4])
+        t = rng.uniform(0, 10)
+        expected = np.asarray(loop.vector_field(jnp.asarray(t), jnp.asarray(x)))
+        np.testing.assert_allclose(np.asarray(f(t, x, P)).ravel(), expected, rtol=1e-12, atol=1e-12)
+
+
+def test_cvodes_and_lsoda_match_the_project():
+    # Final states over 0.2 s from two states, mapped over 2 threads, against ACCURATE.
+    loop = paper_closed_loop()
+    P = loop_parameters(loop)
+    x0s = np.array([[1.0, 0.5, 0.0, 0.0], [-0.5, 2.0, 0.3, -0.2]])
+    expected = np.array([np.asarray(simulate(loop, x0, 0.2).q[-1]) for x0 in x0s])
+    for method in ("bdf", "adams"):
+        y = cvodes_final_states(x0s, P, 0.2, threads=2, method=method, rtol=1e-10)
+        np.testing.assert_allclose(y[:, :2], expected, rtol=0, atol=1e-6)
+    y, nst, nfe, _ = lsoda_final_states(np.hstack([x0s, np.zeros((2, 3))]), P, 0.2, rtol=1e-10, atol=1e-10)
+    np.testing.assert_allclose(y[:, :2], expected, rtol=0, atol=1e-6)
+    assert np.all(nst > 0) and np.all(nfe >= nst)
+
+
 def test_numba_rk4_matches_the_project_rk4():
     loop = paper_closed_loop()
     x0 = np.array([1.0, 0.5, 0.0, 0.0])
@@ -78,12 +106,17 @@ def test_throughput(tmp_path):
 def test_side_by_side(tmp_path):
     # RK4 at dt = 5e-3 is far too coarse for the boundary layer of rho: the accuracy check must catch it.
     rc, data = run(side_by_side, tmp_path, "--n", 3, "--t1", 0.05, "--scipy-subset", 1, "--numba-dt", 5e-3,
-                   "--repeats", 1, "--tol-final", 1e-8)
+                   "--repeats", 1, "--tol-final", 1e-8, "--project-solvers", "accurate", "--cvodes-rtols", "1e-6,1e-12",
+                   "--cvodes-methods", "bdf", "--lsoda-subset", 2, "--lsoda-rtols", "1e-12", "--stats-sample", 1)
     rows = {r["method"].split()[0]: r for r in data["results"]}
-    assert set(rows) == {"project", "numba", "scipy"}
+    assert set(rows) == {"project", "numba", "scipy", "CasADi", "SciPy"}
     assert rc == 1 and not data["accuracy_met"]
     assert rows["project"]["accurate"] and rows["scipy"]["accurate"] and not rows["numba"]["accurate"]
-    assert rows["scipy"]["states_run"] == 1 and rows["numba"]["states_run"] == 3
+    assert rows["scipy"]["states_run"] == 1 and rows["numba"]["states_run"] == 3 and rows["SciPy"]["states_run"] == 2
+    # CVODES at 1e-6 misses 1e-8 rad: kept as an attempt, and the row is the next tolerance, which meets it.
+    assert [a["setting"].split("=")[-1].split(",")[0] for a in data["attempts"]] == ["1e-06"]
+    assert rows["CasADi"]["accurate"] and "1e-12" in rows["CasADi"]["setting"] and rows["CasADi"]["x_cvodes"] == 1.0
+    assert rows["project"]["steps_per_rollout"] > 0 and rows["CasADi"]["rhs_per_rollout"] > 0
     for r in rows.values():
         assert len(r["final_errors"]) == r["states_run"] and r["max_final_error"] == max(r["final_errors"])
         assert r["extrapolated_s"] == pytest.approx(r["best_s"] * 3 / r["states_run"])
