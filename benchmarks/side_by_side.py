@@ -44,9 +44,11 @@ import numpy as np  # noqa: E402
 from sfftac_jax.cli import positive_float, positive_int  # noqa: E402
 from sfftac_jax.closed_loop import initial_state, paper_closed_loop  # noqa: E402
 from sfftac_jax.initial_states import sample_initial_states  # noqa: E402
-from sfftac_jax.simulate import SolverConfig  # noqa: E402
-
-from sfftac_jax.simulate import _as_arrays, _vector_field  # noqa: E402
+from sfftac_jax.simulate import (  # noqa: E402
+    SolverConfig,  # noqa: E402
+    _as_arrays,
+    _vector_field,
+)
 
 from .common import (  # noqa: E402
     SOLVERS,
@@ -135,8 +137,9 @@ def main(argv=None) -> int:
         runs = [rollouts(args.engine, loop, x0s, args.t1, solver, n_dev, args.chunk, args.lanes, desc=tier)
                 for _ in range(args.repeats)]
         project_runs.append(runs[0])
+        pi = " PI" if args.pi else ""
         row = _row(f"project {tier} (montecarlo.run_rollouts, engine {args.engine})",
-                   f"{type(solver.solver).__name__} rtol={solver.rtol:g} atol={solver.atol:g}{' PI' if args.pi else ''}, "
+                   f"{type(solver.solver).__name__} rtol={solver.rtol:g} atol={solver.atol:g}{pi}, "
                    f"{n_dev} devices, lanes={runs[0].lanes}", args.n, args.n, [r.run_s for r in runs],
                    min(r.compile_s for r in runs))
         row.update(_project_stats(loop, sample, args.t1, solver))

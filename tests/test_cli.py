@@ -268,3 +268,28 @@ def test_each_figure_plots_its_rollout_and_quantity():
             assert limits == [-U_MAX, U_MAX]
         else:
             assert len(plotted) == len(expected)
+
+
+def test_simulate_with_the_stiff_tier(tmp_path):
+    out = tmp_path / "out"
+    argv = ["simulate", "--case", "1", "--controller", "sfftac", "--t1", str(T1), "--solver", "stiff"]
+    assert main([*argv, "--out", str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["solver"] == "stiff" and summary["num_steps"] > 0
+
+
+def test_unknown_solver_is_refused(tmp_path, capsys):
+    out = tmp_path / "out"
+    argv = ["simulate", "--case", "1", "--controller", "sfftac", "--solver", "rodas", "--out", str(out)]
+    assert run_cli(argv) == 2
+    assert "--solver" in capsys.readouterr().err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("flag", ["--no-saturation", "--no-disturbance"])
+def test_montecarlo_refuses_the_stiff_tier_where_it_is_not_validated(flag, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["montecarlo", "--n", "2", "--solver", "stiff", flag, "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "validated only with saturation and disturbance on" in err and len(err.strip().splitlines()) == 1
+    assert not out.exists()

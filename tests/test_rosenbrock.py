@@ -135,3 +135,11 @@ def test_a_failed_stiff_solve_reports_the_time_reached():
                     solver=SolverConfig(Rodas5P(), rtol=1e-6, atol=1e-6, dt=1e-4, max_steps=20))
     assert not bool(traj.success)
     assert 0.0 <= float(traj.t_reached) < 10.0
+
+
+@pytest.mark.parametrize(
+    "bad", [dict(rtol=0.0, atol=1e-6), dict(rtol=1e-6, atol=-1e-6), dict(rtol=float("nan"), atol=1e-6), dict(rtol=1e-6)]
+)
+def test_solver_config_refuses_bad_tolerances(bad):
+    with pytest.raises(ValueError):
+        SolverConfig(Rodas5P(), dt=1e-4, **bad)

@@ -78,8 +78,9 @@ def add_parser(sub) -> None:
     p.add_argument("--no-saturation", action="store_true", help="apply v unclipped (and drop the auxiliary system)")
     p.add_argument("--no-disturbance", action="store_true", help="switch the paper's d(t) off")
     p.add_argument("--solver", choices=sorted(SOLVERS), default="accurate",
-                   help="accurate: adaptive Tsit5 rtol 1e-9 (default; see docs/montecarlo.md); stiff: Rodas5P rtol 1e-6, "
-                        "validated with saturation and disturbance on (benchmarks/results/validate_tier.json); "
+                   help="accurate: adaptive Tsit5 rtol 1e-9 (default; see docs/montecarlo.md); "
+                        "stiff: Rodas5P rtol 1e-6, validated with saturation and disturbance on "
+                        "(benchmarks/results/validate_tier.json); "
                         "fast: RK4 dt=2e-4")
     p.add_argument("--chunk", type=positive_int, default=DEFAULT_CHUNK,
                    help=f"rollouts per compiled call (default {DEFAULT_CHUNK}), made a multiple of the devices")
