@@ -1,7 +1,8 @@
 """Cost of the tuner's value-and-gradient against the forward cost of the same batch, and its memory, per horizon.
 
-    python -m benchmarks.gradient_cost [--horizons 1,2,5,10] [--batch 8] [--solver accurate|fast]
-                                       [--modes forward,reverse,forward_mode,tuner] [--checkpoints N]
+    python -m benchmarks.gradient_cost [--horizons 1,2,5,10] [--batch 8] [--solver accurate|stiff|fast]
+                                       [--modes forward,reverse,forward_mode,tuner,cvodes] [--varpi2 V]
+                                       [--cvodes-rtol R] [--checkpoints N]
                                        [--out FILE.json]
 
 The cost is the tuner's core objective, mean ISE over a batch of initial states (the paper's two cases
@@ -12,7 +13,10 @@ diffrax.ForwardMode (one tangent per gain); `tuner` the tuner's own batch value-
 `tuning.objective.batch_gradient` (its cost J, its solve and varpi2 floor, forward-mode, one state
 at a time per device), with `tuner_forward` = `tuning.objective.candidate_costs` of the same batch
 and gains as its forward cost, and `tuner_reverse` the same per-state cost and robust mean with
-reverse-mode gradients (all three only when `tuning` is importable). Memory is XLA's buffer
+reverse-mode gradients (all three only when `tuning` is importable); `cvodes` the same mean ISE and its
+gradient by CasADi + CVODES (BDF, Newton) forward sensitivities, `Function.map` over one thread per core
+(benchmarks/model_casadi.py), at rtol = atol = --cvodes-rtol; its row gives the gradient's relative difference
+to forward_mode's and forward_mode's time as a multiple of it (`x_cvodes`). Memory is XLA's buffer
 assignment for the compiled program (arguments + outputs + temporaries, `Compiled.memory_analysis()`),
 i.e. the program allocates; for the tuner modes, of the program one device runs over its share of the batch.
 The fraction of finite gradient entries is reported (DESIGN.md's gradient hazard).
@@ -42,16 +46,18 @@ from tqdm import tqdm  # noqa: E402
 from sfftac_jax import PAPER_CASES  # noqa: E402
 from sfftac_jax.cli import positive_float, positive_int  # noqa: E402
 from sfftac_jax.closed_loop import paper_closed_loop  # noqa: E402
+from sfftac_jax.gains import GAIN_KEYS  # noqa: E402
 from sfftac_jax.initial_states import sample_initial_states  # noqa: E402
 from sfftac_jax.metrics import ise  # noqa: E402
 from sfftac_jax.simulate import SolverConfig, _as_arrays, simulate  # noqa: E402
 
 from .common import SOLVERS, add_common_args, check_out, float_list, save, table, timed  # noqa: E402
+from .model_numpy import loop_parameters  # noqa: E402
 
 TUNED_KEYS = ("k1", "k2", "k3", "lambda1", "lambda2", "lambda3", "gamma1", "gamma2", "c1", "c2", "c3", "c4")
 """The gains the tuner optimises (issue 4)."""
 
-MODES = ("forward", "reverse", "forward_mode", "tuner")
+MODES = ("forward", "reverse", "forward_mode", "tuner", "cvodes")
 TUNER_MODES = ("tuner_forward", "tuner")
 
 
@@ -73,6 +79,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--solver", choices=sorted(SOLVERS), default="accurate", help="default: accurate")
     p.add_argument("--modes", type=mode_list, default=list(MODES), metavar="M,M,...",
                    help=f"any of {','.join(MODES)} (default all; 'tuner' also runs tuner_forward)")
+    p.add_argument("--varpi2", type=positive_float, default=None,
+                   help="varpi2 of the loop (default the paper's 1e-3, where gradients explode; "
+                        "the tuner's floor is 0.03)")
+    p.add_argument("--cvodes-rtol", type=positive_float, default=1e-8, help="rtol = atol of the cvodes mode (1e-8)")
     p.add_argument("--checkpoints", type=positive_int, default=None,
                    help="checkpoints of the reverse modes' RecursiveCheckpointAdjoint (default: diffrax's)")
     p.add_argument("--budget", type=positive_float, default=120.0,
@@ -247,7 +257,7 @@ def _forward_of(mode: str) -> str:
 def _compare_gradients(rows: list[dict]) -> None:
     """Reverse against forward mode of the same cost: the max relative difference of the gradients."""
     by_mode = {r["mode"]: r for r in rows}
-    for a, b in (("reverse", "forward_mode"), ("tuner_reverse", "tuner")):
+    for a, b in (("reverse", "forward_mode"), ("tuner_reverse", "tuner"), ("cvodes", "forward_mode")):
         if a in by_mode and b in by_mode:
             ga, gb = np.asarray(by_mode[a]["grad"]), np.asarray(by_mode[b]["grad"])
             with np.errstate(invalid="ignore"):
@@ -267,7 +277,11 @@ def _row(t1, mode, batch, compile_s, times, value, grad, memory) -> dict:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     out = check_out(args.out)
-    loop = _as_arrays(paper_closed_loop())
+    loop = paper_closed_loop()
+    if args.varpi2 is not None:
+        loop = eqx.tree_at(lambda l: l.controller.gains.varpi2, loop, args.varpi2)
+    P = loop_parameters(loop)
+    loop = _as_arrays(loop)
     solver = SOLVERS[args.solver]
     x0s = jnp.asarray(batch_states(args.seed, args.batch))
     theta = jnp.array([float(getattr(loop.controller.gains, k)) for k in TUNED_KEYS])
@@ -289,17 +303,34 @@ def main(argv=None) -> int:
                 times, (value, grad) = timed(call, args.repeats, args.budget)
                 memory = per_device_memory(fn, fn_args, fn_rows)
                 rows.append(_row(t1, mode, args.batch, first_s - min(times), times, value, grad, memory))
+        if "cvodes" in args.modes:
+            from .model_casadi import ise_value_and_gradient
+
+            g0 = np.asarray(theta)
+            idx = [GAIN_KEYS.index(k) for k in TUNED_KEYS]
+            start = time.perf_counter()
+            call = ise_value_and_gradient(np.asarray(x0s), P, t1, idx, threads=len(jax.devices()),
+                                          rtol=args.cvodes_rtol)
+            build_s = time.perf_counter() - start
+            times, (value, grad) = timed(lambda call=call, g0=g0: call(g0), args.repeats, args.budget)
+            rows.append(_row(t1, "cvodes", args.batch, build_s, times, value, grad, {}))
         for r in rows:
             base = next((b for b in rows if b["t1"] == r["t1"] and b["mode"] == _forward_of(r["mode"])), None)
             r["ratio_to_forward"] = r["best_s"] / base["best_s"] if base else None
         _compare_gradients([r for r in rows if r["t1"] == t1])
+        here = {r["mode"]: r for r in rows if r["t1"] == t1}
+        if "cvodes" in here:
+            for r in here.values():
+                r["x_cvodes"] = r["best_s"] / here["cvodes"]["best_s"]
 
     print(table(rows, [("t1", "t1 s", "g"), ("mode", "mode", ""), ("compile_s", "compile s", ".1f"),
                        ("best_s", "run s", ".3f"), ("ratio_to_forward", "x forward", ".2f"),
+                       ("x_cvodes", "x cvodes", ".2f"),
                        ("peak_mib", "peak MiB", ".1f"), ("finite_fraction", "finite grad", ".2f")]))
     if "tuner" in args.modes and not tuner_programs(args.horizons[0], np.asarray(x0s)):
         print("tuner mode skipped: tuning.objective is not importable")
     config = {"horizons": args.horizons, "batch": args.batch, "solver": args.solver, "modes": args.modes,
+              "varpi2": args.varpi2, "cvodes_rtol": args.cvodes_rtol,
               "checkpoints": args.checkpoints, "seed": args.seed, "repeats": args.repeats, "tuned_keys": TUNED_KEYS,
               "cost": "mean ISE over the batch, paper loop, disturbance and saturation on",
               "x0": np.asarray(x0s)}

@@ -120,3 +120,42 @@ def cvodes_stats(x0s: np.ndarray, P: np.ndarray, t1: float, **kwargs) -> dict:
         for k, name in keys.items():
             sums[name] += float(st[k])
     return {name: v / len(x0s) for name, v in sums.items()}
+
+
+def ise_value_and_gradient(x0s: np.ndarray, P: np.ndarray, t1: float, tuned: list[int], save_dt: float = 0.01,
+                           threads: int = 2, method: str = "bdf", rtol: float = 1e-8):
+    """A function g -> (mean ISE, d mean ISE / d g) over the rollouts from x0s (B, 4), with g the entries
+    `tuned` of P. ISE is the project's: the trapezoidal rule of ||q - q_d||^2 on the grid 0, save_dt, ..., t1.
+    The gradient is CasADi's forward derivative of the CVODES integrator in len(tuned) directions, i.e.
+    CVODES integrates the forward sensitivity equations alongside the states."""
+    n = int(round(t1 / save_dt))
+    grid = np.arange(n + 1) * save_dt
+    t, x, p = ca.SX.sym("t"), ca.SX.sym("x", N_STATE), ca.SX.sym("P", N_PARAM)
+    dae = {"t": t, "x": x, "p": p, "ode": vector_field_sx(t, x, p)}
+    opts = {"abstol": rtol, "reltol": rtol, "max_num_steps": 2_000_000, "linear_multistep_method": method,
+            "nonlinear_solver_iteration": "newton", "fsens_err_con": True}
+    F = ca.integrator("cvodes_grid", "cvodes", dae, 0.0, grid[1:], opts)
+    B = x0s.shape[0]
+    g = ca.MX.sym("g", len(tuned))
+    entries = [ca.MX(float(v)) for v in P]
+    for k, i in enumerate(tuned):
+        entries[i] = g[k]
+    Pg = ca.vertcat(*entries)
+    X0 = np.hstack([x0s, np.zeros((B, 3))]).T
+    xf = F.map(B, "thread", threads)(x0=X0, p=ca.repmat(Pg, 1, B))["xf"]  # (7, B n), rollout by rollout
+    e1, e4 = np.exp(-grid[1:]), np.exp(-4 * grid[1:])
+    q_d = np.tile(np.stack([1.25 - 1.4 * e1 + 0.35 * e4, 1.25 + e1 - 0.25 * e4]), (1, B))
+    sq = ca.sum1((xf[0:2, :] - q_d) ** 2)  # (1, B n)
+    w = np.full(n, save_dt)
+    w[-1] = 0.5 * save_dt
+    z1_0 = x0s[:, :2] - np.array([1.25 - 1.4 + 0.35, 1.25 + 1.0 - 0.25])
+    ise0 = 0.5 * save_dt * np.sum(z1_0**2)  # the t = 0 ends of the trapezoids, fixed by x0
+    J = (ca.mtimes(sq, np.tile(w, B)) + ise0) / B
+    value = ca.Function("ise", [g], [J])
+    fwd = value.forward(len(tuned))
+
+    def value_and_gradient(g0):
+        J0 = value(g0)
+        return float(J0), np.asarray(fwd(g0, J0, np.eye(len(tuned)))).ravel()
+
+    return value_and_gradient
