@@ -9,13 +9,13 @@ Measured (CPU seconds of this process, best of --repeats, so that other load on 
 - the compiled HLO of the vector field: its top-level kernels (fusions, dots) and transcendental op counts;
 - the vector field's value with its reverse-mode pullback (VJP), and its forward-mode derivative along 13
   tangents (what the tuner's gradients pay per call);
-- the accepted Tsit5 steps of 10 s SFFTAC rollouts (ACCURATE) over a sample of the default distribution
-  (--step-sample);
+- the accepted steps of 10 s SFFTAC rollouts with ACCURATE (Tsit5) and STIFF (Rodas5P) over a sample of
+  the default distribution (--step-sample);
 - XLA's float64 exp, log, sin and x**0.7 alone, per element over 4096 elements (what the vector field's
   transcendental ops would cost if they were the limit);
 - one Tsit5 solve (rtol = atol = 1e-9) from a hard initial state, per step, with and without the
   SaveAt(ts, fn) grid, and the same solve of a trivial linear vector field of the same size, whose
-  per-step time is diffrax's own overhead.
+  per-step time is diffrax's own overhead; and the same SFFTAC solve with STIFF's Rodas5P, per step.
 --trace DIR also writes a jax.profiler trace of one rollout (open it with TensorBoard or Perfetto).
 """
 
@@ -37,7 +37,7 @@ import numpy as np  # noqa: E402
 from sfftac_jax.cli import positive_float, positive_int  # noqa: E402
 from sfftac_jax.closed_loop import paper_closed_loop  # noqa: E402
 from sfftac_jax.initial_states import sample_initial_states  # noqa: E402
-from sfftac_jax.simulate import _as_arrays, save_grid, simulate  # noqa: E402
+from sfftac_jax.simulate import ACCURATE, STIFF, _as_arrays, save_grid, simulate  # noqa: E402
 
 from .common import add_common_args, check_out, int_list, save, table  # noqa: E402
 
@@ -68,10 +68,10 @@ def hlo_counts(fn, *args) -> dict:
 
 
 @eqx.filter_jit
-def _solve(vf, y0, ts, loop, grid: bool):
+def _solve(vf, y0, ts, loop, grid: bool, solver=None, tol: float = 1e-9):
     saveat = diffrax.SaveAt(ts=ts, fn=lambda t, y, a: a.signals(t, y)) if grid else diffrax.SaveAt(t1=True)
-    sol = diffrax.diffeqsolve(diffrax.ODETerm(vf), diffrax.Tsit5(), 0.0, ts[-1], 1e-4, y0, args=loop,
-                              stepsize_controller=diffrax.PIDController(rtol=1e-9, atol=1e-9), saveat=saveat,
+    sol = diffrax.diffeqsolve(diffrax.ODETerm(vf), solver or diffrax.Tsit5(), 0.0, ts[-1], 1e-4, y0, args=loop,
+                              stepsize_controller=diffrax.PIDController(rtol=tol, atol=tol), saveat=saveat,
                               max_steps=2_000_000, throw=False)
     return sol.stats["num_steps"], sol.ys
 
@@ -140,6 +140,12 @@ def main(argv=None) -> int:
         steps = int(_solve(vf, y, ts, loop, grid)[0])
         seconds = cpu_best(lambda vf=vf, grid=grid: _solve(vf, y, ts, loop, grid), args.repeats)
         rows.append({"what": f"Tsit5 step: {name}", "steps": steps, "us": 1e6 * seconds / steps})
+    stiff = STIFF.solver
+    for name, grid in [("SFFTAC solve, no grid", False), ("SFFTAC solve with the grid", True)]:
+        steps = int(_solve(sfftac, y, ts, loop, grid, stiff, STIFF.rtol)[0])
+        seconds = cpu_best(lambda grid=grid: _solve(sfftac, y, ts, loop, grid, stiff, STIFF.rtol), args.repeats)
+        rows.append({"what": f"STIFF (Rodas5P {STIFF.rtol:g}) step: {name}", "steps": steps,
+                     "us": 1e6 * seconds / steps})
 
     print(table(rows, [("what", "what", ""), ("us", "us (CPU) per call, step or element", ".3f"),
                        ("steps", "steps", "d")]))
@@ -148,11 +154,14 @@ def main(argv=None) -> int:
     step_counts = None
     if args.step_sample > 0:
         x0s = np.asarray(sample_initial_states(jax.random.PRNGKey(args.seed), 8 * args.step_sample))[::8]
-        count = jax.jit(lambda xs: jax.lax.map(lambda x0: simulate(paper_closed_loop(), x0, 10.0).num_steps, xs))
-        steps = np.asarray(count(x0s))
-        step_counts = {"n": int(steps.size), "mean": float(steps.mean()), "median": float(np.median(steps)),
-                       "min": int(steps.min()), "max": int(steps.max())}
-        print("accepted ACCURATE steps per 10 s SFFTAC rollout:", step_counts)
+        step_counts = {}
+        for tier, solver in (("accurate", ACCURATE), ("stiff", STIFF)):
+            count = jax.jit(lambda xs, solver=solver: jax.lax.map(
+                lambda x0: simulate(paper_closed_loop(), x0, 10.0, solver=solver).num_steps, xs))
+            steps = np.asarray(count(x0s))
+            step_counts[tier] = {"n": int(steps.size), "mean": float(steps.mean()), "median": float(np.median(steps)),
+                                 "min": int(steps.min()), "max": int(steps.max())}
+            print(f"accepted {tier.upper()} steps per 10 s SFFTAC rollout:", step_counts[tier])
     if args.trace:
         with jax.profiler.trace(args.trace):
             jax.block_until_ready(simulate(paper_closed_loop(), y[:4], 10.0).q)

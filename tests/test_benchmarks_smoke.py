@@ -179,11 +179,12 @@ def test_profile_step(tmp_path):
     rows = {r["what"]: r for r in data["results"]}
     assert {"vector field, batch 1", "vector field, vmap width 2", "float64 exp, per element of 4096"} <= set(rows)
     assert all(r["us"] > 0 for r in rows.values())
-    solves = [r for r in data["results"] if r["what"].startswith("Tsit5 step")]
-    assert len(solves) == 4 and all(r["steps"] > 0 for r in solves)
+    solves = [r for r in data["results"] if r["what"].startswith(("Tsit5 step", "STIFF"))]
+    assert len(solves) == 6 and all(r["steps"] > 0 for r in solves)
     assert sum(data["vector_field_hlo"]["transcendental_ops"].values()) > 0
-    counts = data["step_counts"]
-    assert counts["n"] == 1 and counts["min"] == counts["max"] == counts["mean"] > 1000
+    for tier in ("accurate", "stiff"):
+        counts = data["step_counts"][tier]
+        assert counts["n"] == 1 and counts["min"] == counts["max"] == counts["mean"] > 1000
 
 
 def test_tuner_reads_histories(tmp_path):
