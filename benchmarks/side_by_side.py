@@ -76,7 +76,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--n", type=positive_int, default=1024, help="initial states (default 1024)")
     p.add_argument("--t1", type=positive_float, default=10.0, help="horizon [s] (default 10)")
     p.add_argument("--project-solvers", default="accurate,stiff",
-                   help="the project's solver tiers, comma-separated (default accurate,stiff)")
+                   help="the project's solver tiers, comma-separated, each optionally NAME:RTOL (rtol = atol), "
+                        "e.g. accurate,stiff,stiff:1e-7 (default accurate,stiff)")
     p.add_argument("--project-rtol", type=positive_float, default=None,
                    help="rtol = atol of the project's adaptive solves (default: each tier's tolerances)")
     p.add_argument("--chunk", type=positive_int, default=None, help="rollouts per compiled call (default: all n)")
@@ -117,9 +118,10 @@ def main(argv=None) -> int:
     n_steps = int(round(args.t1 / args.numba_dt))
     if abs(n_steps * args.numba_dt - args.t1) > 1e-9 * args.t1:
         parser.error(f"--numba-dt {args.numba_dt} does not divide --t1 {args.t1}")
-    tiers = [t.strip() for t in args.project_solvers.split(",") if t.strip()]
-    if not tiers or any(t not in SOLVERS or not SOLVERS[t].adaptive for t in tiers):
-        parser.error(f"--project-solvers {args.project_solvers!r}: choose from accurate, stiff")
+    tiers = [tier_spec(t) for t in args.project_solvers.split(",") if t.strip()]
+    if not tiers or None in tiers:
+        parser.error(f"--project-solvers {args.project_solvers!r}: give accurate or stiff, each optionally with "
+                     ":RTOL (a number > 0), e.g. accurate,stiff,stiff:1e-7")
     methods = [m.strip() for m in args.cvodes_methods.split(",") if m.strip()]
     if any(m not in ("bdf", "adams") for m in methods):
         parser.error(f"--cvodes-methods {args.cvodes_methods!r}: choose from bdf, adams")
@@ -132,8 +134,8 @@ def main(argv=None) -> int:
     rows, finals, attempts = [], [], []
 
     project_runs = []
-    for tier in tiers:
-        solver = solver_from_args(tier, rtol=args.project_rtol, pi=args.pi)
+    for tier, tier_rtol in tiers:
+        solver = solver_from_args(tier, rtol=tier_rtol or args.project_rtol, pi=args.pi)
         runs = [rollouts(args.engine, loop, x0s, args.t1, solver, n_dev, args.chunk, args.lanes, desc=tier)
                 for _ in range(args.repeats)]
         project_runs.append(runs[0])
@@ -246,6 +248,20 @@ def main(argv=None) -> int:
         print(f"ACCURACY NOT MET (> {args.tol_final:g} rad): {failed}")
         return 1
     return 0
+
+
+def tier_spec(text: str):
+    """'stiff' -> ('stiff', None); 'stiff:1e-7' -> ('stiff', 1e-7); None if malformed."""
+    name, _, tol = text.strip().partition(":")
+    if name not in SOLVERS or not SOLVERS[name].adaptive:
+        return None
+    if not tol:
+        return name, None
+    try:
+        value = float(tol)
+    except ValueError:
+        return None
+    return (name, value) if np.isfinite(value) and value > 0 else None
 
 
 def _project_stats(loop, x0s, t1, solver) -> dict:

@@ -1,13 +1,15 @@
 """Does a cheaper solver tier reproduce ACCURATE's Monte-Carlo statistics? The check behind `--solver stiff`.
 
-    python -m benchmarks.validate_tier [--tier stiff] [--n 1024] [--seed 1] [--controllers sfftac,nsftsmc]
+    python -m benchmarks.validate_tier [--tier stiff] [--rtols 1e-6,1e-7] [--n 1024] [--seed 1]
+                                       [--controllers sfftac,nsftsmc]
 
 The same states of the default distribution (paper gains, 10 s, disturbance and saturation on) run through
 `sfftac_jax.montecarlo.run_rollouts` with ACCURATE and with --tier. The tier passes if every rollout succeeds,
 the settling time (0.01 rad, 0.01 s grid) is identical for at least --settle-fraction (99.5 %) of the states,
 every ISE is within --ise-rtol (1e-4) of ACCURATE's, and every final q is within --tol-final (1e-6 rad) of
-ACCURATE's. Writes benchmarks/results/validate_tier.json; exit 0 if the tier passes, 1 if not (the JSON says
-where it missed), 2 on bad input.
+ACCURATE's, for every controller. --rtols checks the tier at several tolerances (rtol = atol) against one
+ACCURATE run. Writes benchmarks/results/validate_tier.json; exit 0 if the tier passes at some tolerance (the
+JSON names them), 1 if not (it says where it missed), 2 on bad input.
 """
 
 import argparse
@@ -24,7 +26,7 @@ from sfftac_jax.closed_loop import paper_closed_loop  # noqa: E402
 from sfftac_jax.initial_states import sample_initial_states  # noqa: E402
 from sfftac_jax.montecarlo import run_rollouts  # noqa: E402
 
-from .common import SOLVERS, add_common_args, check_out, save, table  # noqa: E402
+from .common import SOLVERS, add_common_args, check_out, float_list, save, solver_from_args, table  # noqa: E402
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -34,6 +36,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--tier", choices=sorted(k for k in SOLVERS if k != "accurate"), default="stiff",
                    help="the tier checked against ACCURATE (default stiff)")
+    p.add_argument("--rtols", type=float_list, default=None,
+                   help="rtol = atol values of the tier to check, against one ACCURATE run (default: the tier's own)")
     p.add_argument("--n", type=positive_int, default=1024, help="initial states (default 1024)")
     p.add_argument("--controllers", default="sfftac,nsftsmc", help="comma-separated (default sfftac,nsftsmc)")
     p.add_argument("--t1", type=positive_float, default=10.0, help="horizon [s] (default 10)")
@@ -76,28 +80,34 @@ def main(argv=None) -> int:
     out = check_out(args.out)
     x0s = np.asarray(sample_initial_states(jax.random.PRNGKey(args.seed), args.n))
     rows = []
+    rtols = args.rtols or [SOLVERS[args.tier].rtol]
     for name in controllers:
         loop = paper_closed_loop(name)
-        runs = {tier: run_rollouts(loop, x0s, args.t1, solver=SOLVERS[tier], desc=f"{name} {tier}")
-                for tier in ("accurate", args.tier)}
-        row = {"controller": name, "tier": args.tier,
-               **compare(runs["accurate"].metrics, runs[args.tier].metrics, args)}
-        for tier, mc in runs.items():
-            row[f"{tier}_run_s"] = mc.run_s
-            row[f"{tier}_compile_s"] = mc.compile_s
-            row[f"{tier}_rollouts_per_s"] = mc.rollouts_per_s
-        row["speedup"] = row[f"{args.tier}_rollouts_per_s"] / row["accurate_rollouts_per_s"]
-        rows.append(row)
-    print(table(rows, [("controller", "controller", ""), ("settle_identical_fraction", "settle identical", ".4f"),
+        accurate = run_rollouts(loop, x0s, args.t1, solver=SOLVERS["accurate"], desc=f"{name} accurate")
+        for rtol in rtols:
+            tier = run_rollouts(loop, x0s, args.t1, solver=solver_from_args(args.tier, rtol=rtol),
+                                desc=f"{name} {args.tier} {rtol:g}")
+            row = {"controller": name, "tier": args.tier, "rtol": rtol, **compare(accurate.metrics, tier.metrics, args)}
+            for key, mc in (("accurate", accurate), ("tier", tier)):
+                row[f"{key}_run_s"] = mc.run_s
+                row[f"{key}_compile_s"] = mc.compile_s
+                row[f"{key}_rollouts_per_s"] = mc.rollouts_per_s
+            row["speedup"] = row["tier_rollouts_per_s"] / row["accurate_rollouts_per_s"]
+            rows.append(row)
+    print(table(rows, [("controller", "controller", ""), ("rtol", "rtol", "g"),
+                       ("settle_identical_fraction", "settle identical", ".4f"),
                        ("settle_max_difference_s", "max diff s", ".2f"), ("ise_max_rel_difference", "ISE rel", ".1e"),
                        ("final_q_max_difference", "|dq(t1)|", ".1e"), ("speedup", f"{args.tier} x", ".2f"),
                        ("passes", "passes", "")]))
-    passes = all(r["passes"] for r in rows)
+    passing = [rtol for rtol in rtols if all(r["passes"] for r in rows if r["rtol"] == rtol)]
+    passes = bool(passing)
     config = {k: v for k, v in vars(args).items() if k != "out"}
-    save(out, "validate_tier", config, rows, passes=passes)
+    save(out, "validate_tier", config, rows, passes=passes, passing_rtols=passing,
+         loosest_passing_rtol=max(passing) if passing else None)
     if not passes:
-        print(f"TIER {args.tier!r} DOES NOT REPRODUCE ACCURATE's statistics; see {out}")
+        print(f"TIER {args.tier!r} DOES NOT REPRODUCE ACCURATE's statistics at any of {rtols}; see {out}")
         return 1
+    print(f"tier {args.tier!r} passes at rtol = atol = {', '.join(f'{r:g}' for r in passing)}")
     return 0
 
 
