@@ -44,7 +44,7 @@ def machine_info() -> dict:
     except OSError:
         pass
     versions = {"python": platform.python_version()}
-    for mod in ("jax", "jaxlib", "diffrax", "equinox", "numpy", "scipy", "numba", "optax"):
+    for mod in ("jax", "jaxlib", "diffrax", "equinox", "numpy", "scipy", "numba", "optax", "casadi"):
         try:
             versions[mod] = __import__(mod).__version__
         except ImportError:

@@ -79,7 +79,7 @@ def add_parser(sub) -> None:
     p.add_argument("--no-disturbance", action="store_true", help="switch the paper's d(t) off")
     p.add_argument("--solver", choices=sorted(SOLVERS), default="accurate",
                    help="accurate: adaptive Tsit5 rtol 1e-9 (default; see docs/montecarlo.md); "
-                        "stiff: Rodas5P rtol 1e-6, validated with saturation and disturbance on "
+                        "stiff: Rodas5P rtol 1e-7, validated with saturation and disturbance on "
                         "(benchmarks/results/validate_tier.json); "
                         "fast: RK4 dt=2e-4")
     p.add_argument("--chunk", type=positive_int, default=DEFAULT_CHUNK,
