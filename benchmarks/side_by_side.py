@@ -44,11 +44,8 @@ import numpy as np  # noqa: E402
 from sfftac_jax.cli import positive_float, positive_int  # noqa: E402
 from sfftac_jax.closed_loop import initial_state, paper_closed_loop  # noqa: E402
 from sfftac_jax.initial_states import sample_initial_states  # noqa: E402
-from sfftac_jax.simulate import (  # noqa: E402
-    SolverConfig,  # noqa: E402
-    _as_arrays,
-    _vector_field,
-)
+from sfftac_jax.rosenbrock import AbstractRosenbrock  # noqa: E402
+from sfftac_jax.simulate import SolverConfig, _as_arrays, _vector_field  # noqa: E402
 
 from .common import (  # noqa: E402
     SOLVERS,
@@ -271,11 +268,11 @@ def _project_stats(loop, x0s, t1, solver) -> dict:
     stats = [_solve_stats(loop, jnp.asarray(x0), t1, solver) for x0 in x0s]
     accepted = np.array([int(a) for a, _ in stats])
     attempted = np.array([int(b) for _, b in stats])
-    tableau = getattr(solver.solver, "tableau", None)
-    per_step = 6 if tableau is None else len(tableau.c) - 1
+    rosenbrock = isinstance(solver.solver, AbstractRosenbrock)
+    per_step = len(solver.solver.tableau.c) - 1 if rosenbrock else 6
     row = {"steps_per_rollout": float(accepted.mean()), "attempted_steps_per_rollout": float(attempted.mean()),
            "rhs_per_rollout": float(per_step * attempted.mean()), "steps": accepted.tolist()}
-    if tableau is not None:
+    if rosenbrock:
         row["jacobians_per_rollout"] = float(attempted.mean())
     return row
 
