@@ -206,3 +206,15 @@ def test_tuner_reads_histories(tmp_path):
     assert cmaes["curve"]["wall_s"] == [1.5, 3.0] and cmaes["curve"]["best_held_out"] == [2.5, 1.5]
     assert adam["rollouts_to_reach_common_best"] == 30 and cmaes["rollouts_to_reach_common_best"] == 80
     assert (work / "tuner.png").is_file()
+
+
+def test_gradient_cost_cvodes_mode(tmp_path):
+    # CVODES forward sensitivities of the same mean ISE agree with the project's forward mode.
+    # 0.3 s: over the first ~0.1 s the torque is saturated and the gradient is 0.
+    rc, data = run(gradient_cost, tmp_path, "--horizons", 0.3, "--batch", 2, "--modes", "forward,forward_mode,cvodes",
+                   "--varpi2", 0.03, "--repeats", 1)
+    assert rc == 0
+    rows = {r["mode"]: r for r in data["results"]}
+    assert rows["cvodes"]["value"] == pytest.approx(rows["forward_mode"]["value"], rel=1e-6)
+    assert rows["cvodes"]["grad_rel_diff_to_forward_mode"] < 3e-3  # measured 1.1e-3 (CVODES at rtol 1e-8)
+    assert rows["cvodes"]["x_cvodes"] == 1.0 and rows["forward_mode"]["x_cvodes"] > 0
