@@ -14,7 +14,8 @@ from .disturbance import PaperDisturbance  # noqa: E402
 from .gains import GainsError, NSFTSMCParams, SFFTACGains, load_gains  # noqa: E402
 from .plant import AbstractManipulator, TwoLinkArm  # noqa: E402
 from .reference import PaperReference  # noqa: E402
-from .simulate import ACCURATE, FAST, SolverConfig, Trajectory, simulate  # noqa: E402
+from .rosenbrock import Rodas4, Rodas5P  # noqa: E402
+from .simulate import ACCURATE, FAST, STIFF, SolverConfig, Trajectory, simulate  # noqa: E402
 
 PAPER_CASES = {1: (1.0, 0.5, 0.0, 0.0), 2: (0.8, 0.8, 0.0, 0.0)}
 """The paper's initial states [q1, q2, qd1, qd2] (Section IV)."""
@@ -23,6 +24,7 @@ __all__ = [
     "ACCURATE",
     "FAST",
     "PAPER_CASES",
+    "STIFF",
     "AbstractController",
     "AbstractManipulator",
     "ClosedLoop",
@@ -31,6 +33,8 @@ __all__ = [
     "NSFTSMCParams",
     "PaperDisturbance",
     "PaperReference",
+    "Rodas4",
+    "Rodas5P",
     "SFFTAC",
     "SFFTACGains",
     "SolverConfig",
