@@ -189,8 +189,8 @@ def test_profile_step(tmp_path):
 
 def test_tuner_reads_histories(tmp_path):
     work = tmp_path / "work"
-    (work / "adam").mkdir(parents=True)
-    (work / "cmaes").mkdir(parents=True)
+    for method in ("adam", "cmaes", "random"):
+        (work / method).mkdir(parents=True)
     (work / "adam" / "history.csv").write_text(
         "iteration,train_cost,heldout_cost,grad_norm,wall_s,rollouts\n"
         "0,1.0,2.0,0.1,1.0,10\n1,1.0,,0.1,2.0,20\n2,1.0,1.0,0.1,3.0,30\n")
@@ -198,13 +198,18 @@ def test_tuner_reads_histories(tmp_path):
     (work / "cmaes" / "history.csv").write_text(
         "iteration,train_cost,heldout_cost,best_heldout_cost,grad_norm,rollouts,wall_s\n"
         "0,,3.0,2.5,,40,1.5\n1,0.9,1.5,1.5,,80,3.0\n")
+    (work / "random" / "history.csv").write_text(
+        "iteration,train_cost,heldout_cost,best_heldout_cost,grad_norm,rollouts,wall_s\n"
+        "0,,3.0,3.0,,0,1.0\n1,2.0,2.0,2.0,,120,2.0\n2,1.8,1.2,1.2,,240,3.0\n")
     rc, data = run(tuner, tmp_path, "--work", work, "--no-run")
     assert rc == 0
-    adam, cmaes = data["results"]
-    assert (adam["best_held_out"], cmaes["best_held_out"]) == (1.0, 1.5)
+    adam, cmaes, random_search = data["results"]
+    assert (adam["best_held_out"], cmaes["best_held_out"], random_search["best_held_out"]) == (1.0, 1.5, 1.2)
     assert adam["curve"]["rollouts"] == [10.0, 30.0] and adam["curve"]["best_held_out"] == [2.0, 1.0]
     assert cmaes["curve"]["wall_s"] == [1.5, 3.0] and cmaes["curve"]["best_held_out"] == [2.5, 1.5]
+    # the common target is the worst method's best (CMA-ES's 1.5)
     assert adam["rollouts_to_reach_common_best"] == 30 and cmaes["rollouts_to_reach_common_best"] == 80
+    assert random_search["rollouts_to_reach_common_best"] == 240
     assert (work / "tuner.png").is_file()
 
 
