@@ -7,6 +7,7 @@ written; `main` turns it into one line on stderr and exit code 2.
 
 import argparse
 import importlib
+import math
 import sys
 
 from .gains import GainsError
@@ -32,6 +33,23 @@ def positive_float(text: str) -> float:
         raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
     if not x > 0 or x == float("inf"):
         raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+    return x
+
+
+def finite_float(text: str) -> float:
+    try:
+        x = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(x):
+        raise argparse.ArgumentTypeError(f"must be finite, got {text}")
+    return x
+
+
+def zeta_type(text: str) -> float:
+    x = finite_float(text)
+    if not 0.0 < x < 1.0:
+        raise argparse.ArgumentTypeError(f"zeta must lie in (0, 1), got {text}")
     return x
 
 

@@ -36,6 +36,7 @@ from sfftac_jax.cli import (  # noqa: E402
     positive_float,
     positive_int,
     run_reporting_errors,
+    zeta_type,
 )
 from sfftac_jax.gains import SFFTACGains, gains_from_dict, gains_to_dict, load_gains  # noqa: E402
 from sfftac_jax.initial_states import sample_initial_states  # noqa: E402
@@ -98,16 +99,6 @@ def t_max_bound(text: str) -> float:
     return x
 
 
-def zeta_arg(text: str) -> float:
-    try:
-        x = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not 0.0 < x < 1.0:
-        raise argparse.ArgumentTypeError(f"zeta must lie in (0, 1), got {text}")
-    return x
-
-
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m tuning.optimize_gains",
@@ -135,7 +126,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--max-t-max", type=t_max_bound, default=None, metavar="SECONDS",
                    help="every iterate keeps T_max(zeta) <= SECONDS; default: the starting gains' own T_max "
                         "(17.57 s for the paper's gains); inf: no certificate")
-    c.add_argument("--zeta", type=zeta_arg, default=DEFAULT_ZETA, help=f"zeta of T_max (default {DEFAULT_ZETA:g})")
+    c.add_argument("--zeta", type=zeta_type, default=DEFAULT_ZETA, help=f"zeta of T_max (default {DEFAULT_ZETA:g})")
     add_plant_arguments(p, spread=0.2, payload="0:0.5")
     g = p.add_argument_group("cost (docs/tuning.md)")
     g.add_argument("--horizon", type=positive_float, default=3.0, help="training horizon [s], multiple of 0.01 (3)")

@@ -8,7 +8,7 @@ import jax
 import numpy as np
 
 from ..bounds import DEFAULT_ZETA, bounds_summary
-from ..cli import UsageError, add_plant_arguments, positive_float, positive_int
+from ..cli import UsageError, add_plant_arguments, finite_float, positive_float, positive_int, zeta_type
 from ..closed_loop import paper_closed_loop
 from ..gains import gains_to_dict
 from ..initial_states import Q_RANGE, QD_RANGE, sample_initial_states
@@ -34,23 +34,6 @@ NPZ_FIELDS = ("settle_time", "ise", "final_error", "max_abs_u", "steady_state_er
 """Per-rollout metrics stored in montecarlo.npz, each as `<controller>_<field>`."""
 PLANT_KEY = 1
 """The true plants are drawn with key fold_in(PRNGKey(--seed), PLANT_KEY)."""
-
-
-def finite_float(text: str) -> float:
-    try:
-        x = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not math.isfinite(x):
-        raise argparse.ArgumentTypeError(f"must be finite, got {text}")
-    return x
-
-
-def zeta_type(text: str) -> float:
-    x = finite_float(text)
-    if not 0.0 < x < 1.0:
-        raise argparse.ArgumentTypeError(f"zeta must lie in (0, 1), got {text}")
-    return x
 
 
 def add_parser(sub) -> None:
