@@ -135,7 +135,3 @@ class Certificate(NamedTuple):
             a = jac[held]
             step = step - a.T @ np.linalg.lstsq(a @ a.T, a @ step, rcond=None)[0]
         return self.restore(reparam, theta + step, theta)
-
-    def describe(self, reparam: Reparam, theta) -> dict:
-        return {"max_t_max": self.max_t_max if self.active else None, "zeta": self.zeta,
-                "t_max": self.t_max(reparam, theta)}
