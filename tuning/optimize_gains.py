@@ -494,7 +494,8 @@ def _print_summary(out: Path, state: dict, nsftsmc: dict, gaps: dict, zeta: floa
             r = g["mean_ratio"]
             print(f"  optimality gap, mean ISE / ISE* over {g['n_bound_converged']} states: paper gains "
                   f"{r['before']:.3f}, tuned {r['after']:.3f}, NSFTSMC {r['nsftsmc']:.3f}")  # fmt: skip
-    print(f"wrote {out}: gains.json, history.csv, report.json, {', '.join(figures.FILENAMES)}")
+    names = [*figures.FILENAMES, *([gap.FIGURE] if any(g is not None for g in gaps.values()) else [])]
+    print(f"wrote {out}: gains.json, history.csv, report.json, {', '.join(names)}")
 
 
 def main(argv: list[str] | None = None) -> int:
