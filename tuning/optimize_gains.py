@@ -455,7 +455,8 @@ def write_outputs(
         "after": {"gains": best["gains"], "best_iteration": best["iteration"],
                   "bounds": bounds_summary(after, args.zeta), "heldout_cost": best["cost"], **best["stats"]},
         "nsftsmc": {"parameters": "the paper's (eq. 58-59), same u_max", **nsftsmc["stats"]},
-        "targets": targets(before["stats"], best["stats"], nsftsmc["stats"], t_max(after, args.zeta), u_max),
+        # The T_max target is the paper's bound at zeta = 0.5, whatever --zeta the certificate used.
+        "targets": targets(before["stats"], best["stats"], nsftsmc["stats"], t_max(after, DEFAULT_ZETA), u_max),
         "optimality_gap": gaps,
     }
     write_json(out / "report.json", report)

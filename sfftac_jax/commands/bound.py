@@ -32,7 +32,7 @@ from ..optimal_control import (
 )
 from ..plant import TwoLinkArm
 from ..simulate import simulate
-from ..uncertainty import PLANT_FIELDS, PlantSpread, plants_to_arrays, sample_plants
+from ..uncertainty import PlantSpread, plant_row, plants_to_arrays, sample_plants
 from .montecarlo import load_ics
 from .simulate import check_horizon
 
@@ -109,7 +109,7 @@ def true_plants(args, n: int) -> tuple[TwoLinkArm, list[TwoLinkArm]]:
     """The true plant of each state, as a batch and one by one: the paper's, or drawn from --plant-spread /
     --payload with --plant-seed."""
     batch = sample_plants(jax.random.PRNGKey(args.plant_seed), n, PlantSpread(args.plant_spread, args.payload))
-    return batch, [TwoLinkArm(**{f: float(getattr(batch, f)[i]) for f in PLANT_FIELDS}) for i in range(n)]
+    return batch, [plant_row(batch, i) for i in range(n)]
 
 
 def controller_rollouts(x0s: np.ndarray, plants: list[TwoLinkArm], t1: float, u_max: float) -> dict:
