@@ -81,17 +81,36 @@ def payload_range(text: str) -> tuple[float, float]:
 
 def add_plant_arguments(p: argparse.ArgumentParser, spread: float = 0.0, payload: str = "0:0") -> None:
     """--plant-spread and --payload: the distribution of the true plant (sfftac_jax/uncertainty.py)."""
-    g = p.add_argument_group("plant uncertainty (the controller's nominal model stays m1 = 1.2, m2 = 0.4 kg)")
+    g = p.add_argument_group("plant uncertainty (the controller's nominal model stays fixed: two-link m1 = 1.2, "
+                             "m2 = 0.4 kg; other robots 0.8 of every link)")
     g.add_argument("--plant-spread", type=plant_spread, default=spread, metavar="S",
-                   help=f"scale the true m1, m2, J1, J2 each by U[1 - S, 1 + S], S in [0, 1) (default {spread:g})")
+                   help="scale the true plant by U[1 - S, 1 + S] factors, S in [0, 1): two-link m1, m2, J1, J2 each; "
+                        f"other robots every link's inertia (default {spread:g})")
     g.add_argument("--payload", type=payload_range, default=parse_payload(payload), metavar="LO:HI",
-                   help=f"add a tip payload drawn from U[LO, HI] kg to the true m2 (default {payload})")
+                   help="a payload drawn from U[LO, HI] kg: two-link added to m2 at the tip; other robots a point "
+                        f"mass at the last link's frame origin (default {payload})")
+
+
+def add_robot_argument(p: argparse.ArgumentParser) -> None:
+    """--robot NAME|FILE.urdf (sfftac_jax/robots, docs/robots.md)."""
+    from .robots import NAMES
+
+    p.add_argument("--robot", default="two-link", metavar="NAME|FILE.urdf",
+                   help=f"the arm: {', '.join(NAMES)} or a fixed-base serial URDF (default two-link, the paper's; "
+                        "docs/robots.md)")
+
+
+def resolve_robot(args: argparse.Namespace):
+    """The Robot that --robot names; a bad name or description raises a one-line RobotDescriptionError."""
+    from .robots import get_robot
+
+    return get_robot(args.robot)
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m sfftac_jax",
-        description="Simulate SFFTAC and NSFTSMC on the paper's two-link manipulator.",
+        description="Simulate SFFTAC and NSFTSMC on the paper's two-link manipulator or an n-joint arm (--robot).",
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in COMMANDS:

@@ -30,8 +30,8 @@ class ClosedLoop(eqx.Module):
 
     plant: AbstractManipulator
     controller: AbstractController
-    reference: PaperReference
-    disturbance: PaperDisturbance
+    reference: eqx.Module  # t -> (q_d, qd_d, qdd_d): PaperReference or reference.ExponentialReference
+    disturbance: eqx.Module  # t -> d(t), with a `scale`: PaperDisturbance or disturbance.JointDisturbance
     saturation: bool = eqx.field(static=True, default=True)
     n: int = eqx.field(static=True, default=2)
 

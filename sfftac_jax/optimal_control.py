@@ -5,9 +5,13 @@ subject to  M(q) qdd + C(q, qd) qd + G(q) = u(t) + d(t),  [q, qd](0) = x0,  |u_i
 
 with the plant, the reference and the disturbance known to the optimiser in advance. It is solved by
 direct multiple shooting with CasADi and IPOPT: u piecewise constant on K equal intervals, each
-interval integrated by fixed-step RK4 (the ISE integrand carried as a fifth state, so the integral
+interval integrated by fixed-step RK4 (the ISE integrand carried as an extra state, so the integral
 is as accurate as the trajectory), the state at every node a decision variable tied to the next
 by a defect constraint. K doubles until ISE* moves by less than `rel_tol` between two grids.
+
+The plant is the two-link arm (closed form, eq. 55-57) or an arm from a robot description
+(robots.URDFArm: M and C qd + G from the same URDF through adam-robotics' CasADi backend), with the
+robot's reference and disturbance; `u_max` is a scalar or one limit per joint.
 
 IPOPT finds a local optimum: ISE* is the least ISE found, an upper estimate of the true infimum,
 and it is open-loop with perfect knowledge, so no causal controller of the same plant and torque
@@ -21,7 +25,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .plant import TwoLinkArm
+from .plant import AbstractManipulator, TwoLinkArm
 
 DISTURBANCES = {
     "full": (True, True),
@@ -69,7 +73,7 @@ class BoundResult(NamedTuple):
     ise_star: least ISE found on the finest grid [rad^2 s] (NaN unless `converged`); converged:
     every NLP solved (IPOPT Solve_Succeeded) and the last refinement moved ISE* by < rel_tol;
     status: IPOPT's status of the last solve, or why refinement stopped; t (K+1,) the nodes of the
-    final grid [s]; u (K, 2) the torque on [t_k, t_k+1) [N m]; q, qd (K+1, 2) the trajectory at the
+    final grid [s]; u (K, n) the torque on [t_k, t_k+1) [N m]; q, qd (K+1, n) the trajectory at the
     nodes; history: (intervals, ISE, IPOPT status, IPOPT iterations) of each grid, the first one
     the best of `starts`, (label, ISE, IPOPT status) of each start on the first grid; solve_s: wall
     time of every solve together, solver construction (and jit compilation) included [s].
@@ -87,10 +91,41 @@ class BoundResult(NamedTuple):
     solve_s: float
 
 
-def plant_parameters(plant: TwoLinkArm) -> dict[str, float]:
-    if not isinstance(plant, TwoLinkArm):
-        raise TypeError(f"the bound is written for TwoLinkArm, got {type(plant).__name__}")
-    return {k: float(getattr(plant, k)) for k in ("l1", "l2", "m1", "m2", "J1", "J2", "g")}
+def plant_parameters(plant: AbstractManipulator) -> dict:
+    """The plant's parameters as plain numbers (JSON-ready): TwoLinkArm's seven, or a URDFArm's link
+    scales, payload and armature."""
+    if isinstance(plant, TwoLinkArm):
+        return {k: float(getattr(plant, k)) for k in ("l1", "l2", "m1", "m2", "J1", "J2", "g")}
+    if hasattr(plant, "link_scale"):
+        return {"link_scale": [float(x) for x in np.asarray(plant.link_scale)], "payload": float(plant.payload),
+                "armature": [float(x) for x in np.asarray(plant.armature)]}
+    raise TypeError(f"the bound is written for TwoLinkArm and URDFArm, got {type(plant).__name__}")
+
+
+class CasadiModel(NamedTuple):
+    """What the NLP needs of one plant with its robot's reference and disturbance, hashable (the NLP
+    caches key on it): `key` identifies the numbers; `robot` is None for the paper's two-link arm."""
+
+    key: tuple
+    n: int
+    robot: object = None
+
+
+_MODELS: dict[tuple, tuple] = {}
+
+
+def casadi_model(plant: AbstractManipulator, robot=None) -> CasadiModel:
+    """The CasadiModel of `plant` (of `robot`, a robots.Robot, for an arm from a description)."""
+    if isinstance(plant, TwoLinkArm):
+        key = ("two-link", *sorted(plant_parameters(plant).items()))
+        _MODELS[key] = (plant, None)
+        return CasadiModel(key, 2)
+    if robot is None:
+        raise TypeError("an arm from a robot description needs its robot (reference, disturbance)")
+    p = plant_parameters(plant)
+    key = (robot.name, tuple(p["link_scale"]), p["payload"], tuple(p["armature"]))
+    _MODELS[key] = (plant, robot)
+    return CasadiModel(key, robot.n, robot.name)
 
 
 def casadi_mass_matrix(ca, p: dict[str, float], q):
@@ -123,22 +158,51 @@ def casadi_disturbance(ca, t, disturbance: str):
     return d + 0.5 * ca.sin(200.0 * math.pi * t) if fast else d
 
 
-def casadi_vector_field(ca, plant: TwoLinkArm, disturbance: str = "full"):
-    """f(t, x, u) -> (xdot (4,), ||q - q_d(t)||^2) as a casadi Function."""
-    p = plant_parameters(plant)
-    t, x, u = ca.SX.sym("t"), ca.SX.sym("x", 4), ca.SX.sym("u", 2)
-    q, qd = x[:2], x[2:]
-    M = casadi_mass_matrix(ca, p, q)
-    b = u + casadi_disturbance(ca, t, disturbance) - casadi_bias(ca, p, q, qd)
-    det = M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]
-    qdd = ca.vertcat(M[1, 1] * b[0] - M[0, 1] * b[1], M[0, 0] * b[1] - M[1, 0] * b[0]) / det
-    e = q - casadi_reference(ca, t)
+def casadi_joint_reference(ca, reference, t):
+    """q_d(t) of a reference.ExponentialReference as an (n,) casadi expression."""
+    q0, qf = np.asarray(reference.q_start, np.float64), np.asarray(reference.q_final, np.float64)
+    return ca.DM(qf) + ca.DM(q0 - qf) * (4.0 / 3.0 * ca.exp(-t) - 1.0 / 3.0 * ca.exp(-4.0 * t))
+
+
+def casadi_joint_disturbance(ca, d, t, disturbance: str):
+    """d(t) of a disturbance.JointDisturbance with the terms `disturbance` keeps, (n,)."""
+    slow, fast = DISTURBANCES[disturbance]
+    n = np.shape(d.hf)[0]
+    out = ca.DM.zeros(n)
+    if slow:
+        out = out + ca.DM(np.asarray(d.lf, np.float64)) * ca.sin(ca.DM(np.asarray(d.omega, np.float64)) * t
+                                                                 + ca.DM(np.asarray(d.phase, np.float64)))
+    if fast:
+        out = out + ca.DM(np.asarray(d.hf, np.float64)) * ca.sin(200.0 * math.pi * t)
+    return out
+
+
+def casadi_vector_field(ca, plant, disturbance: str = "full"):
+    """f(t, x, u) -> (xdot (2n,), ||q - q_d(t)||^2) as a casadi Function; plant a TwoLinkArm or a CasadiModel."""
+    model = plant if isinstance(plant, CasadiModel) else casadi_model(plant)
+    n = model.n
+    t, x, u = ca.SX.sym("t"), ca.SX.sym("x", 2 * n), ca.SX.sym("u", n)
+    q, qd = x[:n], x[n:]
+    arm, robot = _MODELS[model.key]
+    if robot is None:  # the paper's arm in closed form (eq. 55-57), its 2x2 solve by Cramer's rule
+        p = plant_parameters(arm)
+        M = casadi_mass_matrix(ca, p, q)
+        b = u + casadi_disturbance(ca, t, disturbance) - casadi_bias(ca, p, q, qd)
+        det = M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]
+        qdd = ca.vertcat(M[1, 1] * b[0] - M[0, 1] * b[1], M[0, 0] * b[1] - M[1, 0] * b[0]) / det
+        e = q - casadi_reference(ca, t)
+    else:
+        M_fun, bias_fun = arm.model.casadi_functions(arm.link_scale, arm.payload, arm.armature)
+        b = u + casadi_joint_disturbance(ca, robot.disturbance_terms, t, disturbance) - bias_fun(q, qd)
+        qdd = ca.solve(M_fun(q), b)
+        e = q - casadi_joint_reference(ca, robot.reference, t)
     return ca.Function("f", [t, x, u], [ca.vertcat(qd, qdd), ca.sumsqr(e)], ["t", "x", "u"], ["xdot", "l"])
 
 
 def casadi_interval(ca, f, dt: float, substeps: int):
     """F(t0, x, u) -> (x(t0 + dt), int_t0^t0+dt ||q - q_d||^2): `substeps` RK4 steps, u held."""
-    t0, x, u = ca.SX.sym("t0"), ca.SX.sym("x", 4), ca.SX.sym("u", 2)
+    nx, nu = f.size1_in(1), f.size1_in(2)
+    t0, x, u = ca.SX.sym("t0"), ca.SX.sym("x", nx), ca.SX.sym("u", nu)
     h = dt / substeps
     y, J = x, 0.0
     for i in range(substeps):
@@ -169,61 +233,64 @@ class Grid(NamedTuple):
 
 
 def rollout(
-    plant: TwoLinkArm, x0, u, t1: float, *, disturbance: str = "slow", substeps: int | None = None
+    plant, x0, u, t1: float, *, disturbance: str = "slow", substeps: int | None = None
 ) -> tuple[np.ndarray, float]:
-    """Integrate a piecewise-constant torque u (K, 2) on K equal intervals of [0, t1] with the
-    NLP's own integrator (`substeps` RK4 steps per interval; default: steps of at most H_MAX).
+    """Integrate a piecewise-constant torque u (K, n) on K equal intervals of [0, t1] with the
+    NLP's own integrator (`substeps` RK4 steps per interval; default: steps of at most H_MAX);
+    plant a TwoLinkArm or a CasadiModel.
 
-    Returns the states at the K + 1 nodes (K+1, 4) and the ISE [rad^2 s].
+    Returns the states at the K + 1 nodes (K+1, 2n) and the ISE [rad^2 s].
     """
     ca = import_casadi()
     u = np.asarray(u, dtype=float)
-    K = u.shape[0]
+    K, nu = u.shape
+    nx = 2 * nu
     dt = t1 / K
     F = casadi_interval(ca, casadi_vector_field(ca, plant, disturbance), dt, substeps or substeps_for(dt, disturbance))
-    # One mapaccum over the intervals, the running ISE carried as a fifth state.
-    t0, y, uk = ca.SX.sym("t0"), ca.SX.sym("y", 5), ca.SX.sym("u", 2)
-    xf, J = F(t0, y[:4], uk)
-    step = ca.Function("step", [y, ca.vertcat(t0, uk)], [ca.vertcat(xf, y[4] + J)])
+    # One mapaccum over the intervals, the running ISE carried as an extra state.
+    t0, y, uk = ca.SX.sym("t0"), ca.SX.sym("y", nx + 1), ca.SX.sym("u", nu)
+    xf, J = F(t0, y[:nx], uk)
+    step = ca.Function("step", [y, ca.vertcat(t0, uk)], [ca.vertcat(xf, y[nx] + J)])
     y0 = np.concatenate([np.asarray(x0, dtype=float), [0.0]])
     ys = np.asarray(step.mapaccum(K)(y0, np.column_stack([np.arange(K) * dt, u]).T)).T
-    return np.vstack([y0[:4], ys[:, :4]]), float(ys[-1, 4])
+    return np.vstack([y0[:nx], ys[:, :nx]]), float(ys[-1, nx])
 
 
 @functools.lru_cache(maxsize=32)
-def nlp_problem(params: tuple, disturbance: str, grid: Grid) -> tuple[dict, object]:
-    """The multiple-shooting NLP on `grid` for the plant TwoLinkArm(**dict(params)): casadi's nlp
-    dict (x = [vec(X (4, K+1)), vec(U (2, K))], f = ISE, g = defects) and fg(x) -> (f, g)."""
+def nlp_problem(model: CasadiModel, disturbance: str, grid: Grid) -> tuple[dict, object]:
+    """The multiple-shooting NLP on `grid` for the plant of `model`: casadi's nlp dict
+    (x = [vec(X (2n, K+1)), vec(U (n, K))], f = ISE, g = defects) and fg(x) -> (f, g)."""
     ca = import_casadi()
-    K, dt = grid.K, grid.t1 / grid.K
-    f = casadi_vector_field(ca, TwoLinkArm(**dict(params)), disturbance)
+    K, dt, n = grid.K, grid.t1 / grid.K, model.n
+    f = casadi_vector_field(ca, model, disturbance)
     F = casadi_interval(ca, f, dt, grid.substeps).map(K)
-    X = ca.MX.sym("X", 4, K + 1)
-    U = ca.MX.sym("U", 2, K)
+    X = ca.MX.sym("X", 2 * n, K + 1)
+    U = ca.MX.sym("U", n, K)
     xf, J = F(ca.DM(grid.t[:-1]).T, X[:, :-1], U)
     nlp = {"x": ca.vertcat(ca.vec(X), ca.vec(U)), "f": ca.sum2(J), "g": ca.vec(xf - X[:, 1:])}
     return nlp, ca.Function("fg", [nlp["x"]], [nlp["f"], nlp["g"]])
 
 
 @functools.lru_cache(maxsize=32)
-def nlp_solver(params: tuple, disturbance: str, grid: Grid, jit: bool, ipopt: tuple):
+def nlp_solver(model: CasadiModel, disturbance: str, grid: Grid, jit: bool, ipopt: tuple):
     """IPOPT on `nlp_problem`. x0 and u_max enter as variable bounds at call time, so one solver
     (and, with jit, one compilation) serves every initial state and torque limit on a plant and grid."""
     ca = import_casadi()
-    nlp, _ = nlp_problem(params, disturbance, grid)
+    nlp, _ = nlp_problem(model, disturbance, grid)
     opts = {"print_time": False, "show_eval_warnings": False, "ipopt": {"print_level": 0, "sb": "yes", **dict(ipopt)}}
     if jit:
         opts |= {"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O1"], "verbose": False}}
     return ca.nlpsol("bound", "ipopt", nlp, opts)
 
 
-def start_point(fg, x0, grid: Grid, u_max: float, u_guess, x_guess):
+def start_point(fg, x0, grid: Grid, u_max, u_guess, x_guess):
     """The NLP's starting point and bounds (w0, lbx, ubx); ValueError if f or g is not finite there."""
-    K = grid.K
-    lbX, ubX = np.full((4, K + 1), -np.inf), np.full((4, K + 1), np.inf)
+    K, nx = grid.K, len(x0)
+    u_max = np.broadcast_to(np.asarray(u_max, np.float64), (nx // 2,))
+    lbX, ubX = np.full((nx, K + 1), -np.inf), np.full((nx, K + 1), np.inf)
     lbX[:, 0] = ubX[:, 0] = x0
-    lbx = np.concatenate([lbX.ravel(order="F"), np.full(2 * K, -u_max)])
-    ubx = np.concatenate([ubX.ravel(order="F"), np.full(2 * K, u_max)])
+    lbx = np.concatenate([lbX.ravel(order="F"), np.tile(-u_max, K)])
+    ubx = np.concatenate([ubX.ravel(order="F"), np.tile(u_max, K)])
     w0 = np.concatenate([np.asarray(x_guess, dtype=float).T.ravel(order="F"), np.asarray(u_guess).T.ravel(order="F")])
     w0 = np.clip(w0, lbx, ubx)
     if not all(np.all(np.isfinite(np.asarray(v))) for v in fg(w0)):
@@ -231,31 +298,32 @@ def start_point(fg, x0, grid: Grid, u_max: float, u_guess, x_guess):
     return w0, lbx, ubx
 
 
-def solve_grid(solver, fg, x0, grid: Grid, u_max: float, u_guess, x_guess):
-    """One NLP solve: (ISE, u (K, 2), x (K+1, 4), IPOPT status, iterations).
+def solve_grid(solver, fg, x0, grid: Grid, u_max, u_guess, x_guess):
+    """One NLP solve: (ISE, u (K, n), x (K+1, 2n), IPOPT status, iterations).
 
     Raises ValueError if the objective or the defects are not finite at the starting point."""
-    K = grid.K
+    K, nx = grid.K, len(x0)
     w0, lbx, ubx = start_point(fg, x0, grid, u_max, u_guess, x_guess)
     sol = solver(x0=w0, lbx=lbx, ubx=ubx, lbg=0.0, ubg=0.0)
     stats = solver.stats()
     w = np.asarray(sol["x"]).ravel()
-    x = w[: 4 * (K + 1)].reshape(K + 1, 4)
-    u = w[4 * (K + 1) :].reshape(K, 2)
+    x = w[: nx * (K + 1)].reshape(K + 1, nx)
+    u = w[nx * (K + 1) :].reshape(K, nx // 2)
     return float(sol["f"]), u, x, stats["return_status"], int(stats.get("iter_count", -1))
 
 
-def warm_start_on_grid(t_grid: np.ndarray, warm_start, x0, u_max: float) -> tuple[np.ndarray, np.ndarray]:
-    """(u (K, 2), x (K+1, 4)) on the grid from a sampled trajectory (t, u, x) or zero torque."""
-    K = t_grid.size - 1
+def warm_start_on_grid(t_grid: np.ndarray, warm_start, x0, u_max) -> tuple[np.ndarray, np.ndarray]:
+    """(u (K, n), x (K+1, 2n)) on the grid from a sampled trajectory (t, u, x) or zero torque."""
+    K, nx = t_grid.size - 1, len(x0)
     if warm_start is None:
-        return np.zeros((K, 2)), np.tile(np.asarray(x0, dtype=float), (K + 1, 1))
+        return np.zeros((K, nx // 2)), np.tile(np.asarray(x0, dtype=float), (K + 1, 1))
     ts, us, xs = (np.asarray(a, dtype=float) for a in warm_start)
     if not all(np.all(np.isfinite(a)) for a in (ts, us, xs)):
         raise ValueError("the warm start holds NaN or inf")
     mid = 0.5 * (t_grid[:-1] + t_grid[1:])
-    u = np.stack([np.interp(mid, ts, us[:, i]) for i in range(2)], axis=1)
-    x = np.stack([np.interp(t_grid, ts, xs[:, i]) for i in range(4)], axis=1)
+    u = np.stack([np.interp(mid, ts, us[:, i]) for i in range(nx // 2)], axis=1)
+    x = np.stack([np.interp(t_grid, ts, xs[:, i]) for i in range(nx)], axis=1)
+    u_max = np.broadcast_to(np.asarray(u_max, np.float64), (nx // 2,))
     return np.clip(u, -u_max, u_max), x
 
 
@@ -265,22 +333,23 @@ def first_grid(t1: float, coarsest_dt: float, disturbance: str) -> Grid:
 
 
 def check_startable(
-    x0, plant: TwoLinkArm, t1: float, u_max: float, *, disturbance: str = "slow", coarsest_dt: float = COARSEST_DT
+    x0, plant, t1: float, u_max, *, disturbance: str = "slow", coarsest_dt: float = COARSEST_DT, robot=None
 ) -> None:
     """Raise ValueError if the NLP of `ise_lower_bound` cannot start from zero torque at rest at x0
     (what a command checks for every state before it writes anything)."""
     grid = first_grid(t1, coarsest_dt, disturbance)
-    _, fg = nlp_problem(tuple(sorted(plant_parameters(plant).items())), disturbance, grid)
+    _, fg = nlp_problem(casadi_model(plant, robot), disturbance, grid)
     u, x = warm_start_on_grid(grid.t, None, x0, u_max)
     start_point(fg, x0, grid, u_max, u, x)
 
 
 def ise_lower_bound(
     x0,
-    plant: TwoLinkArm | None = None,
+    plant: AbstractManipulator | None = None,
     t1: float = 10.0,
-    u_max: float = 30.0,
+    u_max=30.0,
     *,
+    robot=None,
     disturbance: str = "slow",
     warm_start: tuple | list[tuple] | None = None,
     zero_start: bool = True,
@@ -290,9 +359,10 @@ def ise_lower_bound(
     ipopt: dict | None = None,
     jit: bool = False,
 ) -> BoundResult:
-    """The least ISE over [0, t1] found for |u_i| <= u_max on `plant` from x0 = [q1, q2, qd1, qd2].
+    """The least ISE over [0, t1] found for |u_i| <= u_max (a scalar or per joint) on `plant` from
+    x0 = [q, qd] (2n,); robot: the robots.Robot of a URDFArm plant (its reference and disturbance).
 
-    warm_start: (t (S,), u (S, 2), x (S, 4)) of a trajectory to start from (e.g. a controller's
+    warm_start: (t (S,), u (S, n), x (S, 2n)) of a trajectory to start from (e.g. a controller's
     rollout), interpolated onto the first grid, or a list of them; with zero_start, zero torque
     at rest at x0 is a start too. The first grid has ceil(t1 / coarsest_dt) intervals and is
     solved from every start (the NLP has local optima: docs/bound.md); the best converged
@@ -310,16 +380,17 @@ def ise_lower_bound(
     """
     import_casadi()
     plant = TwoLinkArm() if plant is None else plant
+    model = casadi_model(plant, robot)
     x0 = np.asarray(x0, dtype=float)
-    if x0.shape != (4,) or not np.all(np.isfinite(x0)):
-        raise ValueError(f"the initial state must be 4 finite numbers [q1, q2, qd1, qd2], got {x0.tolist()}")
-    if not (math.isfinite(u_max) and u_max > 0):
-        raise ValueError(f"u_max must be a finite number > 0, got {u_max}")
+    if x0.shape != (2 * model.n,) or not np.all(np.isfinite(x0)):
+        raise ValueError(f"the initial state must be {2 * model.n} finite numbers [q, qd], got {x0.tolist()}")
+    u_arr = np.asarray(u_max, np.float64)
+    if u_arr.shape not in ((), (model.n,)) or not (np.all(np.isfinite(u_arr)) and np.all(u_arr > 0)):
+        raise ValueError(f"u_max must be finite numbers > 0 (a scalar or one per joint), got {u_arr.tolist()}")
     if not (math.isfinite(t1) and t1 > 0):
         raise ValueError(f"t1 must be a finite number > 0, got {t1}")
     if disturbance not in DISTURBANCES:
         raise ValueError(f"disturbance must be one of {sorted(DISTURBANCES)}, got {disturbance!r}")
-    params = tuple(sorted(plant_parameters(plant).items()))
     ipopt = tuple(sorted({"tol": IPOPT_TOL, "max_iter": 1000, **(ipopt or {})}.items()))
 
     grid = first_grid(t1, coarsest_dt, disturbance)
@@ -329,7 +400,7 @@ def ise_lower_bound(
         guesses.append(("zero", *warm_start_on_grid(grid.t, None, x0, u_max)))
     history, starts, start = [], [], time.perf_counter()
     while True:
-        solver, (_, fg) = nlp_solver(params, disturbance, grid, jit, ipopt), nlp_problem(params, disturbance, grid)
+        solver, (_, fg) = nlp_solver(model, disturbance, grid, jit, ipopt), nlp_problem(model, disturbance, grid)
         solved = [solve_grid(solver, fg, x0, grid, u_max, u_guess, x_guess) for _, u_guess, x_guess in guesses]
         if not history:
             starts = [(label, r[0], r[3]) for (label, _, _), r in zip(guesses, solved, strict=True)]
@@ -348,7 +419,7 @@ def ise_lower_bound(
         # Piecewise-constant torque on K intervals is the same torque on 2K: the next start is feasible.
         u_guess = np.repeat(u, 2, axis=0)
         grid = Grid(t1, 2 * grid.K, substeps_for(t1 / (2 * grid.K), disturbance))
-        x_guess = rollout(plant, x0, u_guess, t1, disturbance=disturbance, substeps=grid.substeps)[0]
+        x_guess = rollout(model, x0, u_guess, t1, disturbance=disturbance, substeps=grid.substeps)[0]
         guesses = [("refined", u_guess, x_guess)]
     return BoundResult(
         ise_star=ise if converged else math.nan,
@@ -356,8 +427,8 @@ def ise_lower_bound(
         status=reason,
         t=grid.t,
         u=u,
-        q=x[:, :2],
-        qd=x[:, 2:],
+        q=x[:, : model.n],
+        qd=x[:, model.n :],
         history=tuple(history),
         starts=tuple(starts),
         solve_s=time.perf_counter() - start,

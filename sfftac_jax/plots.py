@@ -135,3 +135,36 @@ def paper_figures(trajectories: dict[tuple[str, int], Trajectory], u_max: float)
     (controller, case) to its rollout."""
     for spec in PAPER_FIGURES:
         yield spec.filename, draw(spec, trajectories[(spec.controller, spec.case)], u_max)
+
+
+def plot_rollout(traj: Trajectory, u_max, title: str) -> Figure:
+    """One rollout, every joint: q_i with its reference, |z1_i| (log scale) and u_i / u_max_i.
+
+    u_max is a scalar or (n,) per-joint limits; torques are shown as fractions of each joint's limit so
+    that joints with limits 20 N m and 200 N m share one axis.
+    """
+    t, q, q_ref, z1, u = (np.asarray(a) for a in (traj.t, traj.q, traj.q_ref, traj.z1, traj.u))
+    n = q.shape[1]
+    u_max = np.broadcast_to(np.asarray(u_max, np.float64), (n,))
+    fig = Figure(figsize=(7.5, 9.0))
+    axes = fig.subplots(3, 1, sharex=True)
+    colors = [f"C{i}" for i in range(n)]
+    for i in range(n):
+        axes[0].plot(t, q[:, i], color=colors[i], lw=1.1, label=f"q{i + 1}")
+        axes[0].plot(t, q_ref[:, i], color=colors[i], lw=0.8, ls="--")
+        axes[1].plot(t, np.maximum(np.abs(z1[:, i]), 1e-12), color=colors[i], lw=1.0, label=f"joint {i + 1}")
+        axes[2].plot(t, u[:, i] / u_max[i], color=colors[i], lw=0.8, label=f"u{i + 1} / {u_max[i]:g} N m")
+    axes[0].set_ylabel("q [rad] (dashed: q_d)")
+    axes[1].set_yscale("log")
+    axes[1].axhline(0.01, color="k", lw=0.8, ls=":", label="0.01 rad")
+    axes[1].set_ylabel("|z1_i| [rad]")
+    axes[2].axhline(1.0, color="k", lw=0.8, ls=":")
+    axes[2].axhline(-1.0, color="k", lw=0.8, ls=":")
+    axes[2].set_ylabel("u_i / u_max_i")
+    axes[2].set_xlabel("t [s]")
+    for ax in axes:
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=7, ncol=min(n, 4), loc="upper right")
+    axes[0].set_title(title, fontsize=10)
+    fig.tight_layout()
+    return fig

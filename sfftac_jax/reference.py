@@ -15,3 +15,24 @@ class PaperReference(eqx.Module):
         qd = jnp.array([1.4 * e1 - 1.4 * e4, -e1 + e4])
         qdd = jnp.array([-1.4 * e1 + 5.6 * e4, e1 - 4.0 * e4])
         return q, qd, qdd
+
+
+class ExponentialReference(eqx.Module):
+    """q_d(t) = q_f + (q_0 - q_f) (4/3 e^-t - 1/3 e^-4t) per joint: the paper's profile for n joints.
+
+    It starts at q_0 at rest and reaches q_f with the paper's two time constants; PaperReference is this
+    profile with q_0 = (0.2, 2.0) and q_f = (1.25, 1.25) rad (tests/test_robots.py checks that).
+    """
+
+    q_start: Float[Array, " n"]
+    q_final: Float[Array, " n"]
+
+    def __call__(self, t: Float[Array, ""]) -> tuple[Array, Array, Array]:
+        """Returns (q_d, qd_d, qdd_d), each (n,)."""
+        e1, e4 = jnp.exp(-t), jnp.exp(-4.0 * t)
+        step = jnp.asarray(self.q_start) - jnp.asarray(self.q_final)
+        return (
+            self.q_final + step * (4.0 / 3.0 * e1 - 1.0 / 3.0 * e4),
+            step * (-4.0 / 3.0 * e1 + 4.0 / 3.0 * e4),
+            step * (4.0 / 3.0 * e1 - 16.0 / 3.0 * e4),
+        )

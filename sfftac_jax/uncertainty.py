@@ -1,9 +1,13 @@
 """Plant uncertainty: a distribution over the true plant while the controller's nominal model stays fixed.
 
-The true two-link arm's m1, m2, J1, J2 are each scaled by an independent factor drawn from
+Two-link arm: the true arm's m1, m2, J1, J2 are each scaled by an independent factor drawn from
 U[1 - spread, 1 + spread], and a tip payload drawn from U[lo, hi] kg is added to m2 (the arm's m2 is
 a point mass at the tip of link 2, so a payload there adds to m2 exactly). Lengths and g are kept.
 The controller still sees the paper's nominal model (m1 = 1.2 kg, m2 = 0.4 kg).
+
+An arm from a robot description (robots.URDFArm): each link's whole spatial inertia is scaled by its
+own factor from U[1 - spread, 1 + spread], and the payload is a point mass at the origin of the last
+link's frame. The controller sees the robot's nominal model (every link 0.8 of the true one).
 
 A batch of plants is one `TwoLinkArm` whose array leaves have a leading axis N, so one compiled
 function maps over (initial state, plant) pairs (`plant_row`, `montecarlo.run_rollouts(plants=...)`).
@@ -12,11 +16,12 @@ function maps over (initial state, plant) pairs (`plant_row`, `montecarlo.run_ro
 import math
 from typing import NamedTuple
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .plant import TwoLinkArm, paper_true_arm
+from .plant import AbstractManipulator, TwoLinkArm, paper_true_arm
 
 PLANT_FIELDS = ("l1", "l2", "m1", "m2", "J1", "J2", "g")
 """The fields of TwoLinkArm, each a leaf with a leading batch axis in a batch of plants."""
@@ -66,13 +71,15 @@ def parse_payload(text: str) -> tuple[float, float]:
     return lo, hi
 
 
-def batch_of(plant: TwoLinkArm, n: int) -> TwoLinkArm:
-    """n copies of one plant, as a batch (every leaf an (n,) float64 array)."""
-    return TwoLinkArm(**{f: np.full(n, float(getattr(plant, f))) for f in PLANT_FIELDS})
+def batch_of(plant: AbstractManipulator, n: int) -> AbstractManipulator:
+    """n copies of one plant, as a batch (every leaf a float64 array with a leading axis n)."""
+    return jax.tree.map(lambda a: np.repeat(np.asarray(a, np.float64)[None], n, axis=0), plant)
 
 
-def sample_plants(key: jax.Array, n: int, spread: PlantSpread, nominal: TwoLinkArm | None = None) -> TwoLinkArm:
-    """n true plants drawn around `nominal` (default: the paper's true arm), a batch with (n,) leaves.
+def sample_plants(
+    key: jax.Array, n: int, spread: PlantSpread, nominal: AbstractManipulator | None = None
+) -> AbstractManipulator:
+    """n true plants drawn around `nominal` (default: the paper's true arm), a batch with leading axis n.
 
     With spread 0 and payload 0:0 every plant equals `nominal` exactly (no factor is applied).
     """
@@ -82,6 +89,13 @@ def sample_plants(key: jax.Array, n: int, spread: PlantSpread, nominal: TwoLinkA
         return plants
     k_scale, k_payload = jax.random.split(key)
     s = spread.spread
+    if not isinstance(nominal, TwoLinkArm):  # an arm from a robot description: one factor per link
+        links = np.shape(nominal.link_scale)[0]
+        factors = np.asarray(jax.random.uniform(k_scale, (n, links), jnp.float64, 1.0 - s, 1.0 + s))
+        payload = np.asarray(jax.random.uniform(k_payload, (n,), jnp.float64, *spread.payload))
+        return eqx.tree_at(
+            lambda p: (p.link_scale, p.payload), plants, (plants.link_scale * factors, plants.payload + payload)
+        )
     factors = np.asarray(jax.random.uniform(k_scale, (n, len(SCALED)), jnp.float64, 1.0 - s, 1.0 + s))
     lo, hi = spread.payload
     payload = np.asarray(jax.random.uniform(k_payload, (n,), jnp.float64, lo, hi))
@@ -97,6 +111,10 @@ def plant_row(plants: TwoLinkArm, i) -> TwoLinkArm:
     return jax.tree.map(lambda a: a[i], plants)
 
 
-def plants_to_arrays(plants: TwoLinkArm, prefix: str = "plant_") -> dict[str, np.ndarray]:
-    """The batch's parameters as named (N,) arrays (the plant_* fields of montecarlo.npz)."""
-    return {f"{prefix}{f}": np.asarray(getattr(plants, f), np.float64) for f in PLANT_FIELDS}
+def plants_to_arrays(plants: AbstractManipulator, prefix: str = "plant_") -> dict[str, np.ndarray]:
+    """The batch's parameters as named arrays with leading axis N (the plant_* fields of montecarlo.npz):
+    two-link: l1, l2, m1, m2, J1, J2, g, each (N,); an arm from a description: link_scale (N, n),
+    payload (N,), armature (N, n)."""
+    if isinstance(plants, TwoLinkArm):
+        return {f"{prefix}{f}": np.asarray(getattr(plants, f), np.float64) for f in PLANT_FIELDS}
+    return {f"{prefix}{f}": np.asarray(getattr(plants, f), np.float64) for f in ("link_scale", "payload", "armature")}

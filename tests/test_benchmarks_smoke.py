@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from benchmarks import accuracy, gradient_cost, profile_step, side_by_side, throughput, tuner
+from benchmarks import accuracy, gradient_cost, profile_step, robots, side_by_side, throughput, tuner
 from benchmarks.model_casadi import cvodes_final_states, vector_field_function
 from benchmarks.model_numba import lsoda_final_states, rk4_batch
 from benchmarks.model_numba import vector_field as numba_vector_field
@@ -33,7 +33,7 @@ def run(module, tmp_path, *argv):
     return rc, data
 
 
-@pytest.mark.parametrize("module", [throughput, side_by_side, gradient_cost, accuracy, tuner, profile_step])
+@pytest.mark.parametrize("module", [throughput, side_by_side, gradient_cost, accuracy, tuner, profile_step, robots])
 def test_help(module, capsys):
     with pytest.raises(SystemExit) as e:
         module.main(["--help"])
@@ -223,3 +223,11 @@ def test_gradient_cost_cvodes_mode(tmp_path):
     assert rows["cvodes"]["value"] == pytest.approx(rows["forward_mode"]["value"], rel=1e-6)
     assert rows["cvodes"]["grad_rel_diff_to_forward_mode"] < 3e-3  # measured 1.1e-3 (CVODES at rtol 1e-8)
     assert rows["cvodes"]["x_cvodes"] == 1.0 and rows["forward_mode"]["x_cvodes"] > 0
+
+
+def test_robots_benchmark(tmp_path):
+    rc, data = run(robots, tmp_path, "--robots", "puma560", "--batch", "2", "--rollouts", 0, "--repeats", 1)
+    assert rc == 0
+    parts = {r["part"] for r in data["results"]["vector_field"]}
+    assert parts == {"vector field", "M(q)", "C qd + G", "M solve"}
+    assert all(r["us_per_state"] > 0 for r in data["results"]["vector_field"])

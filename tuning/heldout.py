@@ -12,18 +12,18 @@ from typing import NamedTuple
 import jax
 import numpy as np
 
-from sfftac_jax import PAPER_CASES
 from sfftac_jax.batch import rollout_metrics
-from sfftac_jax.closed_loop import paper_closed_loop
 from sfftac_jax.gains import SFFTACGains, as_arrays
-from sfftac_jax.initial_states import sample_initial_states
 from sfftac_jax.metrics import TOL
 from sfftac_jax.montecarlo import percentile_inf
+from sfftac_jax.robots import get_robot
 from sfftac_jax.simulate import ACCURATE
 
 from .objective import CostWeights, band_integrand
 from .sharding import map_states
 
+ARM_LANES = 8
+"""Held-out rollouts vmapped together per device for a robot other than the two-link arm."""
 HELDOUT_T1 = 10.0
 """Held-out horizon [s]: docs/metrics.md's, so that the steady-state error is the RMS over [8, 10] s."""
 
@@ -33,22 +33,33 @@ class HeldOutRollout(NamedTuple):
 
     controller: str
     t1: float
+    robot: str = "two-link"
 
     def __call__(self, gains, row):
         x0, plant = row
-        loop = paper_closed_loop(self.controller, gains).with_plant(plant)
+        loop = get_robot(self.robot).closed_loop(self.controller, gains).with_plant(plant)
         return rollout_metrics(loop, x0, self.t1, solver=ACCURATE, tol=TOL)
 
 
-def heldout_states(seed: int, n: int) -> np.ndarray:
+def initial_states(key, n: int, robot: str = "two-link") -> np.ndarray:
+    """n rows [q, qd] from `robot`'s Monte-Carlo default distribution (montecarlo's)."""
+    return get_robot(robot).sample_states(key, n)
+
+
+def heldout_states(seed: int, n: int, robot: str = "two-link") -> np.ndarray:
     """n rows [q, qd] from the Monte-Carlo default distribution, key PRNGKey(seed)."""
-    return np.asarray(sample_initial_states(jax.random.PRNGKey(seed), n))
+    return initial_states(jax.random.PRNGKey(seed), n, robot)
 
 
-def evaluate(gains: SFFTACGains, batch: tuple, t1: float = HELDOUT_T1, controller: str = "sfftac") -> dict:
+def evaluate(
+    gains: SFFTACGains, batch: tuple, t1: float = HELDOUT_T1, controller: str = "sfftac", robot: str = "two-link"
+) -> dict:
     """Per-row metrics (see rollout_metrics) of every held-out (state, plant) row of batch = (x0s,
     plants), host arrays with leading axis N."""
-    return map_states(HeldOutRollout(controller, float(t1)), as_arrays(gains), batch)
+    # An n-joint arm's vector field is library code of many small ops: one state at a time costs 5x per
+    # state what 8 vmapped states do (benchmarks/robots.py). The two-link arm keeps one at a time.
+    lanes = None if get_robot(robot).is_paper_arm else ARM_LANES
+    return map_states(HeldOutRollout(controller, float(t1), robot), as_arrays(gains), batch, lanes=lanes)
 
 
 def heldout_cost(metrics: dict, weights: CostWeights, t1: float = HELDOUT_T1) -> float:
@@ -85,14 +96,21 @@ def statistics(metrics: dict, weights: CostWeights, t1: float = HELDOUT_T1) -> d
     }
 
 
-def with_paper_cases(x0s: np.ndarray) -> np.ndarray:
-    """The held-out rows followed by the paper's cases 1 and 2: one compiled evaluation serves both
-    the held-out statistics and the before/after tracking-error figure."""
-    return np.concatenate([x0s, np.asarray([PAPER_CASES[c] for c in sorted(PAPER_CASES)], dtype=np.float64)])
+def cases(robot: str = "two-link") -> np.ndarray:
+    """The robot's simulate cases 1 and 2 (two-link: the paper's), rows [q, qd]."""
+    table = get_robot(robot).cases
+    return np.asarray([table[c] for c in sorted(table)], dtype=np.float64)
 
 
-def split_paper_cases(metrics: dict) -> tuple[dict, dict]:
+def with_paper_cases(x0s: np.ndarray, robot: str = "two-link") -> np.ndarray:
+    """The held-out rows followed by the cases 1 and 2 (two-link: the paper's): one compiled evaluation
+    serves both the held-out statistics and the before/after tracking-error figure."""
+    return np.concatenate([x0s, cases(robot)])
+
+
+def split_paper_cases(metrics: dict, robot: str = "two-link") -> tuple[dict, dict]:
     """(held-out metrics, {case: err(t) (N,)}) from an evaluation of `with_paper_cases` rows."""
-    k = len(PAPER_CASES)
+    names = sorted(get_robot(robot).cases)
+    k = len(names)
     heldout = {key: v[:-k] for key, v in metrics.items()}
-    return heldout, {c: metrics["err"][-k + i] for i, c in enumerate(sorted(PAPER_CASES))}
+    return heldout, {c: metrics["err"][-k + i] for i, c in enumerate(names)}

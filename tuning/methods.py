@@ -46,8 +46,9 @@ class Adam(NamedTuple):
     def init(self, theta: np.ndarray, seed: int):
         return jax.tree.map(np.asarray, self.optimizer().init(np.asarray(theta)))
 
-    def step(self, theta, opt_state, reparam: Reparam, batch, t1: float, weights: CostWeights) -> StepResult:
-        bg = batch_gradient(theta, reparam, batch, t1, weights)
+    def step(self, theta, opt_state, reparam: Reparam, batch, t1: float, weights: CostWeights,
+             robot: str = "two-link") -> StepResult:
+        bg = batch_gradient(theta, reparam, batch, t1, weights, robot)
         if np.isfinite(bg.cost):
             updates, opt_state = self.optimizer().update(bg.grad, opt_state, theta)
             proposed = np.asarray(optax.apply_updates(np.asarray(theta), updates))
@@ -74,13 +75,14 @@ class CMAES(NamedTuple):
         es = cma.CMAEvolutionStrategy(np.asarray(theta), self.sigma0, {"seed": seed + 1, "verbose": -9})
         return {"es": es, "np_random": np.random.get_state()}
 
-    def step(self, theta, opt_state, reparam: Reparam, batch, t1: float, weights: CostWeights) -> StepResult:
+    def step(self, theta, opt_state, reparam: Reparam, batch, t1: float, weights: CostWeights,
+             robot: str = "two-link") -> StepResult:
         es = opt_state["es"]
         np.random.set_state(opt_state["np_random"])  # cma samples from NumPy's global generator
         candidates = np.asarray(es.ask())
         restored = np.asarray([self.certificate.restore(reparam, c, theta) for c in candidates])
         # The current iterate is evaluated alongside, on the same batch, for the train-cost column.
-        costs = candidate_costs(np.vstack([restored, theta[None]]), reparam, batch, t1, weights)
+        costs = candidate_costs(np.vstack([restored, theta[None]]), reparam, batch, t1, weights, robot)
         told = np.where(np.isfinite(costs[:-1]), costs[:-1], CMA_PENALTY)
         told = told * (1.0 + np.sum((candidates - restored) ** 2, axis=1))
         es.tell(list(candidates), told.tolist())
@@ -102,13 +104,14 @@ class RandomSearch(NamedTuple):
     def init(self, theta: np.ndarray, seed: int):
         return {"start": np.asarray(theta, np.float64), "rng": np.random.default_rng(seed + 1).bit_generator.state}
 
-    def step(self, theta, opt_state, reparam: Reparam, batch, t1: float, weights: CostWeights) -> StepResult:
+    def step(self, theta, opt_state, reparam: Reparam, batch, t1: float, weights: CostWeights,
+             robot: str = "two-link") -> StepResult:
         rng = np.random.default_rng()
         rng.bit_generator.state = opt_state["rng"]
         start = opt_state["start"]
         draws = start + self.sigma0 * rng.standard_normal((self.popsize, start.size))
         candidates = np.asarray([self.certificate.restore(reparam, c, start) for c in draws])
-        costs = candidate_costs(np.vstack([candidates, theta[None]]), reparam, batch, t1, weights)
+        costs = candidate_costs(np.vstack([candidates, theta[None]]), reparam, batch, t1, weights, robot)
         best = int(np.argmin(costs[:-1]))
         if costs[best] < costs[-1]:
             theta = candidates[best]

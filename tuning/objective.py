@@ -30,10 +30,10 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from sfftac_jax.closed_loop import paper_closed_loop
 from sfftac_jax.gains import SFFTACGains
 from sfftac_jax.metrics import TOL, ise, tracking_error
-from sfftac_jax.plant import TwoLinkArm
+from sfftac_jax.plant import AbstractManipulator
+from sfftac_jax.robots import get_robot
 from sfftac_jax.simulate import SolverConfig, save_grid, simulate
 
 from .params import Reparam
@@ -92,12 +92,14 @@ def combine(terms: dict, weights: CostWeights):
 
 
 def rollout_cost(
-    gains: SFFTACGains, x0, plant: TwoLinkArm, t1: float, weights: CostWeights, solver: SolverConfig = TRAIN_SOLVER
+    gains: SFFTACGains, x0, plant: AbstractManipulator, t1: float, weights: CostWeights,
+    solver: SolverConfig = TRAIN_SOLVER, robot: str = "two-link",
 ):
-    """(J, success) of one SFFTAC rollout of the paper's loop (disturbance and saturation on) around
-    the true plant `plant` (the controller keeps the paper's nominal model)."""
-    traj = simulate(paper_closed_loop("sfftac", gains).with_plant(plant), x0, t1, solver=solver)
-    J = combine(cost_terms(traj.t, traj.z1, traj.u, gains.u_max), weights)
+    """(J, success) of one SFFTAC rollout of `robot`'s loop (disturbance and saturation on) around
+    the true plant `plant` (the controller keeps the robot's nominal model)."""
+    loop = get_robot(robot).closed_loop("sfftac", gains).with_plant(plant)
+    traj = simulate(loop, x0, t1, solver=solver)
+    J = combine(cost_terms(traj.t, traj.z1, traj.u, loop.controller.u_max), weights)
     return J, traj.success
 
 
@@ -107,13 +109,14 @@ class StateGradient(NamedTuple):
     t1: float
     weights: CostWeights
     solver: SolverConfig = TRAIN_SOLVER
+    robot: str = "two-link"
 
     def __call__(self, args, row):
         theta, reparam = args
         x0, plant = row
 
         def f(th):
-            J, ok = rollout_cost(reparam.to_gains(th), x0, plant, self.t1, self.weights, self.solver)
+            J, ok = rollout_cost(reparam.to_gains(th), x0, plant, self.t1, self.weights, self.solver, self.robot)
             return J, (J, ok)
 
         grad, (J, ok) = jax.jacfwd(f, has_aux=True)(theta)
@@ -130,10 +133,11 @@ class CandidateCost(NamedTuple):
     t1: float
     weights: CostWeights
     solver: SolverConfig = TRAIN_SOLVER
+    robot: str = "two-link"
 
     def __call__(self, reparam, row):
         theta, x0, plant = row
-        J, ok = rollout_cost(reparam.to_gains(theta), x0, plant, self.t1, self.weights, self.solver)
+        J, ok = rollout_cost(reparam.to_gains(theta), x0, plant, self.t1, self.weights, self.solver, self.robot)
         return {"cost": J, "success": ok}
 
 
@@ -159,15 +163,19 @@ def robust_mean(cost: np.ndarray, grad: np.ndarray, success: np.ndarray) -> Batc
     return BatchGradient(float(cost[keep].mean()), grad[keep].mean(axis=0), int((~keep).sum()), cost)
 
 
-def batch_gradient(theta, reparam: Reparam, batch: tuple, t1: float, weights: CostWeights) -> BatchGradient:
+def batch_gradient(
+    theta, reparam: Reparam, batch: tuple, t1: float, weights: CostWeights, robot: str = "two-link"
+) -> BatchGradient:
     """Per-row forward-mode gradients over batch = (x0s (B, 2n), plants with leading axis B), sharded
     over every device, robustly averaged."""
     save_grid(t1)
-    out = map_states(StateGradient(t1, weights), (jnp.asarray(theta), reparam), batch)
+    out = map_states(StateGradient(t1, weights, robot=robot), (jnp.asarray(theta), reparam), batch)
     return robust_mean(out["cost"], out["grad"], out["success"])
 
 
-def candidate_costs(thetas, reparam: Reparam, batch: tuple, t1: float, weights: CostWeights) -> np.ndarray:
+def candidate_costs(
+    thetas, reparam: Reparam, batch: tuple, t1: float, weights: CostWeights, robot: str = "two-link"
+) -> np.ndarray:
     """Mean J over the batch's (state, plant) rows for each candidate theta (K, P) -> (K,); inf where
     any rollout failed."""
     save_grid(t1)
@@ -178,6 +186,6 @@ def candidate_costs(thetas, reparam: Reparam, batch: tuple, t1: float, weights: 
         return np.tile(np.asarray(a, np.float64), (k,) + (1,) * (np.ndim(a) - 1))
 
     rows = (np.repeat(thetas, b, axis=0), *jax.tree.map(tile, tuple(batch)))
-    out = map_states(CandidateCost(t1, weights), reparam, rows)
+    out = map_states(CandidateCost(t1, weights, robot=robot), reparam, rows)
     cost = np.where(out["success"], out["cost"], np.inf).reshape(k, b)
     return np.mean(cost, axis=1)

@@ -28,21 +28,21 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from sfftac_jax import PAPER_CASES  # noqa: E402
 from sfftac_jax.bounds import DEFAULT_ZETA, bounds_summary, gains_with_certificate, t_max  # noqa: E402
 from sfftac_jax.cli import (  # noqa: E402
     UsageError,
     add_plant_arguments,
+    add_robot_argument,
     positive_float,
     positive_int,
+    resolve_robot,
     run_reporting_errors,
     zeta_type,
 )
 from sfftac_jax.gains import SFFTACGains, gains_from_dict, gains_to_dict, load_gains  # noqa: E402
-from sfftac_jax.initial_states import sample_initial_states  # noqa: E402
 from sfftac_jax.io import prepare_out_dir, save_figure, write_json, write_text  # noqa: E402
 from sfftac_jax.metrics import TOL  # noqa: E402
-from sfftac_jax.plant import paper_true_arm  # noqa: E402
+from sfftac_jax.robots import get_robot  # noqa: E402
 from sfftac_jax.simulate import ACCURATE, SAVE_DT, save_grid  # noqa: E402
 from sfftac_jax.uncertainty import PlantSpread, batch_of, sample_plants  # noqa: E402
 
@@ -88,6 +88,11 @@ PAPER_T_MAX = t_max(SFFTACGains(), DEFAULT_ZETA)
 """The paper gains' certified bound at zeta = 0.5, 17.57 s: the target the tuned gains must keep."""
 
 
+def paper_t_max(n: int) -> float:
+    """The paper gains' T_max at zeta = 0.5 for an n-joint arm (17.57 s for n = 2): the T_max target."""
+    return t_max(SFFTACGains(), DEFAULT_ZETA, n)
+
+
 def t_max_bound(text: str) -> float:
     """--max-t-max: a number > 0, or inf (no certificate)."""
     try:
@@ -112,6 +117,7 @@ def build_parser() -> argparse.ArgumentParser:
         ),
     )
     p.add_argument("--out", metavar="DIR", help="output folder (created if missing; with --resume: that one)")
+    add_robot_argument(p)
     p.add_argument("--iters", type=positive_int, default=60, help="iterations in total (default 60)")
     p.add_argument("--batch", type=positive_int, default=6, help="random states per iteration, plus the 2 paper cases")
     p.add_argument("--lr", type=positive_float, default=0.15, help="Adam step size on the log-scale theta (0.15)")
@@ -155,6 +161,7 @@ def build_parser() -> argparse.ArgumentParser:
 def configuration(args: argparse.Namespace, init: SFFTACGains, free: tuple[str, ...], max_t_max: float) -> dict:
     """Every option that changes the result (what --resume must match); --iters may change."""
     config = {
+        "robot": args.robot,
         "max_t_max": max_t_max if math.isfinite(max_t_max) else None,
         "zeta": args.zeta,
         "plant_spread": args.plant_spread,
@@ -180,13 +187,13 @@ def configuration(args: argparse.Namespace, init: SFFTACGains, free: tuple[str, 
     return config
 
 
-def training_batch(seed: int, iteration: int, n: int, spread: PlantSpread) -> tuple:
+def training_batch(seed: int, iteration: int, n: int, spread: PlantSpread, robot: str = "two-link") -> tuple:
     """Iteration k's rows (x0s, plants): n states from the default distribution (key fold_in(PRNGKey(seed), k))
-    + the paper cases, each with a true plant drawn from `spread` (key fold_in(that key, PLANT_KEY))."""
+    + the cases 1 and 2 (two-link: the paper's), each with a true plant drawn from `spread` (key
+    fold_in(that key, PLANT_KEY))."""
     key = jax.random.fold_in(jax.random.PRNGKey(seed), iteration)
-    paper = np.asarray([PAPER_CASES[c] for c in sorted(PAPER_CASES)], dtype=np.float64)
-    x0s = np.concatenate([np.asarray(sample_initial_states(key, n)), paper])
-    return x0s, sample_plants(jax.random.fold_in(key, PLANT_KEY), len(x0s), spread)
+    x0s = heldout.with_paper_cases(heldout.initial_states(key, n, robot), robot)
+    return x0s, sample_plants(jax.random.fold_in(key, PLANT_KEY), len(x0s), spread, get_robot(robot).true_arm)
 
 
 def history_csv(rows: list[dict]) -> str:
@@ -208,9 +215,10 @@ class Evaluator:
     cases, for the tracking figure) on the nominal true plant, and, when the plant is uncertain, the
     same held-out states on the held-out plants. The selection cost is the mean of the sets' costs."""
 
-    def __init__(self, x_heldout: np.ndarray, plants_heldout, t1: float, weights: CostWeights):
-        x_nominal = heldout.with_paper_cases(x_heldout)
-        self.sets = {"nominal": (x_nominal, batch_of(paper_true_arm(), len(x_nominal)))}
+    def __init__(self, x_heldout: np.ndarray, plants_heldout, t1: float, weights: CostWeights, robot: str = "two-link"):
+        x_nominal = heldout.with_paper_cases(x_heldout, robot)
+        self.sets = {"nominal": (x_nominal, batch_of(get_robot(robot).true_arm, len(x_nominal)))}
+        self.robot = robot
         if plants_heldout is not None:
             self.sets["uncertain"] = (x_heldout, plants_heldout)
         self.n_heldout = len(x_heldout)
@@ -224,9 +232,9 @@ class Evaluator:
     def __call__(self, gains: SFFTACGains, controller: str = "sfftac") -> dict:
         stats, settle, ise, traces = {}, {}, {}, None
         for name, batch in self.sets.items():
-            metrics = heldout.evaluate(gains, batch, self.t1, controller)
+            metrics = heldout.evaluate(gains, batch, self.t1, controller, self.robot)
             if name == "nominal":
-                metrics, traces = heldout.split_paper_cases(metrics)
+                metrics, traces = heldout.split_paper_cases(metrics, self.robot)
             stats[name] = heldout.statistics(metrics, self.weights, self.t1)
             settle[name], ise[name] = metrics["settle_time"], metrics["ise"]
         cost = float(np.mean([s["heldout_cost"] for s in stats.values()]))
@@ -239,11 +247,13 @@ TARGET_P95_UNCERTAIN = 4.5
 """p95 settling time on held-out plants, at most [s]."""
 
 
-def targets(before: dict, after: dict, nsftsmc: dict, after_t_max: float, u_max: float) -> dict:
+def targets(before: dict, after: dict, nsftsmc: dict, after_t_max: float, u_max, n: int = 2) -> dict:
     """The targets on the held-out sets, each with its numbers and whether it is met. before, after,
-    nsftsmc: {set name: heldout.statistics}; ratios are against the starting (--init) gains."""
-    out = {"t_max_within_paper": {"t_max": after_t_max, "paper_t_max": PAPER_T_MAX,
-                                  "met": bool(after_t_max <= PAPER_T_MAX)}}
+    nsftsmc: {set name: heldout.statistics}; ratios are against the starting (--init) gains; u_max a
+    scalar or per-joint limits; n the number of joints (the paper's T_max is that of n joints)."""
+    paper = paper_t_max(n)
+    out = {"t_max_within_paper": {"t_max": after_t_max, "paper_t_max": paper, "met": bool(after_t_max <= paper)}}
+    u_max = np.broadcast_to(np.asarray(u_max, np.float64), (n,))
     for name, b in before.items():
         a, ns = after[name], nsftsmc[name]
         ratio = a["mean_ise"] / b["mean_ise"]
@@ -253,8 +263,11 @@ def targets(before: dict, after: dict, nsftsmc: dict, after_t_max: float, u_max:
             "before": b["steady_state_error"], "after": a["steady_state_error"],
             "met": bool(a["steady_state_error"] < b["steady_state_error"]),
         }
-        peak = max(a["peak_abs_u"])
-        out[f"{name}_peak_abs_u_within_u_max"] = {"peak_abs_u": peak, "u_max": u_max, "met": bool(peak <= u_max)}
+        peak = np.asarray(a["peak_abs_u"], np.float64)
+        limit = float(u_max[0]) if np.all(u_max == u_max[0]) else [float(x) for x in u_max]
+        out[f"{name}_peak_abs_u_within_u_max"] = {"peak_abs_u": float(peak.max()) if np.ndim(limit) == 0
+                                                  else [float(x) for x in peak], "u_max": limit,
+                                                  "met": bool(np.all(peak <= u_max))}
         if name == "nominal":
             out["nominal_settle_time_p95_no_worse_than_nsftsmc"] = {
                 "after": a["settle_time_p95"], "nsftsmc": ns["settle_time_p95"],
@@ -273,21 +286,25 @@ def targets(before: dict, after: dict, nsftsmc: dict, after_t_max: float, u_max:
 def check_inputs(args: argparse.Namespace):
     """Everything that can be wrong with the command line, before anything is written."""
     init = SFFTACGains() if args.init is None else load_gains(args.init)
+    robot = resolve_robot(args)
     free = parse_freeze(args.freeze)
     for flag, t1 in (("--horizon", args.horizon), ("--heldout-t1", args.heldout_t1)):
         try:
             save_grid(t1, SAVE_DT)
         except ValueError as e:
             raise UsageError(f"{flag}: {e}") from None
-    start_t_max = t_max(init, args.zeta)
+    start_t_max = t_max(init, args.zeta, robot.n)
     max_t_max = start_t_max if args.max_t_max is None else args.max_t_max
     if start_t_max > max_t_max:
         raise UsageError(
             f"the starting gains' T_max = {start_t_max:.4g} s (zeta = {args.zeta:g}) already exceeds "
             f"--max-t-max {max_t_max:g} s; start from certified gains (--init) or allow a larger bound"
         )
-    certificate = Certificate(max_t_max, args.zeta)
-    paths = args.bound if args.bound is not None else [p for p in gap.DEFAULT_BOUND_FILES if p.is_file()]
+    certificate = Certificate(max_t_max, args.zeta, robot.n)
+    if args.bound is not None and not robot.is_paper_arm:
+        raise UsageError("--bound: the optimality-gap bounds exist for the two-link arm only (docs/bound.md)")
+    default_bounds = [p for p in gap.DEFAULT_BOUND_FILES if p.is_file()] if robot.is_paper_arm else []
+    paths = args.bound if args.bound is not None else default_bounds
     bounds = [gap.load_bound(p) for p in paths]
     reparam = Reparam(init, free, args.varpi2_floor)
     method = make_method(args.method, args.lr, args.sigma0, certificate)
@@ -304,30 +321,30 @@ def check_inputs(args: argparse.Namespace):
         raise UsageError("--out DIR is required (or --resume DIR)")
     else:
         out_arg = args.out
-    return init, reparam, certificate, bounds, method, config, state, out_arg
+    return init, robot, reparam, certificate, bounds, method, config, state, out_arg
 
 
-def write_gains(out: Path, gains: dict, zeta: float) -> None:
-    """DIR/gains.json: the gains and their certificate (T_max, T* at zeta and as zeta -> 1)."""
-    write_json(out / "gains.json", gains_with_certificate(gains_from_dict(gains), zeta))
+def write_gains(out: Path, gains: dict, zeta: float, n: int = 2) -> None:
+    """DIR/gains.json: the gains and their certificate (T_max, T* at zeta and as zeta -> 1, for n joints)."""
+    write_json(out / "gains.json", gains_with_certificate(gains_from_dict(gains), zeta, n))
 
 
 def run(args: argparse.Namespace) -> int:
-    init, reparam, certificate, bounds, method, config, state, out_arg = check_inputs(args)
+    init, robot, reparam, certificate, bounds, method, config, state, out_arg = check_inputs(args)
     out = prepare_out_dir(out_arg)
     t_start = time.perf_counter()
     weights = CostWeights(args.w_time, args.w_band, args.w_effort, args.w_chatter)
     spread = PlantSpread(args.plant_spread, args.payload)
-    x_heldout = heldout.heldout_states(args.heldout_seed, args.heldout)
+    x_heldout = heldout.heldout_states(args.heldout_seed, args.heldout, args.robot)
     plants_heldout = (
         None if spread.is_nominal
-        else sample_plants(jax.random.PRNGKey(args.heldout_plant_seed), args.heldout, spread)
+        else sample_plants(jax.random.PRNGKey(args.heldout_plant_seed), args.heldout, spread, robot.true_arm)
     )
-    evaluate = Evaluator(x_heldout, plants_heldout, args.heldout_t1, weights)
+    evaluate = Evaluator(x_heldout, plants_heldout, args.heldout_t1, weights, args.robot)
     say = tqdm.write
 
     if state is None:
-        write_gains(out, gains_to_dict(init), args.zeta)  # valid best-so-far from the start
+        write_gains(out, gains_to_dict(init), args.zeta, robot.n)  # valid best-so-far from the start
         sets = " and on held-out plants" if plants_heldout is not None else ""
         say(f"evaluating the starting gains on {args.heldout} held-out states{sets} "
             f"(ACCURATE, {args.heldout_t1:g} s) ...")  # fmt: skip
@@ -337,7 +354,7 @@ def run(args: argparse.Namespace) -> int:
         best = {"iteration": None, "gains": gains_to_dict(init), **before}
         if start["cost"] < before["cost"]:
             best = {"iteration": 0, "gains": gains_to_dict(reparam.to_gains(theta)), **start}
-            write_gains(out, best["gains"], args.zeta)
+            write_gains(out, best["gains"], args.zeta, robot.n)
         state = {
             "config": config,
             "iteration": 0,
@@ -359,15 +376,15 @@ def run(args: argparse.Namespace) -> int:
     bar = tqdm(total=args.iters, initial=state["iteration"], desc=f"tuning ({args.method})", unit="it")
     try:
         for k in range(state["iteration"] + 1, args.iters + 1):
-            batch = training_batch(args.seed, k, args.batch, spread)
-            step = method.step(state["theta"], state["opt_state"], reparam, batch, args.horizon, weights)
+            batch = training_batch(args.seed, k, args.batch, spread, args.robot)
+            step = method.step(state["theta"], state["opt_state"], reparam, batch, args.horizon, weights, args.robot)
             best, held = state["best"], None
             if k % args.eval_every == 0 or k == args.iters:
                 ev = evaluate(reparam.to_gains(step.theta))
                 held = ev["cost"]
                 if held < best["cost"]:
                     best = {"iteration": k, "gains": gains_to_dict(reparam.to_gains(step.theta)), **ev}
-                    write_gains(out, best["gains"], args.zeta)
+                    write_gains(out, best["gains"], args.zeta, robot.n)
             rollouts = state["rollouts"] + step.rollouts
             wall = wall0 + time.perf_counter() - t_start
             row = _row(k, step.train_cost, held, best["cost"], step.grad_norm, step.n_dropped, rollouts, wall,
@@ -395,9 +412,9 @@ def run(args: argparse.Namespace) -> int:
     nsftsmc = evaluate(init, controller="nsftsmc")
     wall = wall0 + time.perf_counter() - t_start
     gaps = optimality_gaps(evaluate, bounds, state, nsftsmc)
-    write_outputs(out, args, state, nsftsmc, gaps, evaluate.t, float(init.u_max), wall)
+    write_outputs(out, args, robot, state, nsftsmc, gaps, evaluate.t, wall)
     checkpoint.save(out, dict(state, wall_s=wall))
-    _print_summary(out, state, nsftsmc, gaps, args.zeta)
+    _print_summary(out, state, nsftsmc, gaps, args.zeta, robot.n)
     return 0
 
 
@@ -427,13 +444,20 @@ def optimality_gaps(evaluate: Evaluator, bounds: list[dict], state: dict, nsftsm
 
 
 def write_outputs(
-    out: Path, args, state: dict, nsftsmc: dict, gaps: dict, t: np.ndarray, u_max: float, wall: float
+    out: Path, args, robot, state: dict, nsftsmc: dict, gaps: dict, t: np.ndarray, wall: float
 ) -> None:
     """report.json and the figures (gains.json and history.csv are kept current by the loop)."""
     before, best = state["before"], state["best"]
+    n = robot.n
+    u_max = np.asarray(robot.actuator_limit(gains_from_dict(state["config"]["init"])), np.float64)
+    if robot.is_paper_arm:
+        distribution = "q(0) uniform in [-pi, pi]^2, qd(0) uniform in [-1, 1]^2"
+    else:
+        distribution = f"q(0) uniform in each joint's range, qd(0) uniform in [-1, 1]^{n} (robot {robot.name})"
     init, after = gains_from_dict(state["config"]["init"]), gains_from_dict(best["gains"])
     spread = PlantSpread(args.plant_spread, tuple(args.payload))
     report = {
+        "robot": robot.describe(),
         "method": args.method,
         "iterations": state["iteration"],
         "rollouts": state["rollouts"],
@@ -445,18 +469,19 @@ def write_outputs(
             "t1": args.heldout_t1,
             "tol": TOL,
             "solver": f"ACCURATE ({type(ACCURATE.solver).__name__}, rtol {ACCURATE.rtol:g}, atol {ACCURATE.atol:g})",
-            "distribution": "q(0) uniform in [-pi, pi]^2, qd(0) uniform in [-1, 1]^2",
+            "distribution": distribution,
             "sets": list(before["stats"]),
             "plants": None if spread.is_nominal else {**spread.describe(), "seed": args.heldout_plant_seed},
         },
-        "certificate": {"max_t_max": state["config"]["max_t_max"], "zeta": args.zeta, "paper_t_max": PAPER_T_MAX},
-        "before": {"gains": dict(state["config"]["init"]), "bounds": bounds_summary(init, args.zeta),
+        "certificate": {"max_t_max": state["config"]["max_t_max"], "zeta": args.zeta, "n_joints": n,
+                        "paper_t_max": paper_t_max(n)},
+        "before": {"gains": dict(state["config"]["init"]), "bounds": bounds_summary(init, args.zeta, n),
                    "heldout_cost": before["cost"], **before["stats"]},
         "after": {"gains": best["gains"], "best_iteration": best["iteration"],
-                  "bounds": bounds_summary(after, args.zeta), "heldout_cost": best["cost"], **best["stats"]},
+                  "bounds": bounds_summary(after, args.zeta, n), "heldout_cost": best["cost"], **best["stats"]},
         "nsftsmc": {"parameters": "the paper's (eq. 58-59), same u_max", **nsftsmc["stats"]},
         # The T_max target is the paper's bound at zeta = 0.5, whatever --zeta the certificate used.
-        "targets": targets(before["stats"], best["stats"], nsftsmc["stats"], t_max(after, DEFAULT_ZETA), u_max),
+        "targets": targets(before["stats"], best["stats"], nsftsmc["stats"], t_max(after, DEFAULT_ZETA, n), u_max, n),
         "optimality_gap": gaps,
     }
     write_json(out / "report.json", report)
@@ -475,13 +500,14 @@ def write_outputs(
         save_figure(gap.figure(found), out / gap.FIGURE)
 
 
-def _print_summary(out: Path, state: dict, nsftsmc: dict, gaps: dict, zeta: float) -> None:
+def _print_summary(out: Path, state: dict, nsftsmc: dict, gaps: dict, zeta: float, n: int = 2) -> None:
     it = state["best"]["iteration"]
     where = f"iteration {it}" if it is not None else "the --init gains (no iterate beat them)"
     print(f"best held-out cost {state['best']['cost']:.4g}: {where}")
-    t_before = t_max(gains_from_dict(state["config"]["init"]), zeta)
-    t_after = t_max(gains_from_dict(state["best"]["gains"]), zeta)
-    print(f"certified T_max (zeta = {zeta:g}) {t_before:.4g} -> {t_after:.4g} s (paper {PAPER_T_MAX:.4g} s)")
+    t_before = t_max(gains_from_dict(state["config"]["init"]), zeta, n)
+    t_after = t_max(gains_from_dict(state["best"]["gains"]), zeta, n)
+    print(f"certified T_max (zeta = {zeta:g}, n = {n}) {t_before:.4g} -> {t_after:.4g} s "
+          f"(paper gains {paper_t_max(n):.4g} s at zeta = 0.5)")
     for name in state["before"]["stats"]:
         b, a, n = state["before"]["stats"][name], state["best"]["stats"][name], nsftsmc["stats"][name]
         label = "nominal plant" if name == "nominal" else "held-out plants"

@@ -10,11 +10,8 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
-from .. import PAPER_CASES
-from ..cli import UsageError, add_plant_arguments, positive_float, positive_int
-from ..closed_loop import paper_closed_loop
+from ..cli import UsageError, add_plant_arguments, add_robot_argument, positive_float, positive_int, resolve_robot
 from ..gains import SFFTACGains
-from ..initial_states import sample_initial_states
 from ..io import prepare_out_dir, write_json, write_npz
 from ..metrics import ise
 from ..optimal_control import (
@@ -24,13 +21,14 @@ from ..optimal_control import (
     H_MAX,
     IPOPT_TOL,
     CasadiMissing,
+    casadi_model,
     check_startable,
     import_casadi,
     ise_lower_bound,
     plant_parameters,
     rollout,
 )
-from ..plant import TwoLinkArm
+from ..plant import AbstractManipulator
 from ..simulate import simulate
 from ..uncertainty import PlantSpread, plant_row, plants_to_arrays, sample_plants
 from .montecarlo import load_ics
@@ -48,18 +46,22 @@ def add_parser(sub) -> None:
         description=(
             "For each initial state, the least ISE over [0, t1] found for any torque |u_i| <= u_max on the "
             "true plant with the disturbance known in advance (direct multiple shooting, CasADi + IPOPT, "
-            "started from SFFTAC's and NSFTSMC's rollouts and from zero torque). Initial states: the paper's two cases "
-            "(default), the rows [q1, q2, qd1, qd2] of --ics, or --n states drawn as montecarlo draws them. "
+            "started from SFFTAC's and NSFTSMC's rollouts and from zero torque). Initial states: the robot's two cases "
+            "(default; two-link: the paper's), the rows [q, qd] of --ics, or --n states drawn as montecarlo draws "
+            "them. "
             "Writes DIR/bound.npz and DIR/summary.json (docs/bound.md). Needs casadi: pip install -e \".[bound]\"."
         ),
     )
     src = p.add_mutually_exclusive_group()
     src.add_argument("--n", type=positive_int, default=None,
-                     help="number of states drawn from the default distribution (q in [-pi, pi]^2, qd in [-1, 1]^2)")
-    src.add_argument("--ics", metavar="FILE.npy", help="initial states: an (N, 4) array of rows [q1, q2, qd1, qd2]")
+                     help="number of states drawn from montecarlo's default distribution (two-link: q in [-pi, pi]^2, "
+                          "qd in [-1, 1]^2)")
+    src.add_argument("--ics", metavar="FILE.npy", help="initial states: an (N, 2n) array of rows [q, qd]")
+    add_robot_argument(p)
     p.add_argument("--seed", type=int, default=0, help="with --n: PRNG seed of the draw (default 0)")
     p.add_argument("--t1", type=positive_float, default=10.0, help="horizon [s], a multiple of 0.01 (default 10)")
-    p.add_argument("--u-max", type=positive_float, default=30.0, help="torque limit on each joint [N m] (default 30)")
+    p.add_argument("--u-max", type=positive_float, default=None,
+                   help="torque limit on each joint [N m] (two-link only; default 30; other robots: their own limits)")
     p.add_argument("--disturbance", choices=sorted(DISTURBANCES), default="slow",
                    help="terms of d(t) the optimiser knows: slow (default: 2 sin t, cos 2t; the 100 Hz term changes "
                         "ISE* by < 1e-4, docs/bound.md), full (all, 25-40x slower), none")
@@ -69,7 +71,8 @@ def add_parser(sub) -> None:
                    help=f"doublings of the {COARSEST_DT:g} s control grid at most (default {DEFAULT_MAX_REFINEMENTS})")
     p.add_argument("--jit", action=argparse.BooleanOptionalAction, default=None,
                    help="compile the NLP with the system C compiler: ~7 s once per grid, then ~5x faster per state "
-                        "(default: on when gcc is on the PATH)")
+                        "(default: on for the two-link arm when gcc is on the PATH; off for other robots, whose "
+                        "NLP is too large to compile in useful time)")
     add_plant_arguments(p)
     p.add_argument("--plant-seed", type=int, default=0,
                    help="with a plant spread or payload: PRNG seed of the true plants, one per state, drawn as "
@@ -79,14 +82,17 @@ def add_parser(sub) -> None:
     p.set_defaults(run=run)
 
 
-def initial_states(args) -> tuple[np.ndarray, dict]:
+def initial_states(args, robot) -> tuple[np.ndarray, dict]:
     if args.ics is not None:
-        return load_ics(args.ics), {"source": "file", "file": args.ics}
+        return load_ics(args.ics, robot.n), {"source": "file", "file": args.ics}
     if args.n is not None:
-        x0s = np.asarray(sample_initial_states(jax.random.PRNGKey(args.seed), args.n))
-        return x0s, {"source": "uniform", "seed": args.seed, "q_range": [-math.pi, math.pi], "qd_range": [-1.0, 1.0]}
-    cases = sorted(PAPER_CASES)
-    return np.array([PAPER_CASES[c] for c in cases]), {"source": "paper cases", "cases": cases}
+        x0s = robot.sample_states(jax.random.PRNGKey(args.seed), args.n)
+        ranges = ({"q_range": [-math.pi, math.pi]} if robot.is_paper_arm
+                  else {"q_range": [np.asarray(v).tolist() for v in robot.q_range]})
+        return x0s, {"source": "uniform", "seed": args.seed, **ranges, "qd_range": list(robot.qd_range)}
+    cases = sorted(robot.cases)
+    name = "paper cases" if robot.is_paper_arm else f"{robot.name} cases"
+    return np.array([robot.cases[c] for c in cases]), {"source": name, "cases": cases}
 
 
 def check_args(args) -> None:
@@ -100,25 +106,28 @@ def check_args(args) -> None:
     except CasadiMissing as e:
         raise UsageError(str(e)) from None
     if args.jit is None:
-        args.jit = shutil.which("gcc") is not None
+        # gcc on the NLP of a 6-joint arm's CRBA + RNEA ran for minutes at 4 GB and did not finish: the
+        # default is on for the two-link arm only.
+        args.jit = shutil.which("gcc") is not None and args.robot == "two-link"
     elif args.jit and shutil.which("gcc") is None:
         raise UsageError("--jit needs a C compiler (gcc) on the PATH")
 
 
-def true_plants(args, n: int) -> tuple[TwoLinkArm, list[TwoLinkArm]]:
-    """The true plant of each state, as a batch and one by one: the paper's, or drawn from --plant-spread /
+def true_plants(args, n: int, robot) -> tuple[AbstractManipulator, list[AbstractManipulator]]:
+    """The true plant of each state, as a batch and one by one: the robot's, or drawn from --plant-spread /
     --payload with --plant-seed."""
-    batch = sample_plants(jax.random.PRNGKey(args.plant_seed), n, PlantSpread(args.plant_spread, args.payload))
+    spread = PlantSpread(args.plant_spread, args.payload)
+    batch = sample_plants(jax.random.PRNGKey(args.plant_seed), n, spread, robot.true_arm)
     return batch, [plant_row(batch, i) for i in range(n)]
 
 
-def controller_rollouts(x0s: np.ndarray, plants: list[TwoLinkArm], t1: float, u_max: float) -> dict:
+def controller_rollouts(x0s: np.ndarray, plants: list, t1: float, u_max: float, robot) -> dict:
     """ISE (NaN where the solve failed) and the rollouts of both controllers (paper gains, the same u_max),
     each state on its true plant."""
     gains = SFFTACGains(u_max=u_max)
     out = {}
     for name in CONTROLLERS:
-        loop = paper_closed_loop(name, gains)
+        loop = robot.closed_loop(name, gains)
         trajs = [simulate(loop.with_plant(plant), jnp.asarray(x0), t1) for x0, plant in zip(x0s, plants, strict=True)]
         out[name] = {
             "ise": np.array([float(ise(tr.t, tr.z1)) if bool(tr.success) else math.nan for tr in trajs]),
@@ -139,14 +148,14 @@ def warm_starts(rollouts: dict, i: int) -> tuple[list, list[str]]:
     return starts, names
 
 
-def on_common_grid(result, K: int, x0, plant: TwoLinkArm, t1: float, disturbance: str) -> tuple[np.ndarray, np.ndarray]:
-    """u (K, 2) and x (K+1, 4) of `result` on K intervals (a multiple of its own): u repeated, the
-    nodes in between from the NLP's integrator."""
+def on_common_grid(result, K: int, x0, model, t1: float, disturbance: str) -> tuple[np.ndarray, np.ndarray]:
+    """u (K, n) and x (K+1, 2n) of `result` on K intervals (a multiple of its own): u repeated, the
+    nodes in between from the NLP's integrator (model: the plant's optimal_control.CasadiModel)."""
     k = result.u.shape[0]
     if k == K:
         return result.u, np.concatenate([result.q, result.qd], axis=1)
     u = np.repeat(result.u, K // k, axis=0)
-    return u, rollout(plant, x0, u, t1, disturbance=disturbance)[0]
+    return u, rollout(model, x0, u, t1, disturbance=disturbance)[0]
 
 
 def mean_where_finite(x: np.ndarray) -> float | None:
@@ -157,23 +166,30 @@ def mean_where_finite(x: np.ndarray) -> float | None:
 
 def run(args: argparse.Namespace) -> int:
     check_args(args)
-    x0s, source = initial_states(args)
-    plant_batch, plants = true_plants(args, len(x0s))
+    robot = resolve_robot(args)
+    if args.u_max is not None and not robot.is_paper_arm:
+        limits = robot.describe()["u_max"]
+        raise UsageError(f"--u-max: {robot.name}'s torque limits come from its description ({limits} N m)")
+    u_max = 30.0 if robot.is_paper_arm and args.u_max is None else args.u_max
+    limit = u_max if robot.is_paper_arm else np.asarray(robot.u_max)
+    arm_robot = None if robot.is_paper_arm else robot  # what the NLP needs of an arm from a description
+    x0s, source = initial_states(args, robot)
+    plant_batch, plants = true_plants(args, len(x0s), robot)
     for i, (x0, plant) in enumerate(zip(x0s, plants, strict=True)):
         try:
-            check_startable(x0, plant, args.t1, args.u_max, disturbance=args.disturbance)
+            check_startable(x0, plant, args.t1, limit, disturbance=args.disturbance, robot=arm_robot)
         except ValueError as e:
             raise UsageError(f"state {i}: {e}") from None
     out = prepare_out_dir(args.out)
     start = time.perf_counter()
-    rollouts = controller_rollouts(x0s, plants, args.t1, args.u_max)
+    rollouts = controller_rollouts(x0s, plants, args.t1, 30.0 if u_max is None else u_max, robot)
     rollouts_s = time.perf_counter() - start
     results, start_names = [], []
     for i, x0 in enumerate(tqdm(x0s, desc="bound", unit="state", disable=args.no_progress)):
         ws, names = warm_starts(rollouts, i)
         try:
             results.append(ise_lower_bound(
-                x0, plants[i], args.t1, args.u_max, disturbance=args.disturbance, warm_start=ws,
+                x0, plants[i], args.t1, limit, robot=arm_robot, disturbance=args.disturbance, warm_start=ws,
                 rel_tol=args.rel_tol, max_refinements=args.max_refinements, jit=args.jit,
             ))
         except ValueError as e:
@@ -181,8 +197,9 @@ def run(args: argparse.Namespace) -> int:
         start_names.append({f"warm_start[{j}]": name for j, name in enumerate(names)} | {"zero": "zero torque"})
 
     K = max(r.u.shape[0] for r in results)
-    grids = [on_common_grid(r, K, x0, plant, args.t1, args.disturbance)
+    grids = [on_common_grid(r, K, x0, casadi_model(plant, arm_robot), args.t1, args.disturbance)
              for r, x0, plant in zip(results, x0s, plants, strict=True)]
+    n = robot.n
     ise_star = np.array([r.ise_star for r in results])
     converged = np.array([r.converged for r in results])
     arrays = {
@@ -191,8 +208,8 @@ def run(args: argparse.Namespace) -> int:
         "converged": converged,
         "t": np.linspace(0.0, args.t1, K + 1),
         "u": np.stack([u for u, _ in grids]),
-        "q": np.stack([x[:, :2] for _, x in grids]),
-        "qd": np.stack([x[:, 2:] for _, x in grids]),
+        "q": np.stack([x[:, :n] for _, x in grids]),
+        "qd": np.stack([x[:, n:] for _, x in grids]),
         "intervals": np.array([r.u.shape[0] for r in results]),
         **plants_to_arrays(plant_batch),
     }
@@ -220,18 +237,20 @@ def run(args: argparse.Namespace) -> int:
     solve_s = np.array([r.solve_s for r in results])
     ok = converged
     summary = {
+        "robot": robot.describe(),
         "n": int(x0s.shape[0]),
         "initial_states": source,
         "settings": {
             "t1": args.t1,
-            "u_max": args.u_max,
+            "u_max": u_max if robot.is_paper_arm else [float(x) for x in robot.u_max],
             "disturbance": args.disturbance,
             "disturbance_terms": DISTURBANCE_TERMS[args.disturbance],
-            "plant": {"name": "paper_true_arm", **plant_parameters(TwoLinkArm())},
+            "plant": ({"name": "paper_true_arm", **plant_parameters(robot.true_arm)} if robot.is_paper_arm
+                      else {"name": robot.name, **plant_parameters(robot.true_arm)}),
             "plants": {**PlantSpread(args.plant_spread, args.payload).describe(), "seed": args.plant_seed},
             "solver": f"direct multiple shooting, CasADi {import_casadi().__version__} + IPOPT (MUMPS), exact Hessian",
             "control": "piecewise constant on equal intervals",
-            "integrator": f"fixed-step RK4, steps <= {H_MAX[args.disturbance]:g} s, ISE integrand as a fifth state",
+            "integrator": f"fixed-step RK4, steps <= {H_MAX[args.disturbance]:g} s, ISE integrand as an extra state",
             "coarsest_dt": COARSEST_DT,
             "refinement": "intervals doubled until |ISE*(2K) - ISE*(K)| < rel_tol ISE*(2K)",
             "rel_tol": args.rel_tol,

@@ -8,10 +8,18 @@ import jax
 import numpy as np
 
 from ..bounds import DEFAULT_ZETA, bounds_summary
-from ..cli import UsageError, add_plant_arguments, finite_float, positive_float, positive_int, zeta_type
-from ..closed_loop import paper_closed_loop
+from ..cli import (
+    UsageError,
+    add_plant_arguments,
+    add_robot_argument,
+    finite_float,
+    positive_float,
+    positive_int,
+    resolve_robot,
+    zeta_type,
+)
 from ..gains import gains_to_dict
-from ..initial_states import Q_RANGE, QD_RANGE, sample_initial_states
+from ..initial_states import QD_RANGE, sample_initial_states
 from ..io import prepare_out_dir, save_figure, write_json, write_npz
 from ..metrics import TOL
 from ..montecarlo import (
@@ -24,7 +32,6 @@ from ..montecarlo import (
     initial_error_norm,
     run_rollouts,
 )
-from ..reference import PaperReference
 from ..simulate import SAVE_DT, save_grid
 from ..uncertainty import PlantSpread, plants_to_arrays, sample_plants
 from .simulate import SOLVERS, check_horizon, load_gains_arg
@@ -42,22 +49,25 @@ def add_parser(sub) -> None:
         help="settling time over many initial states: montecarlo.npz, summary.json, figures",
         description=(
             "Roll out SFFTAC and/or NSFTSMC from many initial states, sharded over every device "
-            "(every CPU core). Initial states: q(0) uniform in --q-range^2, qd(0) uniform in "
-            "--qd-range^2 (default [-pi, pi]^2 x [-1, 1]^2), or the rows [q1, q2, qd1, qd2] of --ics; "
-            "theta_hat(0) = eta(0) = 0. Writes DIR/montecarlo.npz, DIR/summary.json and "
-            "DIR/settle_vs_z1.png, DIR/settle_hist.png, DIR/err_envelope.png (docs/montecarlo.md)."
+            "(every CPU core). Initial states: q(0) uniform in --q-range^n, qd(0) uniform in "
+            "--qd-range^n (default two-link [-pi, pi]^2 x [-1, 1]^2; other robots each joint's range, docs/robots.md), "
+            "or the rows [q_1..q_n, qd_1..qd_n] of --ics; theta_hat(0) = eta(0) = 0. Writes DIR/montecarlo.npz, "
+            "DIR/summary.json and DIR/settle_vs_z1.png, DIR/settle_hist.png, DIR/err_envelope.png, DIR/joints.png "
+            "(docs/montecarlo.md)."
         ),
     )
     src = p.add_mutually_exclusive_group()
     src.add_argument("--n", type=positive_int, default=None, help="number of sampled initial states (default 4096)")
-    src.add_argument("--ics", metavar="FILE.npy", help="initial states: an (N, 4) array of rows [q1, q2, qd1, qd2]")
+    src.add_argument("--ics", metavar="FILE.npy",
+                     help="initial states: an (N, 2n) array of rows [q_1..q_n, qd_1..qd_n]")
+    add_robot_argument(p)
     p.add_argument("--controller", choices=sorted(CONTROLLERS), default="both", help="default: both")
     p.add_argument("--gains", metavar="FILE.json", help="SFFTAC gains JSON (docs/metrics.md); default: the paper's")
     p.add_argument("--seed", type=int, default=0, help="PRNG seed of the sampled initial states (default 0)")
     p.add_argument("--t1", type=positive_float, default=10.0, help="horizon [s], a multiple of 0.01 (default 10)")
     p.add_argument("--tol", type=positive_float, default=TOL, help="settling band on max_i |z1_i| [rad] (default 0.01)")
-    p.add_argument("--q-range", nargs=2, type=finite_float, default=Q_RANGE, metavar=("LO", "HI"),
-                   help="range of each q_i(0) [rad] (default -pi pi)")
+    p.add_argument("--q-range", nargs=2, type=finite_float, default=None, metavar=("LO", "HI"),
+                   help="range of every q_i(0) [rad] (default two-link -pi pi; other robots each joint's own range)")
     p.add_argument("--qd-range", nargs=2, type=finite_float, default=QD_RANGE, metavar=("LO", "HI"),
                    help="range of each qd_i(0) [rad/s] (default -1 1)")
     p.add_argument("--no-saturation", action="store_true", help="apply v unclipped (and drop the auxiliary system)")
@@ -92,8 +102,8 @@ def check_range(name: str, lo_hi) -> tuple[float, float]:
     return lo, hi
 
 
-def load_ics(path: str) -> np.ndarray:
-    """An (N, 4) array of finite real initial states [q1, q2, qd1, qd2], N >= 1, as float64."""
+def load_ics(path: str, n_joints: int = 2) -> np.ndarray:
+    """An (N, 2n) array of finite real initial states [q_1..q_n, qd_1..qd_n], N >= 1, as float64."""
     try:
         x = np.load(path, allow_pickle=False)
     except FileNotFoundError:
@@ -103,9 +113,10 @@ def load_ics(path: str) -> np.ndarray:
     except (OSError, ValueError) as e:
         raise UsageError(f"--ics: {path!r} is not a readable .npy array ({e})") from None
     if not isinstance(x, np.ndarray):
-        raise UsageError(f"--ics: {path!r} holds several arrays (an .npz?); give one (N, 4) .npy array")
-    if x.ndim != 2 or x.shape[1] != 4:
-        raise UsageError(f"--ics: {path!r} has shape {x.shape}; expected (N, 4) rows [q1, q2, qd1, qd2]")
+        raise UsageError(f"--ics: {path!r} holds several arrays (an .npz?); give one (N, {2 * n_joints}) .npy array")
+    if x.ndim != 2 or x.shape[1] != 2 * n_joints:
+        raise UsageError(f"--ics: {path!r} has shape {x.shape}; expected (N, {2 * n_joints}) rows "
+                         f"[q_1..q_{n_joints}, qd_1..qd_{n_joints}] for a {n_joints}-joint arm")
     if x.shape[0] == 0:
         raise UsageError(f"--ics: {path!r} is empty (shape {x.shape})")
     if not (np.issubdtype(x.dtype, np.floating) or np.issubdtype(x.dtype, np.integer)):
@@ -144,11 +155,17 @@ def start_distributed(args) -> None:
 def run(args: argparse.Namespace) -> int:
     gains = load_gains_arg(args.gains)
     check_horizon(args.t1)
-    q_range = check_range("--q-range", args.q_range)
+    robot = resolve_robot(args)
+    if args.q_range is not None:
+        q_range = check_range("--q-range", args.q_range)
+    elif robot.is_paper_arm:
+        q_range = tuple(float(v[0]) for v in robot.q_range)
+    else:
+        q_range = robot.q_range  # (n,) lows and highs
     qd_range = check_range("--qd-range", args.qd_range)
     check_distributed(args)
     check_solver_covered(args)
-    ics = load_ics(args.ics) if args.ics is not None else None
+    ics = load_ics(args.ics, robot.n) if args.ics is not None else None
     if args.coordinator is not None:
         start_distributed(args)
     writer = jax.process_index() == 0
@@ -156,23 +173,27 @@ def run(args: argparse.Namespace) -> int:
 
     if ics is None:
         n = 4096 if args.n is None else args.n
-        x0s = np.asarray(sample_initial_states(jax.random.PRNGKey(args.seed), n, 2, q_range, qd_range))
-        source = {"source": "uniform", "seed": args.seed, "q_range": list(q_range), "qd_range": list(qd_range)}
+        x0s = np.asarray(sample_initial_states(jax.random.PRNGKey(args.seed), n, robot.n, q_range, qd_range))
+        q_range_json = [np.asarray(v, np.float64).tolist() for v in q_range]
+        source = {"source": "uniform", "seed": args.seed, "q_range": q_range_json, "qd_range": list(qd_range)}
     else:
         x0s = ics
         source = {"source": "file", "file": args.ics, "q_range": None, "qd_range": None}
-    q_d0 = np.asarray(PaperReference()(0.0)[0])
+    q_d0 = np.asarray(robot.reference(0.0)[0])
     norm = initial_error_norm(x0s, q_d0)
     controllers = CONTROLLERS[args.controller]
     spread = PlantSpread(args.plant_spread, args.payload)
     # The plants' key is folded off the states' seed, so that --ics runs and sampled runs draw alike.
-    plants = sample_plants(jax.random.fold_in(jax.random.PRNGKey(args.seed), PLANT_KEY), len(x0s), spread)
+    plants = sample_plants(
+        jax.random.fold_in(jax.random.PRNGKey(args.seed), PLANT_KEY), len(x0s), spread, robot.true_arm
+    )
+    u_max = np.broadcast_to(np.asarray(robot.actuator_limit(gains), np.float64), (robot.n,))
 
     arrays = {"x0": x0s, "t": save_grid(args.t1, SAVE_DT), "z1_0_norm": norm,
               "envelope_percentiles": np.array(ENVELOPE_PERCENTILES), **plants_to_arrays(plants)}
     per_controller, devices = {}, None
     for name in controllers:
-        loop = paper_closed_loop(name, gains, disturbance=not args.no_disturbance, saturation=not args.no_saturation)
+        loop = robot.closed_loop(name, gains, disturbance=not args.no_disturbance, saturation=not args.no_saturation)
         mc = run_rollouts(
             loop, x0s, args.t1, plants=plants, solver=SOLVERS[args.solver], tol=args.tol, chunk=args.chunk,
             lanes=args.lanes, engine=args.engine, progress=not args.no_progress, desc=name,
@@ -183,7 +204,7 @@ def run(args: argparse.Namespace) -> int:
         for key in NPZ_FIELDS:
             arrays[f"{name}_{key}"] = m[key]
         arrays[f"{name}_err_envelope"] = error_envelope(m["err"])
-        stats = batch_statistics(m, x0s, norm, float(gains.u_max))
+        stats = batch_statistics(m, x0s, norm, u_max)
         stats["n_in_envelope"] = int(np.sum(np.all(np.isfinite(m["err"]), axis=1)))
         stats["timing"] = {"compile_s": mc.compile_s, "run_s": mc.run_s, "rollouts_per_s": mc.rollouts_per_s}
         per_controller[name] = stats
@@ -192,6 +213,7 @@ def run(args: argparse.Namespace) -> int:
                   file=sys.stderr)
 
     summary = {
+        "robot": robot.describe(),
         "n": int(x0s.shape[0]),
         "controllers": list(controllers),
         "initial_states": source,
@@ -209,15 +231,15 @@ def run(args: argparse.Namespace) -> int:
         "solver": args.solver,
         "plants": {**spread.describe(), "seed": args.seed, "key": f"fold_in(PRNGKey(seed), {PLANT_KEY})"},
         "gains": gains_to_dict(gains),
-        "bounds": bounds_summary(gains, args.zeta),
+        "bounds": bounds_summary(gains, args.zeta, robot.n),
         "execution": devices,
         **per_controller,
     }
     if writer:
         write_npz(out / "montecarlo.npz", **arrays)
         write_json(out / "summary.json", summary)
-        write_figures(out, arrays, summary)
-        print(f"wrote {out / 'montecarlo.npz'}, {out / 'summary.json'} and 3 figures")
+        write_figures(out, arrays, summary, u_max)
+        print(f"wrote {out / 'montecarlo.npz'}, {out / 'summary.json'} and 4 figures")
     if args.coordinator is not None:
         jax.distributed.shutdown()
     return 0
@@ -227,8 +249,9 @@ LABELS = {"sfftac": "SFFTAC", "nsftsmc": "NSFTSMC"}
 COLORS = {"sfftac": "tab:blue", "nsftsmc": "tab:orange"}
 
 
-def write_figures(out, arrays: dict, summary: dict) -> None:
-    """settle_vs_z1.png, settle_hist.png and err_envelope.png (one panel or colour per controller)."""
+def write_figures(out, arrays: dict, summary: dict, u_max: np.ndarray) -> None:
+    """settle_vs_z1.png, settle_hist.png, err_envelope.png (one panel or colour per controller) and
+    joints.png (every joint)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -295,3 +318,44 @@ def write_figures(out, arrays: dict, summary: dict) -> None:
     ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
     save_figure(fig, out / "err_envelope.png")
+
+    write_joint_figure(out, arrays, summary, u_max)
+
+
+def write_joint_figure(out, arrays: dict, summary: dict, u_max: np.ndarray) -> None:
+    """joints.png: per joint, the spread over initial states of |z1_i(t1)| and of max_t |u_i| / u_max_i."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    controllers = summary["controllers"]
+    n = len(u_max)
+    joints = np.arange(1, n + 1)
+    width = 0.8 / len(controllers)
+    fig, axes = plt.subplots(2, 1, figsize=(max(6.0, 1.2 * n + 3), 6.5), sharex=True)
+    for j, name in enumerate(controllers):
+        ok = arrays[f"{name}_success"]
+        pos = joints - 0.4 + width * (j + 0.5)
+        final = np.maximum(np.abs(arrays[f"{name}_final_error"][ok]), 1e-12)
+        used = arrays[f"{name}_max_abs_u"][ok] / u_max
+        for ax, data in ((axes[0], final), (axes[1], used)):
+            if data.shape[0]:
+                parts = ax.boxplot([data[:, i] for i in range(n)], positions=pos, widths=width * 0.9,
+                                   patch_artist=True, showfliers=True, flierprops={"markersize": 2})
+                for box in parts["boxes"]:
+                    box.set_facecolor(COLORS[name])
+                    box.set_alpha(0.5)
+        axes[0].plot([], [], color=COLORS[name], lw=6, alpha=0.5, label=LABELS[name])
+    axes[0].axhline(summary["tol"], color="k", lw=0.8, ls="--", label=f"tol {summary['tol']:g} rad")
+    axes[0].set_yscale("log")
+    axes[0].set_ylabel("|z1_i(t1)| [rad]")
+    axes[0].legend(fontsize=8)
+    axes[1].axhline(1.0, color="k", lw=0.8, ls=":", label="u_max_i")
+    axes[1].set_ylabel("max_t |u_i| / u_max_i")
+    axes[1].set_xticks(joints, [f"joint {i}\n({u:g} N m)" for i, u in zip(joints, u_max, strict=True)])
+    robot = summary["robot"]["name"]
+    axes[0].set_title(f"Every joint over {summary['n']} initial states ({robot}, t1 = {summary['t1']:g} s)",
+                      fontsize=10)
+    fig.tight_layout()
+    save_figure(fig, out / "joints.png")

@@ -1,4 +1,4 @@
-"""`simulate`: one rollout of the paper's example, written as trajectory.npz and summary.json."""
+"""`simulate`: one rollout, written as trajectory.npz, summary.json and trajectory.png."""
 
 import argparse
 
@@ -7,11 +7,11 @@ import numpy as np
 
 from .. import PAPER_CASES
 from ..bounds import DEFAULT_ZETA, bounds_summary
-from ..cli import RolloutError, UsageError, positive_float
-from ..closed_loop import paper_closed_loop
+from ..cli import RolloutError, UsageError, add_robot_argument, positive_float, resolve_robot
 from ..gains import SFFTACGains, gains_to_dict, load_gains
-from ..io import prepare_out_dir, write_json, write_npz
+from ..io import prepare_out_dir, save_figure, write_json, write_npz
 from ..metrics import TOL, summarize
+from ..plots import CONTROLLER_NAMES, plot_rollout
 from ..simulate import ACCURATE, FAST, SAVE_DT, STIFF, Trajectory, save_grid, simulate
 
 SOLVERS = {"accurate": ACCURATE, "fast": FAST, "stiff": STIFF}
@@ -20,14 +20,18 @@ SOLVERS = {"accurate": ACCURATE, "fast": FAST, "stiff": STIFF}
 def add_parser(sub) -> None:
     p = sub.add_parser(
         "simulate",
-        help="one rollout: trajectory.npz and summary.json",
+        help="one rollout: trajectory.npz, summary.json and trajectory.png",
         description=(
-            "Simulate one of the paper's initial-state cases. Writes DIR/trajectory.npz (t (N,); q, qd, "
-            "q_ref, u, v, z1, z2, eta (N, 2); theta_hat (N,); every 0.01 s) and DIR/summary.json "
-            "(settling time at 0.01 rad, ISE, steady-state error, peak |u|; see README)."
+            "Simulate one initial-state case (two-link: the paper's; other robots: docs/robots.md). Writes "
+            "DIR/trajectory.npz (t (N,); q, qd, q_ref, u, v, z1, z2, eta (N, n); theta_hat (N,); every 0.01 s), "
+            "DIR/summary.json (settling time at 0.01 rad, ISE, steady-state error, peak |u|; see README) and "
+            "DIR/trajectory.png (every joint: q with q_d, |z1|, u / u_max)."
         ),
     )
-    p.add_argument("--case", type=int, choices=sorted(PAPER_CASES), required=True, help="paper initial state")
+    p.add_argument("--case", type=int, choices=sorted(PAPER_CASES), required=True,
+                   help="initial state: the paper's case 1 or 2 (two-link); 0.5 rad off the reference's start, "
+                        "alternating in sign (other robots)")
+    add_robot_argument(p)
     p.add_argument("--controller", choices=("sfftac", "nsftsmc"), required=True)
     p.add_argument("--gains", metavar="FILE.json", help="gains JSON (docs/metrics.md format); default: the paper's")
     p.add_argument("--t1", type=positive_float, default=10.0, help="horizon [s], a multiple of 0.01 (default 10)")
@@ -64,13 +68,17 @@ def check_success(traj: Trajectory, what: str) -> None:
 def run(args: argparse.Namespace) -> int:
     gains = load_gains_arg(args.gains)
     check_horizon(args.t1)
+    robot = resolve_robot(args)
     out = prepare_out_dir(args.out)
-    loop = paper_closed_loop(args.controller, gains, disturbance=not args.no_disturbance)
-    traj = simulate(loop, jnp.array(PAPER_CASES[args.case]), args.t1, solver=SOLVERS[args.solver])
-    check_success(traj, f"case {args.case}, {args.controller}")
+    loop = robot.closed_loop(args.controller, gains, disturbance=not args.no_disturbance)
+    x0 = robot.cases[args.case]
+    traj = simulate(loop, jnp.array(x0), args.t1, solver=SOLVERS[args.solver])
+    check_success(traj, f"{robot.name}, case {args.case}, {args.controller}")
 
     summary = {
+        "robot": robot.describe(),
         "case": args.case,
+        "x0": [float(v) for v in x0],
         "controller": args.controller,
         "t1": args.t1,
         "disturbance": not args.no_disturbance,
@@ -78,9 +86,11 @@ def run(args: argparse.Namespace) -> int:
         "num_steps": int(traj.num_steps),
         **summarize(traj, TOL),
         "gains": gains_to_dict(gains),
-        "bounds": bounds_summary(gains, DEFAULT_ZETA),
+        "bounds": bounds_summary(gains, DEFAULT_ZETA, robot.n),
     }
     write_npz(out / "trajectory.npz", **{k: np.asarray(v) for k, v in traj.arrays().items()})
     write_json(out / "summary.json", summary)
-    print(f"wrote {out / 'trajectory.npz'} and {out / 'summary.json'}")
+    title = f"{robot.name}, case {args.case}, {CONTROLLER_NAMES[args.controller]}"
+    save_figure(plot_rollout(traj, robot.actuator_limit(gains), title), out / "trajectory.png")
+    print(f"wrote {out / 'trajectory.npz'}, {out / 'summary.json'} and {out / 'trajectory.png'}")
     return 0

@@ -1,0 +1,212 @@
+"""Robots: the arm, its nominal model, reference, disturbance, torque limits and initial-state ranges.
+
+`get_robot(NAME_OR_URDF)` is what every command's `--robot` reads (docs/robots.md):
+
+- `two-link` (default): the paper's planar arm in closed form (plant.TwoLinkArm), as in every
+  two-link result of this project.
+- `puma560`: the Unimation PUMA 560 (6 joints) from its published parameters (robots/puma560.py),
+  dynamics through adam-robotics from the shipped URDF.
+- a path to a `.urdf` file: any fixed-base serial arm of revolute joints, torque limits from each
+  joint's `effort`, joint ranges from its limits, no armature.
+
+For an n-joint robot other than the two-link arm the controller's nominal model is the true arm with
+every link's inertia scaled by NOMINAL_SCALE (the paper's nominal masses are 0.8 of the true ones).
+"""
+
+import dataclasses
+import functools
+import math
+import pathlib
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+
+from .. import PAPER_CASES
+from ..closed_loop import ClosedLoop, paper_closed_loop
+from ..controllers import NSFTSMC, SFFTAC
+from ..disturbance import JointDisturbance, PaperDisturbance
+from ..gains import NSFTSMCParams, SFFTACGains
+from ..initial_states import Q_RANGE, QD_RANGE, sample_initial_states
+from ..plant import AbstractManipulator, paper_nominal_arm, paper_true_arm
+from ..reference import ExponentialReference, PaperReference
+from .urdf_arm import RobotDescriptionError, URDFArm, load_urdf
+
+DATA = pathlib.Path(__file__).parent / "data"
+NAMES = ("two-link", "puma560")
+NOMINAL_SCALE = 0.8
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Robot:
+    """Everything a command needs to know about one arm (see the module docstring)."""
+
+    name: str
+    true_arm: AbstractManipulator
+    nominal_arm: AbstractManipulator
+    reference: eqx.Module
+    disturbance_terms: eqx.Module  # the full disturbance; closed_loop scales it to 0 when it is off
+    u_max: np.ndarray | None  # (n,) [N m]; None: the gains' u_max (the two-link arm's 30 N m)
+    q_range: tuple[np.ndarray, np.ndarray]  # (n,) lows and highs of q(0) [rad]
+    cases: dict = dataclasses.field(default_factory=dict)  # simulate --case K: x0 = [q(0), qd(0)]
+    qd_range: tuple[float, float] = QD_RANGE
+    source: str = ""
+
+    @property
+    def n(self) -> int:
+        return int(np.shape(self.q_range[0])[0])
+
+    @property
+    def is_paper_arm(self) -> bool:
+        return self.name == "two-link"
+
+    def actuator_limit(self, gains: SFFTACGains):
+        """The saturation level: the robot's per-joint limits, or the gains' u_max for the paper's arm."""
+        return gains.u_max if self.u_max is None else jnp.asarray(self.u_max)
+
+    def closed_loop(
+        self, controller: str = "sfftac", gains: SFFTACGains | None = None, *, disturbance: bool = True,
+        saturation: bool = True,
+    ) -> ClosedLoop:
+        """The robot under SFFTAC or NSFTSMC; both share the robot's actuator limit."""
+        gains = SFFTACGains() if gains is None else gains
+        if self.is_paper_arm:
+            return paper_closed_loop(controller, gains, disturbance=disturbance, saturation=saturation)
+        gains = eqx.tree_at(lambda g: g.u_max, gains, self.actuator_limit(gains))
+        if controller == "sfftac":
+            ctrl = SFFTAC(gains=gains, nominal=self.nominal_arm)
+        elif controller == "nsftsmc":
+            ctrl = NSFTSMC(params=NSFTSMCParams(u_max=gains.u_max), nominal=self.nominal_arm)
+        else:
+            raise ValueError(f"unknown controller {controller!r}; choose 'sfftac' or 'nsftsmc'")
+        return ClosedLoop(
+            plant=self.true_arm,
+            controller=ctrl,
+            reference=self.reference,
+            disturbance=eqx.tree_at(lambda d: d.scale, self.disturbance_terms, 1.0 if disturbance else 0.0),
+            saturation=saturation,
+            n=self.n,
+        )
+
+    def sample_states(self, key, n: int) -> np.ndarray:
+        """n rows [q, qd] of the Monte-Carlo default distribution: q(0) uniform in q_range, qd(0) in qd_range."""
+        if self.is_paper_arm:  # scalar ranges, so that the two-link draws stay those of every earlier run
+            return np.asarray(sample_initial_states(key, n, 2, Q_RANGE, self.qd_range))
+        return np.asarray(sample_initial_states(key, n, self.n, self.q_range, self.qd_range))
+
+    def describe(self) -> dict:
+        """The robot as written into every summary."""
+        return {
+            "name": self.name,
+            "n_joints": self.n,
+            "u_max": None if self.u_max is None else [float(x) for x in self.u_max],
+            "q0_range": [[float(a), float(b)] for a, b in zip(*self.q_range, strict=True)],
+            "qd0_range": [float(x) for x in self.qd_range],
+            "source": self.source,
+        }
+
+
+def make_two_link() -> Robot:
+    return Robot(
+        name="two-link",
+        true_arm=paper_true_arm(),
+        nominal_arm=paper_nominal_arm(),
+        reference=PaperReference(),
+        disturbance_terms=PaperDisturbance(),
+        u_max=None,
+        q_range=(np.full(2, Q_RANGE[0]), np.full(2, Q_RANGE[1])),
+        cases={k: tuple(v) for k, v in PAPER_CASES.items()},
+        source="the paper's Section IV, closed form (eq. 55-57)",
+    )
+
+
+def paper_like_disturbance(u_max: np.ndarray) -> JointDisturbance:
+    """The paper's disturbance per joint, scaled by u_max_i / 30 N m: joint i takes the paper's
+    0.5 sin(200 pi t) plus its slow term 2 sin t (odd i) or cos 2t (even i)."""
+    n = len(u_max)
+    odd = np.arange(n) % 2 == 0  # joints 1, 3, 5 (0-based 0, 2, 4)
+    s = np.asarray(u_max, np.float64) / 30.0
+    return JointDisturbance(
+        hf=0.5 * s,
+        lf=np.where(odd, 2.0, 1.0) * s,
+        omega=np.where(odd, 1.0, 2.0),
+        phase=np.where(odd, 0.0, math.pi / 2),
+    )
+
+
+def urdf_robot(
+    name: str, path: pathlib.Path, *, gravity=(0.0, 0.0, -9.81), armature=None, u_max=None, q_start=None,
+    q_final=None, source: str = "",
+) -> Robot:
+    """A robot from a URDF: limits and ranges from the description unless given."""
+    model = load_urdf(str(path), tuple(float(g) for g in gravity))
+    n = model.n
+    if u_max is None:
+        u_max = model.effort
+        bad = [j for j, e in zip(model.joint_names, u_max, strict=True) if not (np.isfinite(e) and e > 0)]
+        if bad:
+            raise RobotDescriptionError(
+                f"{path.name}: joint(s) {bad} need a positive <limit effort=...> (the torque limit)"
+            )
+    u_max = np.asarray(u_max, np.float64)
+    lower, upper = np.maximum(model.lower, -math.pi), np.minimum(model.upper, math.pi)
+    if np.any(lower >= upper):
+        raise RobotDescriptionError(f"{path.name}: a joint's lower limit is not below its upper limit")
+    mid = 0.5 * (lower + upper)
+    q_start = mid - 0.25 * (upper - lower) if q_start is None else np.asarray(q_start, np.float64)
+    q_final = mid + 0.25 * (upper - lower) if q_final is None else np.asarray(q_final, np.float64)
+    armature = np.zeros(n) if armature is None else np.asarray(armature, np.float64)
+    # simulate's cases: at rest, 0.5 rad off the reference's start on every joint, alternating in sign
+    # (case 1 +, -, +, ...; case 2 the opposite), kept inside the joint ranges.
+    offset = 0.5 * (-1.0) ** np.arange(n)
+    cases = {k: tuple(float(v) for v in np.concatenate([np.clip(q_start + sign * offset, lower, upper), np.zeros(n)]))
+             for k, sign in ((1, 1.0), (2, -1.0))}
+    true_arm = URDFArm(model=model, link_scale=np.ones(n), payload=np.asarray(0.0), armature=armature)
+    nominal = eqx.tree_at(lambda a: a.link_scale, true_arm, np.full(n, NOMINAL_SCALE))
+    return Robot(
+        name=name,
+        true_arm=true_arm,
+        nominal_arm=nominal,
+        reference=ExponentialReference(q_start=q_start, q_final=q_final),
+        disturbance_terms=paper_like_disturbance(u_max),
+        u_max=u_max,
+        q_range=(lower, upper),
+        cases=cases,
+        source=source or str(path),
+    )
+
+
+def make_puma560() -> Robot:
+    from . import puma560 as spec
+
+    return urdf_robot(
+        "puma560",
+        DATA / "puma560.urdf",
+        gravity=spec.GRAVITY,
+        armature=spec.ARMATURE,
+        u_max=spec.U_MAX,
+        q_start=spec.Q_START,
+        q_final=spec.Q_FINAL,
+        source="Corke & Armstrong-Helouvry (ICRA 1994) via Robotics Toolbox's Puma560 (sfftac_jax/robots/puma560.py)",
+    )
+
+
+@functools.cache
+def get_robot(name: str) -> Robot:
+    """The robot called `name` (one of NAMES) or described by the URDF file at `name` (cached: one Robot,
+    and so one compiled program, per name in a process).
+
+    Raises RobotDescriptionError with a one-line message for an unknown name or a bad description."""
+    if name == "two-link":
+        return make_two_link()
+    if name == "puma560":
+        return make_puma560()
+    path = pathlib.Path(name)
+    if path.suffix.lower() == ".urdf":
+        if not path.is_file():
+            raise RobotDescriptionError(f"--robot {name}: no such file")
+        return urdf_robot(path.stem, path)
+    raise RobotDescriptionError(f"unknown robot {name!r}: choose one of {', '.join(NAMES)} or a path to a .urdf file")
+
+
+__all__ = ["NAMES", "Robot", "RobotDescriptionError", "URDFArm", "get_robot"]

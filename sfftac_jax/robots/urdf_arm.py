@@ -1,0 +1,233 @@
+"""A fixed-base serial arm whose M(q) and C(q, qd) qd + G(q) come from its URDF through adam-robotics.
+
+adam (github.com/ami-iit/adam) implements the composite-rigid-body algorithm (M) and the recursive
+Newton-Euler algorithm (C qd + G) on a parsed URDF in jax.numpy, so both are jit-, vmap- and
+autodiff-able in float64. adam models a floating base; a fixed base is its joint-space block with
+the base at the identity and at rest.
+
+Plant uncertainty enters as per-link factors: link k's whole spatial inertia (mass, first moment and
+rotational inertia, i.e. mass and inertia scaled together with the centre of mass kept) is multiplied
+by `link_scale[k]`, and a point `payload` [kg] sits at the origin of the last link's frame. M and
+C qd + G are linear in each link's spatial inertia, so these are the parameters a nominal model gets
+wrong. They are array leaves: a batch of plants is one URDFArm with a leading axis on them.
+
+`armature` (n,) adds diag(armature) to M: the reflected rotor inertia J_m G^2 of a geared joint,
+which a URDF cannot express (the paper's J1, J2 enter the same way).
+"""
+
+import contextlib
+import functools
+import pathlib
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from ..plant import AbstractManipulator
+
+
+class RobotDescriptionError(ValueError):
+    """A robot description that cannot be read or does not describe a fixed-base serial arm."""
+
+
+class RigidBodyModel:
+    """A parsed URDF: adam's algorithms, the actuated joints in order and each moving link's inertia.
+
+    Hashable by identity, so that it can be a static field of an equinox module; `load_urdf` caches
+    one per (path, gravity) so that every arm built from one file shares one compiled program.
+    """
+
+    def __init__(self, path: pathlib.Path, gravity: tuple[float, float, float]):
+        try:
+            import adam.jax
+            from urdf_parser_py import urdf as urdf_parser
+        except ImportError as err:  # adam-robotics is the `arms` extra
+            raise RobotDescriptionError(
+                "robot descriptions need adam-robotics: pip install 'sfftac-jax[arms]'"
+            ) from err
+        self.path = pathlib.Path(path)
+        try:
+            text = self.path.read_text()
+        except OSError as err:
+            raise RobotDescriptionError(f"cannot read robot description {self.path}: {err.strerror}") from None
+        try:
+            robot = urdf_parser.URDF.from_xml_string(text)
+        except Exception as err:  # urdf_parser_py raises bare Exceptions and lxml errors
+            raise RobotDescriptionError(f"{self.path.name}: not a valid URDF ({_first_line(err)})") from None
+        joints = [j for j in robot.joints if j.type in ("revolute", "continuous")]
+        others = [j.name for j in robot.joints if j.type not in ("revolute", "continuous", "fixed")]
+        if others:
+            raise RobotDescriptionError(f"{self.path.name}: only revolute joints are supported, got {others}")
+        if not joints:
+            raise RobotDescriptionError(f"{self.path.name}: no revolute joint")
+        if len({j.parent for j in joints}) != len(joints):
+            raise RobotDescriptionError(f"{self.path.name}: a branching tree, not a serial arm")
+        self.joint_names = _serial_order(joints, self.path.name)
+        by_name = {j.name: j for j in joints}
+        self.n = len(self.joint_names)
+        self.effort = np.array(
+            [by_name[j].limit.effort if by_name[j].limit is not None else np.nan for j in self.joint_names]
+        )
+        self.lower = np.array([_limit(by_name[j], "lower") for j in self.joint_names])
+        self.upper = np.array([_limit(by_name[j], "upper") for j in self.joint_names])
+        # The URDF spec lets <origin> and <axis> default (identity, x axis); adam needs them written out.
+        for j in robot.joints:
+            j.origin = j.origin if j.origin is not None else urdf_parser.Pose(xyz=[0.0, 0.0, 0.0], rpy=[0.0, 0.0, 0.0])
+            j.axis = j.axis if j.axis is not None else [1.0, 0.0, 0.0]
+        for link in robot.links:
+            if link.inertial is not None and link.inertial.origin is None:
+                link.inertial.origin = urdf_parser.Pose(xyz=[0.0, 0.0, 0.0], rpy=[0.0, 0.0, 0.0])
+        self._text, self._casadi = robot.to_xml_string(), None
+        try:
+            self.kindyn = adam.jax.KinDynComputations(
+                self._text, self.joint_names, gravity=np.array([*gravity, 0.0, 0.0, 0.0])
+            )
+        except Exception as err:
+            raise RobotDescriptionError(f"{self.path.name}: adam cannot build the model ({_first_line(err)})") from None
+        algos = self.kindyn.rbdalgos
+        # adam pins arrays to the device of a reference array it makes at construction; jax 0.10 refuses
+        # that placement for traced values (under jit/vmap), so let jax place them as it does any array.
+        algos.math.factory._device = None
+        # The moving links, in joint order: node of joint i's child link.
+        self._nodes = [algos._joint_index_to_node[i] for i in range(self.n)]
+        self._base_inertias = [algos._spatial_inertias[k] for k in range(algos._node_count)]
+        self.link_names = [by_name[j].child for j in self.joint_names]
+        self.link_inertias = np.stack([np.asarray(self._base_inertias[k].array) for k in self._nodes])
+        if not np.all(np.isfinite(self.link_inertias)):
+            raise RobotDescriptionError(f"{self.path.name}: a link inertia is not finite")
+
+    @contextlib.contextmanager
+    def _inertias(self, link_scale, payload):
+        """adam reads each link's 6x6 spatial inertia from a list it builds once; for the duration of one
+        (traced) call, put the scaled ones there. Checked by tests/test_robots.py against adam's own
+        result for a URDF whose masses are written scaled."""
+        algos = self.kindyn.rbdalgos
+        cls = type(self._base_inertias[0])
+        point = jnp.zeros((6, 6)).at[:3, :3].set(jnp.eye(3))  # a point mass at the frame origin, per kg
+        saved = list(algos._spatial_inertias)
+        try:
+            for i, k in enumerate(self._nodes):
+                inertia = link_scale[i] * self._base_inertias[k].array
+                if i == self.n - 1:
+                    inertia = inertia + payload * point
+                algos._spatial_inertias[k] = cls(inertia)
+            yield self.kindyn
+        finally:
+            algos._spatial_inertias[:] = saved
+
+    def mass_matrix(self, q, link_scale, payload):
+        with self._inertias(link_scale, payload) as kd:
+            return kd.mass_matrix(jnp.eye(4), q)[6:, 6:]
+
+    def bias(self, q, qd, link_scale, payload):
+        with self._inertias(link_scale, payload) as kd:
+            return kd.bias_force(jnp.eye(4), q, jnp.zeros(6), qd)[6:]
+
+    def casadi_functions(self, link_scale, payload, armature):
+        """(M, bias) as casadi Functions of q and (q, qd), for numeric link scales, payload and armature:
+        the same URDF through adam's CasADi backend (the optimal-control bound's model of this arm)."""
+        import adam.casadi
+        import casadi as ca
+
+        if self._casadi is None:
+            self._casadi = adam.casadi.KinDynComputations(
+                self._text, self.joint_names, gravity=np.asarray(self.kindyn.g)
+            )
+        kd = self._casadi
+        algos = kd.rbdalgos
+        cls = type(algos._spatial_inertias[self._nodes[0]])
+        point = np.zeros((6, 6))
+        point[:3, :3] = np.eye(3)
+        saved = list(algos._spatial_inertias)
+        q, qd = ca.SX.sym("q", self.n), ca.SX.sym("qd", self.n)
+        try:  # the same per-link scaling as `_inertias`, with numbers
+            for i, k in enumerate(self._nodes):
+                inertia = float(link_scale[i]) * self.link_inertias[i]
+                if i == self.n - 1:
+                    inertia = inertia + float(payload) * point
+                algos._spatial_inertias[k] = cls(ca.DM(inertia))
+            M = kd.mass_matrix(ca.SX.eye(4), q)[6:, 6:] + ca.diag(ca.DM(np.asarray(armature, np.float64)))
+            b = kd.bias_force(ca.SX.eye(4), q, ca.SX.zeros(6), qd)[6:]
+        finally:
+            algos._spatial_inertias[:] = saved
+        return ca.Function("M", [q], [M]), ca.Function("bias", [q, qd], [b])
+
+    def link_frames(self, q):
+        """(n, 4, 4) world transforms of the moving links' frames."""
+        return jnp.stack([self.kindyn.forward_kinematics(name, jnp.eye(4), q) for name in self.link_names])
+
+
+def _first_line(err: Exception) -> str:
+    text = str(err).strip().splitlines()
+    return text[0] if text else type(err).__name__
+
+
+def _limit(joint, side: str) -> float:
+    if joint.type == "continuous" or joint.limit is None:
+        return -np.pi if side == "lower" else np.pi
+    return float(getattr(joint.limit, side))
+
+
+def _serial_order(joints, name: str) -> list[str]:
+    """The joint names from the root outwards; a description that is not one chain is refused."""
+    by_parent = {j.parent: j for j in joints}
+    child_links = {j.child for j in joints}
+    roots = [j for j in joints if j.parent not in child_links]
+    if len(roots) != 1:
+        raise RobotDescriptionError(f"{name}: the revolute joints do not form one serial chain")
+    order, joint = [], roots[0]
+    while joint is not None:
+        order.append(joint.name)
+        joint = by_parent.get(joint.child)
+    if len(order) != len(joints):
+        raise RobotDescriptionError(
+            f"{name}: the revolute joints do not form one serial chain (fixed joints between them are not supported)"
+        )
+    return order
+
+
+@functools.cache
+def load_urdf(path: str, gravity: tuple[float, float, float]) -> RigidBodyModel:
+    return RigidBodyModel(pathlib.Path(path), gravity)
+
+
+class URDFArm(AbstractManipulator):
+    """An n-joint arm from a URDF (see the module docstring for the parameters)."""
+
+    model: RigidBodyModel = eqx.field(static=True)
+    link_scale: Float[Array, " n"]
+    payload: Float[Array, ""]
+    armature: Float[Array, " n"]
+
+    def mass_matrix(self, q):
+        return self.model.mass_matrix(q, self.link_scale, self.payload) + jnp.diag(self.armature)
+
+    def bias(self, q, qd):
+        return self.model.bias(q, qd, self.link_scale, self.payload)
+
+    def gravity(self, q):
+        return self.bias(q, jnp.zeros_like(q))
+
+    def coriolis(self, q, qd):
+        # C from the Christoffel symbols of M (autodiff): C_ij = sum_k c_ijk qd_k with
+        # c_ijk = (dM_ij/dq_k + dM_ik/dq_j - dM_jk/dq_i) / 2, the choice that makes Mdot - 2C skew.
+        dM = jax.jacfwd(self.mass_matrix)(q)  # dM[i, j, k] = dM_ij / dq_k
+        christoffel = 0.5 * (dM + jnp.swapaxes(dM, 1, 2) - jnp.transpose(dM, (2, 1, 0)))
+        return jnp.einsum("ijk,k->ij", christoffel, qd)
+
+    def potential_energy(self, q):
+        """P(q) = -sum_k m_k g . c_k(q) with g the model's gravity vector, for the energy and gravity checks."""
+        frames = self.model.link_frames(q)
+        inertias = self.model.link_inertias
+        masses = inertias[:, 0, 0] * self.link_scale
+        # adam's spatial inertia is [[m I, m S(c)^T], [m S(c), ...]]: the first moment m c sits in its
+        # lower-left block B = m S(c), as (B[2, 1], B[0, 2], B[1, 0]).
+        first_moment = jnp.stack([inertias[:, 5, 1], inertias[:, 3, 2], inertias[:, 4, 0]], axis=1)
+        first_moment = first_moment * self.link_scale[:, None]
+        centres = frames[:, :3, :3] @ first_moment[..., None]  # world-frame first moments about each origin
+        positions = masses[:, None] * frames[:, :3, 3] + centres[..., 0]
+        positions = positions.at[-1].add(self.payload * frames[-1, :3, 3])
+        g = self.model.kindyn.g[:3]
+        return -jnp.sum(positions @ g)
