@@ -9,6 +9,7 @@ through the diffrax solve (`tuning.objective`) and updates an unconstrained thet
 (`tuning.certificate`). Every `--eval-every` iterations the iterate is scored on a held-out set
 with its own seed, on the nominal plant and on held-out plants, with the ACCURATE solve over 10 s;
 DIR/gains.json always holds the best gains so far on that held-out cost, with their certificate.
+`--robot puma560` (or a URDF) tunes on that n-joint arm instead of the paper's (docs/robots.md).
 
 Writes in DIR (atomically, through sfftac_jax.io): gains.json, history.csv, report.json,
 tuning_cost.png, tuning_tracking.png, tuning_settling.png and checkpoint.pkl. docs/tuning.md
