@@ -72,7 +72,7 @@ def simulated(tmp_path_factory):
 def test_simulate_writes_the_trajectory_and_summary(simulated):
     code, out = simulated
     assert code == 0
-    assert [p.name for p in files_under(out)] == ["summary.json", "trajectory.npz"]
+    assert [p.name for p in files_under(out)] == ["summary.json", "trajectory.npz", "trajectory.png"]
 
     with np.load(out / "trajectory.npz") as data:
         assert sorted(data.files) == sorted(["t", "q", "qd", "q_ref", "u", "v", "z1", "z2", "eta", "theta_hat"])

@@ -273,10 +273,10 @@ def test_interrupt_leaves_best_gains_and_a_resumable_checkpoint(tmp_path, monkey
     out = tmp_path / "interrupted"
     real_batch = optimize_gains.training_batch
 
-    def interrupt_at_2(seed, k, n, spread):
+    def interrupt_at_2(seed, k, *rest):
         if k == 2:
             raise KeyboardInterrupt
-        return real_batch(seed, k, n, spread)
+        return real_batch(seed, k, *rest)
 
     monkeypatch.setattr(optimize_gains, "training_batch", interrupt_at_2)
     assert optimize_gains.main(QUICK + ["--out", str(out)]) == 130

@@ -28,7 +28,7 @@ from ..controllers import NSFTSMC, SFFTAC
 from ..disturbance import JointDisturbance, PaperDisturbance
 from ..gains import NSFTSMCParams, SFFTACGains
 from ..initial_states import Q_RANGE, QD_RANGE, sample_initial_states
-from ..plant import AbstractManipulator, paper_nominal_arm, paper_true_arm
+from ..plant import AbstractManipulator, TwoLinkArm, paper_nominal_arm, paper_true_arm
 from ..reference import ExponentialReference, PaperReference
 from .urdf_arm import RobotDescriptionError, URDFArm, load_urdf
 
@@ -58,7 +58,8 @@ class Robot:
 
     @property
     def is_paper_arm(self) -> bool:
-        return self.name == "two-link"
+        """The paper's two-link arm in closed form (a URDF of any name is not)."""
+        return isinstance(self.true_arm, TwoLinkArm)
 
     def actuator_limit(self, gains: SFFTACGains):
         """The saturation level: the robot's per-joint limits, or the gains' u_max for the paper's arm."""

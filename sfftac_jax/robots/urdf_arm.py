@@ -67,9 +67,7 @@ class RigidBodyModel:
         self.joint_names = _serial_order(joints, self.path.name)
         by_name = {j.name: j for j in joints}
         self.n = len(self.joint_names)
-        self.effort = np.array(
-            [by_name[j].limit.effort if by_name[j].limit is not None else np.nan for j in self.joint_names]
-        )
+        self.effort = np.array([_effort(by_name[j]) for j in self.joint_names], np.float64)
         self.lower = np.array([_limit(by_name[j], "lower") for j in self.joint_names])
         self.upper = np.array([_limit(by_name[j], "upper") for j in self.joint_names])
         # The URDF spec lets <origin> and <axis> default (identity, x axis); adam needs them written out.
@@ -101,8 +99,8 @@ class RigidBodyModel:
     @contextlib.contextmanager
     def _inertias(self, link_scale, payload):
         """adam reads each link's 6x6 spatial inertia from a list it builds once; for the duration of one
-        (traced) call, put the scaled ones there. Checked by tests/test_robots.py against adam's own
-        result for a URDF whose masses are written scaled."""
+        (traced) call, put the scaled ones there. Checked by tests/test_robots.py against the closed-form
+        two-link arm with the scaled masses and the payload."""
         algos = self.kindyn.rbdalgos
         cls = type(self._base_inertias[0])
         point = jnp.zeros((6, 6)).at[:3, :3].set(jnp.eye(3))  # a point mass at the frame origin, per kg
@@ -128,8 +126,14 @@ class RigidBodyModel:
     def casadi_functions(self, link_scale, payload, armature):
         """(M, bias) as casadi Functions of q and (q, qd), for numeric link scales, payload and armature:
         the same URDF through adam's CasADi backend (the optimal-control bound's model of this arm)."""
-        import adam.casadi
-        import casadi as ca
+        try:
+            import adam.casadi
+            import casadi as ca
+        except ImportError as err:  # adam.casadi imports liecasadi, which the `bound` extra brings
+            raise RobotDescriptionError(
+                f"the bound on {self.path.name} needs adam's CasADi backend ({err.name} is missing): "
+                "pip install 'sfftac-jax[arms,bound]'"
+            ) from None
 
         if self._casadi is None:
             self._casadi = adam.casadi.KinDynComputations(
@@ -165,9 +169,17 @@ def _first_line(err: Exception) -> str:
 
 
 def _limit(joint, side: str) -> float:
-    if joint.type == "continuous" or joint.limit is None:
+    """A joint's lower or upper limit [rad]; +-pi where the description gives none (continuous joints)."""
+    value = None if joint.type == "continuous" or joint.limit is None else getattr(joint.limit, side)
+    if value is None:
         return -np.pi if side == "lower" else np.pi
-    return float(getattr(joint.limit, side))
+    return float(value)
+
+
+def _effort(joint) -> float:
+    """A joint's torque limit [N m]; NaN where the description gives none."""
+    value = None if joint.limit is None else joint.limit.effort
+    return np.nan if value is None else float(value)
 
 
 def _serial_order(joints, name: str) -> list[str]:
