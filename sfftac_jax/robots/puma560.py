@@ -7,9 +7,9 @@ link masses, centres of mass, inertias about the centre of mass, rotor inertias 
 (armature J_m G^2), joint limits (Wang & Chen 1991). m1 is 0 there (Armstrong found no value; link 1
 only rotates about its own axis, so only its I_yy matters). Friction is left out.
 
-The torque limits are not part of that model: U_MAX is this project's documented default, about twice
-the largest gravity torque of each joint over its range (joints 1-3) and 20 N m for the wrist (the
-measured gravity-torque maxima are printed by `python -m sfftac_jax.robots.puma560 --check`).
+The torque limits are not part of that model: U_MAX is this project's documented default, round numbers
+of the order of the arm's drives, above the largest gravity torques over the joint ranges (46 N m at
+joint 2, 8.8 N m at joint 3, below 0.03 N m at the wrist; measured on 20 000 poses, docs/robots.md).
 
 `python -m sfftac_jax.robots.puma560 > sfftac_jax/robots/data/puma560.urdf` rewrites the shipped file.
 """
