@@ -123,7 +123,7 @@ def casadi_model(plant: AbstractManipulator, robot=None) -> CasadiModel:
     if robot is None:
         raise TypeError("an arm from a robot description needs its robot (reference, disturbance)")
     p = plant_parameters(plant)
-    key = (robot.name, tuple(p["link_scale"]), p["payload"], tuple(p["armature"]))
+    key = (str(plant.model.path), tuple(p["link_scale"]), p["payload"], tuple(p["armature"]))
     _MODELS[key] = (plant, robot)
     return CasadiModel(key, robot.n, robot.name)
 
