@@ -96,16 +96,10 @@ def statistics(metrics: dict, weights: CostWeights, t1: float = HELDOUT_T1) -> d
     }
 
 
-def cases(robot: str = "two-link") -> np.ndarray:
-    """The robot's simulate cases 1 and 2 (two-link: the paper's), rows [q, qd]."""
-    table = get_robot(robot).cases
-    return np.asarray([table[c] for c in sorted(table)], dtype=np.float64)
-
-
 def with_paper_cases(x0s: np.ndarray, robot: str = "two-link") -> np.ndarray:
     """The held-out rows followed by the cases 1 and 2 (two-link: the paper's): one compiled evaluation
     serves both the held-out statistics and the before/after tracking-error figure."""
-    return np.concatenate([x0s, cases(robot)])
+    return np.concatenate([x0s, get_robot(robot).case_states()])
 
 
 def split_paper_cases(metrics: dict, robot: str = "two-link") -> tuple[dict, dict]:

@@ -90,9 +90,8 @@ def initial_states(args, robot) -> tuple[np.ndarray, dict]:
         ranges = ({"q_range": [-math.pi, math.pi]} if robot.is_paper_arm
                   else {"q_range": [np.asarray(v).tolist() for v in robot.q_range]})
         return x0s, {"source": "uniform", "seed": args.seed, **ranges, "qd_range": list(robot.qd_range)}
-    cases = sorted(robot.cases)
     name = "paper cases" if robot.is_paper_arm else f"{robot.name} cases"
-    return np.array([robot.cases[c] for c in cases]), {"source": name, "cases": cases}
+    return robot.case_states(), {"source": name, "cases": sorted(robot.cases)}
 
 
 def check_args(args) -> None:

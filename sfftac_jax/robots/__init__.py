@@ -89,6 +89,10 @@ class Robot:
             n=self.n,
         )
 
+    def case_states(self) -> np.ndarray:
+        """The simulate cases in order of their number, as rows [q, qd] (two-link: the paper's cases 1, 2)."""
+        return np.asarray([self.cases[c] for c in sorted(self.cases)], dtype=np.float64)
+
     def sample_states(self, key, n: int) -> np.ndarray:
         """n rows [q, qd] of the Monte-Carlo default distribution: q(0) uniform in q_range, qd(0) in qd_range."""
         if self.is_paper_arm:  # scalar ranges, so that the two-link draws stay those of every earlier run

@@ -90,30 +90,41 @@ class RigidBodyModel:
         algos.math.factory._device = None
         # The moving links, in joint order: node of joint i's child link.
         self._nodes = [algos._joint_index_to_node[i] for i in range(self.n)]
-        self._base_inertias = [algos._spatial_inertias[k] for k in range(algos._node_count)]
+        self._inertia_type = type(algos._spatial_inertias[self._nodes[0]])  # adam's array wrapper
         self.link_names = [by_name[j].child for j in self.joint_names]
-        self.link_inertias = np.stack([np.asarray(self._base_inertias[k].array) for k in self._nodes])
+        self.link_inertias = np.stack([np.asarray(algos._spatial_inertias[k].array) for k in self._nodes])
         if not np.all(np.isfinite(self.link_inertias)):
             raise RobotDescriptionError(f"{self.path.name}: a link inertia is not finite")
 
+    def scaled_inertias(self, link_scale, payload) -> list:
+        """The moving links' 6x6 spatial inertias of the plant (link_scale, payload), in joint order:
+        link i's times link_scale[i], plus a point mass `payload` at the last link's frame origin. Works
+        on jnp (traced) and NumPy values alike."""
+        point = np.zeros((6, 6))
+        point[:3, :3] = np.eye(3)  # a point mass at the frame origin, per kg
+        out = [link_scale[i] * self.link_inertias[i] for i in range(self.n)]
+        out[-1] = out[-1] + payload * point
+        return out
+
     @contextlib.contextmanager
-    def _inertias(self, link_scale, payload):
+    def _swapped(self, algos, inertias, wrap):
         """adam reads each link's 6x6 spatial inertia from a list it builds once; for the duration of one
-        (traced) call, put the scaled ones there. Checked by tests/test_robots.py against the closed-form
+        (traced) call, put the plant's there. Checked by tests/test_robots.py against the closed-form
         two-link arm with the scaled masses and the payload."""
-        algos = self.kindyn.rbdalgos
-        cls = type(self._base_inertias[0])
-        point = jnp.zeros((6, 6)).at[:3, :3].set(jnp.eye(3))  # a point mass at the frame origin, per kg
         saved = list(algos._spatial_inertias)
         try:
-            for i, k in enumerate(self._nodes):
-                inertia = link_scale[i] * self._base_inertias[k].array
-                if i == self.n - 1:
-                    inertia = inertia + payload * point
-                algos._spatial_inertias[k] = cls(inertia)
-            yield self.kindyn
+            for k, inertia in zip(self._nodes, inertias, strict=True):
+                algos._spatial_inertias[k] = wrap(inertia)
+            yield
         finally:
             algos._spatial_inertias[:] = saved
+
+    @contextlib.contextmanager
+    def _inertias(self, link_scale, payload):
+        """adam's JAX model with the plant's inertias in place (see `_swapped`)."""
+        inertias = self.scaled_inertias(link_scale, payload)
+        with self._swapped(self.kindyn.rbdalgos, inertias, lambda a: self._inertia_type(jnp.asarray(a))):
+            yield self.kindyn
 
     def mass_matrix(self, q, link_scale, payload):
         with self._inertias(link_scale, payload) as kd:
@@ -142,20 +153,11 @@ class RigidBodyModel:
         kd = self._casadi
         algos = kd.rbdalgos
         cls = type(algos._spatial_inertias[self._nodes[0]])
-        point = np.zeros((6, 6))
-        point[:3, :3] = np.eye(3)
-        saved = list(algos._spatial_inertias)
         q, qd = ca.SX.sym("q", self.n), ca.SX.sym("qd", self.n)
-        try:  # the same per-link scaling as `_inertias`, with numbers
-            for i, k in enumerate(self._nodes):
-                inertia = float(link_scale[i]) * self.link_inertias[i]
-                if i == self.n - 1:
-                    inertia = inertia + float(payload) * point
-                algos._spatial_inertias[k] = cls(ca.DM(inertia))
+        inertias = self.scaled_inertias(np.asarray(link_scale, np.float64), float(payload))
+        with self._swapped(algos, inertias, lambda a: cls(ca.DM(a))):
             M = kd.mass_matrix(ca.SX.eye(4), q)[6:, 6:] + ca.diag(ca.DM(np.asarray(armature, np.float64)))
             b = kd.bias_force(ca.SX.eye(4), q, ca.SX.zeros(6), qd)[6:]
-        finally:
-            algos._spatial_inertias[:] = saved
         return ca.Function("M", [q], [M]), ca.Function("bias", [q, qd], [b])
 
     def link_frames(self, q):
