@@ -3,9 +3,10 @@
     python -m benchmarks.robots [--robots two-link,puma560] [--batch 8,32,128,512] [--rollouts 16]
                                 [--repeats 3] [--out FILE.json]
 
-Per robot: the vector field (SFFTAC, paper gains, true and nominal model) vmapped over each --batch of
-states, timed over 50 chained evaluations inside one jit (us per state-evaluation), and its parts (M,
-C qd + G, one solve with M) at the largest batch; then --rollouts Monte-Carlo rollouts of 10 s
+Per robot: the vector field (SFFTAC and NSFTSMC, paper gains, true and nominal model) vmapped over each
+--batch of states, timed over 50 chained evaluations inside one jit (us per state-evaluation), and its
+parts (M, C qd + G, M and one solve with it, M and its smallest eigenvalue; for an arm from a URDF also
+M and C qd + G by adam's JAX backend, the baseline of robots/casadi_jax.py) at the largest batch; then --rollouts Monte-Carlo rollouts of 10 s
 (`montecarlo.run_rollouts`, ACCURATE, every core) for both controllers: compile and run seconds,
 rollouts per second, and the accepted steps of one rollout. Writes the table and
 benchmarks/results/robots.json.
@@ -50,19 +51,28 @@ def per_state_us(fn, xs, repeats: int) -> float:
 
 def vector_field_rows(name: str, batches: list[int], repeats: int) -> list[dict]:
     robot = get_robot(name)
-    loop, arm, n = robot.closed_loop("sfftac"), robot.true_arm, robot.n
+    arm, n = robot.true_arm, robot.n
     rows = []
-    for b in batches:
-        x = jax.vmap(initial_state)(jnp.asarray(robot.sample_states(jax.random.PRNGKey(0), b)))
-        rows.append({"robot": name, "part": "vector field", "batch": b,
-                     "us_per_state": per_state_us(lambda t, xx: loop.vector_field(t, xx), x, repeats)})
+    for controller in ("sfftac", "nsftsmc"):
+        loop = robot.closed_loop(controller)
+        for b in batches:
+            x = jax.vmap(initial_state)(jnp.asarray(robot.sample_states(jax.random.PRNGKey(0), b)))
+            rows.append({"robot": name, "part": f"vector field, {controller}", "batch": b,
+                         "us_per_state": per_state_us(lambda t, xx, loop=loop: loop.vector_field(t, xx), x, repeats)})
     b = batches[-1]
     x = jax.vmap(initial_state)(jnp.asarray(robot.sample_states(jax.random.PRNGKey(0), b)))
     parts = {
         "M(q)": lambda t, xx: jnp.zeros_like(xx).at[:n].set(jnp.sum(arm.mass_matrix(xx[:n]), axis=1)),
         "C qd + G": lambda t, xx: jnp.zeros_like(xx).at[:n].set(arm.bias(xx[:n], xx[n: 2 * n])),
         "M solve": lambda t, xx: jnp.zeros_like(xx).at[:n].set(arm.solve_mass(arm.mass_matrix(xx[:n]), xx[n: 2 * n])),
+        "lambda_min(M)": lambda t, xx: jnp.zeros_like(xx).at[0].set(arm.min_mass_eigenvalue(arm.mass_matrix(xx[:n]))),
     }
+    if hasattr(arm, "model"):  # an arm from a URDF: the same M and C qd + G by adam's JAX backend, the baseline
+        model, s, p = arm.model, arm.link_scale, arm.payload
+        parts["M(q), adam.jax"] = lambda t, xx: jnp.zeros_like(xx).at[:n].set(
+            jnp.sum(model.adam_mass_matrix(xx[:n], s, p), axis=1))
+        parts["C qd + G, adam.jax"] = lambda t, xx: jnp.zeros_like(xx).at[:n].set(
+            model.adam_bias(xx[:n], xx[n: 2 * n], s, p))
     for part, fn in parts.items():
         rows.append({"robot": name, "part": part, "batch": b, "us_per_state": per_state_us(fn, x, repeats)})
     return rows

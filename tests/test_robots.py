@@ -119,6 +119,31 @@ def test_puma_mdot_minus_2c_skew_and_c_from_library_bias(puma):
         np.testing.assert_allclose(C @ qd + G, b, atol=1e-11)
 
 
+def test_casadi_expressions_in_jax_equal_adams_jax_backend(puma):
+    """The simulator's M and C qd + G (adam's algorithms through its CasADi backend, replayed in JAX) equal
+    adam's JAX backend on the same URDF, for random plants, and so do their forward-mode derivatives."""
+    model = puma.true_arm.model
+    qs, qds = random_states(16, key=7, dof=6)
+    scales = np.asarray(jax.random.uniform(jax.random.PRNGKey(8), (16, 6), minval=0.6, maxval=1.4))
+    payloads = np.linspace(0.0, 2.0, 16)
+
+    @jax.jit
+    @jax.vmap
+    def both(q, qd, s, p):
+        fast = (model.mass_matrix(q, s, p), model.bias(q, qd, s, p))
+        ref = (model.adam_mass_matrix(q, s, p), model.adam_bias(q, qd, s, p))
+        # derivatives along qd (for q) and along the link scales, as the tuner's forward mode takes them
+        d_fast = jax.jvp(lambda q, s: model.bias(q, qd, s, p) + model.mass_matrix(q, s, p) @ qd, (q, s), (qd, s))[1]
+        d_ref = jax.jvp(lambda q, s: model.adam_bias(q, qd, s, p) + model.adam_mass_matrix(q, s, p) @ qd, (q, s),
+                        (qd, s))[1]
+        return fast, ref, d_fast, d_ref
+
+    (M, b), (M_ref, b_ref), d, d_ref = both(qs, qds, scales, payloads)
+    np.testing.assert_allclose(M, M_ref, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(b, b_ref, rtol=0, atol=1e-12 * (1 + np.abs(b_ref).max()))
+    np.testing.assert_allclose(d, d_ref, rtol=0, atol=1e-11 * (1 + np.abs(d_ref).max()))
+
+
 def test_puma_gravity_is_finite_difference_of_potential(puma):
     arm = puma.true_arm
     qs, _ = random_states(6, key=3, dof=6)

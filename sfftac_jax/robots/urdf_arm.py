@@ -1,9 +1,13 @@
 """A fixed-base serial arm whose M(q) and C(q, qd) qd + G(q) come from its URDF through adam-robotics.
 
 adam (github.com/ami-iit/adam) implements the composite-rigid-body algorithm (M) and the recursive
-Newton-Euler algorithm (C qd + G) on a parsed URDF in jax.numpy, so both are jit-, vmap- and
-autodiff-able in float64. adam models a floating base; a fixed base is its joint-space block with
-the base at the identity and at rest.
+Newton-Euler algorithm (C qd + G) on a parsed URDF, with the same code for several array backends.
+adam models a floating base; a fixed base is its joint-space block with the base at the identity
+and at rest. The simulation runs adam's algorithms once through its CasADi backend, on symbols for
+q, qd and the plant parameters, and evaluates the resulting scalar expressions in JAX
+(`casadi_jax.sx_function`: jit-, vmap- and autodiff-able, float64, 3.5x faster than adam's JAX
+backend on a CPU). adam's JAX backend on the same URDF is kept as the independent check
+(`RigidBodyModel.adam_mass_matrix`, `adam_bias`; tests/test_robots.py).
 
 Plant uncertainty enters as per-link factors: link k's whole spatial inertia (mass, first moment and
 rotational inertia, i.e. mass and inertia scaled together with the centre of mass kept) is multiplied
@@ -41,12 +45,14 @@ class RigidBodyModel:
 
     def __init__(self, path: pathlib.Path, gravity: tuple[float, float, float]):
         try:
+            import adam.casadi
             import adam.jax
             from urdf_parser_py import urdf as urdf_parser
-        except ImportError as err:  # adam-robotics is the `arms` extra
+        except ImportError as err:  # adam-robotics, casadi and liecasadi are the `arms` extra
             raise RobotDescriptionError(
-                "robot descriptions need adam-robotics: pip install 'sfftac-jax[arms]'"
-            ) from err
+                f"robot descriptions need adam-robotics with its CasADi backend ({err.name} is missing): "
+                "pip install 'sfftac-jax[arms]'"
+            ) from None
         self.path = pathlib.Path(path)
         try:
             text = self.path.read_text()
@@ -77,11 +83,12 @@ class RigidBodyModel:
         for link in robot.links:
             if link.inertial is not None and link.inertial.origin is None:
                 link.inertial.origin = urdf_parser.Pose(xyz=[0.0, 0.0, 0.0], rpy=[0.0, 0.0, 0.0])
-        self._text, self._casadi = robot.to_xml_string(), None
+        self._text = robot.to_xml_string()
         try:
             self.kindyn = adam.jax.KinDynComputations(
                 self._text, self.joint_names, gravity=np.array([*gravity, 0.0, 0.0, 0.0])
             )
+            self._casadi = adam.casadi.KinDynComputations(self._text, self.joint_names, gravity=np.asarray(self.kindyn.g))
         except Exception as err:
             raise RobotDescriptionError(f"{self.path.name}: adam cannot build the model ({_first_line(err)})") from None
         algos = self.kindyn.rbdalgos
@@ -95,15 +102,33 @@ class RigidBodyModel:
         self.link_inertias = np.stack([np.asarray(algos._spatial_inertias[k].array) for k in self._nodes])
         if not np.all(np.isfinite(self.link_inertias)):
             raise RobotDescriptionError(f"{self.path.name}: a link inertia is not finite")
+        self._mass_matrix, self._bias = self._symbolic_dynamics()
 
-    def scaled_inertias(self, link_scale, payload) -> list:
+    def _symbolic_dynamics(self):
+        """JAX functions M(q, link_scale, payload) (without armature) and C qd + G(q, qd, link_scale,
+        payload): adam's algorithms through its CasADi backend on symbols (see the module docstring)."""
+        import casadi as ca
+
+        from .casadi_jax import sx_function
+
+        q, qd = ca.SX.sym("q", self.n), ca.SX.sym("qd", self.n)
+        link_scale, payload = ca.SX.sym("link_scale", self.n), ca.SX.sym("payload")
+        kd = self._casadi
+        cls = type(kd.rbdalgos._spatial_inertias[self._nodes[0]])
+        inertias = self.scaled_inertias(link_scale, payload, const=ca.DM)
+        with self._swapped(kd.rbdalgos, inertias, cls):
+            M = kd.mass_matrix(ca.SX.eye(4), q)[6:, 6:]
+            b = kd.bias_force(ca.SX.eye(4), q, ca.SX.zeros(6), qd)[6:]
+        return sx_function([q, link_scale, payload], M), sx_function([q, qd, link_scale, payload], b)
+
+    def scaled_inertias(self, link_scale, payload, const=np.asarray) -> list:
         """The moving links' 6x6 spatial inertias of the plant (link_scale, payload), in joint order:
         link i's times link_scale[i], plus a point mass `payload` at the last link's frame origin. Works
-        on jnp (traced) and NumPy values alike."""
+        on jnp (traced), NumPy and CasADi values alike (`const` wraps the constant matrices)."""
         point = np.zeros((6, 6))
         point[:3, :3] = np.eye(3)  # a point mass at the frame origin, per kg
-        out = [link_scale[i] * self.link_inertias[i] for i in range(self.n)]
-        out[-1] = out[-1] + payload * point
+        out = [link_scale[i] * const(self.link_inertias[i]) for i in range(self.n)]
+        out[-1] = out[-1] + payload * const(point)
         return out
 
     @contextlib.contextmanager
@@ -127,29 +152,28 @@ class RigidBodyModel:
             yield self.kindyn
 
     def mass_matrix(self, q, link_scale, payload):
+        """M(q) of the links (without armature), from the CasADi expressions evaluated in JAX."""
+        return self._mass_matrix(q, link_scale, payload)
+
+    def bias(self, q, qd, link_scale, payload):
+        """C(q, qd) qd + G(q), from the CasADi expressions evaluated in JAX."""
+        return self._bias(q, qd, link_scale, payload)
+
+    def adam_mass_matrix(self, q, link_scale, payload):
+        """M(q) of the links by adam's JAX backend: the check on `mass_matrix`."""
         with self._inertias(link_scale, payload) as kd:
             return kd.mass_matrix(jnp.eye(4), q)[6:, 6:]
 
-    def bias(self, q, qd, link_scale, payload):
+    def adam_bias(self, q, qd, link_scale, payload):
+        """C(q, qd) qd + G(q) by adam's JAX backend: the check on `bias`."""
         with self._inertias(link_scale, payload) as kd:
             return kd.bias_force(jnp.eye(4), q, jnp.zeros(6), qd)[6:]
 
     def casadi_functions(self, link_scale, payload, armature):
         """(M, bias) as casadi Functions of q and (q, qd), for numeric link scales, payload and armature:
         the same URDF through adam's CasADi backend (the optimal-control bound's model of this arm)."""
-        try:
-            import adam.casadi
-            import casadi as ca
-        except ImportError as err:  # adam.casadi imports liecasadi, which the `bound` extra brings
-            raise RobotDescriptionError(
-                f"the bound on {self.path.name} needs adam's CasADi backend ({err.name} is missing): "
-                "pip install 'sfftac-jax[arms,bound]'"
-            ) from None
+        import casadi as ca
 
-        if self._casadi is None:
-            self._casadi = adam.casadi.KinDynComputations(
-                self._text, self.joint_names, gravity=np.asarray(self.kindyn.g)
-            )
         kd = self._casadi
         algos = kd.rbdalgos
         cls = type(algos._spatial_inertias[self._nodes[0]])
