@@ -6,10 +6,10 @@
 Per robot: the vector field (SFFTAC and NSFTSMC, paper gains, true and nominal model) vmapped over each
 --batch of states, timed over 50 chained evaluations inside one jit (us per state-evaluation), and its
 parts (M, C qd + G, M and one solve with it, M and its smallest eigenvalue; for an arm from a URDF also
-M and C qd + G by adam's JAX backend, the baseline of robots/casadi_jax.py) at the largest batch; then --rollouts Monte-Carlo rollouts of 10 s
-(`montecarlo.run_rollouts`, ACCURATE, every core) for both controllers: compile and run seconds,
-rollouts per second, and the accepted steps of one rollout. Writes the table and
-benchmarks/results/robots.json.
+M and C qd + G by adam's JAX backend, the baseline of robots/casadi_jax.py) at the largest batch; then
+--rollouts Monte-Carlo rollouts of 10 s (`montecarlo.run_rollouts`, ACCURATE, every core) for both
+controllers: compile and run seconds, rollouts per second, and the accepted steps of one rollout.
+Writes the table and benchmarks/results/robots.json.
 """
 
 import argparse

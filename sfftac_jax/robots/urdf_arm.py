@@ -88,7 +88,9 @@ class RigidBodyModel:
             self.kindyn = adam.jax.KinDynComputations(
                 self._text, self.joint_names, gravity=np.array([*gravity, 0.0, 0.0, 0.0])
             )
-            self._casadi = adam.casadi.KinDynComputations(self._text, self.joint_names, gravity=np.asarray(self.kindyn.g))
+            self._casadi = adam.casadi.KinDynComputations(
+                self._text, self.joint_names, gravity=np.asarray(self.kindyn.g)
+            )
         except Exception as err:
             raise RobotDescriptionError(f"{self.path.name}: adam cannot build the model ({_first_line(err)})") from None
         algos = self.kindyn.rbdalgos
