@@ -5,23 +5,25 @@
 
 Per robot: the vector field (SFFTAC and NSFTSMC, paper gains, true and nominal model) vmapped over each
 --batch of states, timed over 50 chained evaluations inside one jit (us per state-evaluation), and its
-parts (M, C qd + G, M and one solve with it, M and its smallest eigenvalue; for an arm from a URDF also
-M and C qd + G by adam's JAX backend, the baseline of robots/casadi_jax.py) at the largest batch; then
+parts (M, C qd + G, M and one solve with it, M and its smallest eigenvalue) at the largest batch; then
 --rollouts Monte-Carlo rollouts of 10 s (`montecarlo.run_rollouts`, ACCURATE, every core) for both
-controllers: compile and run seconds, rollouts per second, and the accepted steps of one rollout.
+controllers: compile and run seconds, rollouts per second, and the accepted steps of one rollout. For
+an arm from a URDF the vector fields, M, C qd + G and the rollouts are also timed with adam's JAX
+backend (suffix ", adam.jax"), the baseline of robots/casadi_jax.py.
 Writes the table and benchmarks/results/robots.json.
 """
 
 import argparse
 import time
 
+import equinox as eqx  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from sfftac_jax.closed_loop import initial_state  # noqa: E402
 from sfftac_jax.montecarlo import run_rollouts  # noqa: E402
-from sfftac_jax.robots import get_robot  # noqa: E402
+from sfftac_jax.robots import URDFArm, get_robot  # noqa: E402
 from sfftac_jax.simulate import ACCURATE, simulate  # noqa: E402
 
 from .common import add_common_args, check_out, int_list, save, table  # noqa: I001  (sets the cores first)
@@ -49,16 +51,39 @@ def per_state_us(fn, xs, repeats: int) -> float:
     return best / CHAIN / xs.shape[0] * 1e6
 
 
+class AdamURDFArm(URDFArm):
+    """The same arm with M and C qd + G by adam's JAX backend: the baseline of robots/casadi_jax.py."""
+
+    def mass_matrix(self, q):
+        return self.model.adam_mass_matrix(q, self.link_scale, self.payload) + jnp.diag(self.armature)
+
+    def bias(self, q, qd):
+        return self.model.adam_bias(q, qd, self.link_scale, self.payload)
+
+
+def loops(robot, controller: str) -> dict:
+    """{dynamics: closed loop}: the robot's own and, for an arm from a URDF, the adam.jax baseline."""
+    loop = robot.closed_loop(controller)
+    out = {"": loop}
+    if isinstance(robot.true_arm, URDFArm):
+        def to_adam(arm):
+            return AdamURDFArm(model=arm.model, link_scale=arm.link_scale, payload=arm.payload, armature=arm.armature)
+
+        base = eqx.tree_at(lambda lp: lp.plant, loop, to_adam(loop.plant))
+        out[", adam.jax"] = eqx.tree_at(lambda lp: lp.controller.nominal, base, to_adam(loop.controller.nominal))
+    return out
+
+
 def vector_field_rows(name: str, batches: list[int], repeats: int) -> list[dict]:
     robot = get_robot(name)
     arm, n = robot.true_arm, robot.n
     rows = []
     for controller in ("sfftac", "nsftsmc"):
-        loop = robot.closed_loop(controller)
-        for b in batches:
-            x = jax.vmap(initial_state)(jnp.asarray(robot.sample_states(jax.random.PRNGKey(0), b)))
-            rows.append({"robot": name, "part": f"vector field, {controller}", "batch": b,
-                         "us_per_state": per_state_us(lambda t, xx, loop=loop: loop.vector_field(t, xx), x, repeats)})
+        for suffix, loop in loops(robot, controller).items():
+            for b in batches:
+                x = jax.vmap(initial_state)(jnp.asarray(robot.sample_states(jax.random.PRNGKey(0), b)))
+                rows.append({"robot": name, "part": f"vector field, {controller}{suffix}", "batch": b,
+                             "us_per_state": per_state_us(loop.vector_field, x, repeats)})
     b = batches[-1]
     x = jax.vmap(initial_state)(jnp.asarray(robot.sample_states(jax.random.PRNGKey(0), b)))
     parts = {
@@ -83,13 +108,13 @@ def rollout_rows(name: str, n_rollouts: int) -> list[dict]:
     x0s = robot.sample_states(jax.random.PRNGKey(0), n_rollouts)
     rows = []
     for controller in ("sfftac", "nsftsmc"):
-        loop = robot.closed_loop(controller)
-        run = run_rollouts(loop, x0s, 10.0, solver=ACCURATE, progress=False)
-        one = simulate(loop, jnp.asarray(x0s[0]), 10.0)
-        rows.append({"robot": name, "controller": controller, "rollouts": n_rollouts, "compile_s": run.compile_s,
-                     "run_s": run.run_s, "rollouts_per_s": run.rollouts_per_s, "lanes": run.lanes,
-                     "steps_state0": int(one.num_steps),
-                     "settled": int(np.isfinite(run.metrics["settle_time"]).sum())})
+        for suffix, loop in loops(robot, controller).items():
+            run = run_rollouts(loop, x0s, 10.0, solver=ACCURATE, progress=False)
+            one = simulate(loop, jnp.asarray(x0s[0]), 10.0)
+            rows.append({"robot": name, "controller": controller + suffix, "rollouts": n_rollouts,
+                         "compile_s": run.compile_s, "run_s": run.run_s, "rollouts_per_s": run.rollouts_per_s,
+                         "lanes": run.lanes, "steps_state0": int(one.num_steps),
+                         "settled": int(np.isfinite(run.metrics["settle_time"]).sum())})
     return rows
 
 

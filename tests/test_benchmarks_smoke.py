@@ -229,6 +229,7 @@ def test_robots_benchmark(tmp_path):
     rc, data = run(robots, tmp_path, "--robots", "puma560", "--batch", "2", "--rollouts", 0, "--repeats", 1)
     assert rc == 0
     parts = {r["part"] for r in data["results"]["vector_field"]}
-    assert parts == {"vector field, sfftac", "vector field, nsftsmc", "M(q)", "C qd + G", "M solve", "lambda_min(M)",
+    assert parts == {"vector field, sfftac", "vector field, nsftsmc", "vector field, sfftac, adam.jax",
+                     "vector field, nsftsmc, adam.jax", "M(q)", "C qd + G", "M solve", "lambda_min(M)",
                      "M(q), adam.jax", "C qd + G, adam.jax"}
     assert all(r["us_per_state"] > 0 for r in data["results"]["vector_field"])

@@ -95,6 +95,16 @@ def test_puma_description_matches_published_parameters(puma):
     np.testing.assert_allclose(np.asarray(model.link_frames(jnp.zeros(6)))[-1, :3, 3], T[:3, 3], atol=1e-12)
 
 
+def test_puma_torque_limits_hold_the_arm_against_gravity(puma):
+    """The documented torque limits (docs/robots.md) exceed the largest gravity torque over the joint
+    ranges on every joint: 46 N m (joint 2), 8.8 N m (joint 3), the wrist's below 0.03 N m."""
+    low, high = puma.q_range
+    qs = jax.random.uniform(jax.random.PRNGKey(11), (20_000, 6), minval=jnp.asarray(low), maxval=jnp.asarray(high))
+    G = np.abs(np.asarray(jax.jit(jax.vmap(puma.true_arm.gravity))(qs))).max(axis=0)
+    assert np.all(G < 0.5 * puma.u_max), (G, puma.u_max)
+    assert 40 < G[1] < 50 and 7 < G[2] < 10 and np.all(G[3:] < 0.03), G
+
+
 def test_puma_mass_matrix_symmetric_positive_definite(puma):
     qs, _ = random_states(32, key=1, dof=6)
     M = np.asarray(jax.jit(jax.vmap(lambda q: puma.true_arm.mass_matrix(q)))(qs))

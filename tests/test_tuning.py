@@ -414,3 +414,14 @@ def test_help_runs():
     with pytest.raises(SystemExit) as e:
         optimize_gains.main(["--help"])
     assert e.value.code == 0
+
+
+def test_checkpoint_without_robot_is_a_two_link_run(tmp_path):
+    """A checkpoint written before --robot existed resumes as the two-link run it was, and no other."""
+    from tuning import checkpoint
+
+    config = {"robot": "two-link", "seed": 0}
+    checkpoint.save(tmp_path, {"config": {"seed": 0}, "iteration": 3})
+    assert checkpoint.load(tmp_path, config)["iteration"] == 3
+    with pytest.raises(checkpoint.CheckpointError, match="robot: checkpoint 'two-link', now 'puma560'"):
+        checkpoint.load(tmp_path, dict(config, robot="puma560"))

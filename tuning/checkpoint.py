@@ -42,7 +42,8 @@ def load(folder: Path, config: dict) -> dict:
         raise CheckpointError(f"--resume {str(folder)!r}: {FILENAME} cannot be read ({why})") from None
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         raise CheckpointError(f"--resume {str(folder)!r}: {FILENAME} is not a checkpoint of this tuner ({FORMAT})")
-    stored = state["config"]
+    # A checkpoint written before --robot existed is a two-link run.
+    stored = {"robot": "two-link", **state["config"]}
     differ = sorted(k for k in set(stored) | set(config) if stored.get(k) != config.get(k))
     if differ:
         details = "; ".join(f"{k}: checkpoint {stored.get(k)!r}, now {config.get(k)!r}" for k in differ)

@@ -5,9 +5,10 @@ Newton-Euler algorithm (C qd + G) on a parsed URDF, with the same code for sever
 adam models a floating base; a fixed base is its joint-space block with the base at the identity
 and at rest. The simulation runs adam's algorithms once through its CasADi backend, on symbols for
 q, qd and the plant parameters, and evaluates the resulting scalar expressions in JAX
-(`casadi_jax.sx_function`: jit-, vmap- and autodiff-able, float64, 3.5x faster than adam's JAX
-backend on a CPU). adam's JAX backend on the same URDF is kept as the independent check
-(`RigidBodyModel.adam_mass_matrix`, `adam_bias`; tests/test_robots.py).
+(`casadi_jax.sx_function`: jit-, vmap- and autodiff-able, float64; on a CPU 14x (M) and 32x
+(C qd + G) faster than adam's JAX backend, benchmarks/RESULTS.md section 7). adam's JAX backend on
+the same URDF is kept as the independent check (`RigidBodyModel.adam_mass_matrix`, `adam_bias`;
+tests/test_robots.py).
 
 Plant uncertainty enters as per-link factors: link k's whole spatial inertia (mass, first moment and
 rotational inertia, i.e. mass and inertia scaled together with the centre of mass kept) is multiplied
@@ -48,6 +49,8 @@ class RigidBodyModel:
             import adam.casadi
             import adam.jax
             from urdf_parser_py import urdf as urdf_parser
+
+            from .casadi_jax import sx_function
         except ImportError as err:  # adam-robotics, casadi and liecasadi are the `arms` extra
             raise RobotDescriptionError(
                 f"robot descriptions need adam-robotics with its CasADi backend ({err.name} is missing): "
@@ -104,24 +107,24 @@ class RigidBodyModel:
         self.link_inertias = np.stack([np.asarray(algos._spatial_inertias[k].array) for k in self._nodes])
         if not np.all(np.isfinite(self.link_inertias)):
             raise RobotDescriptionError(f"{self.path.name}: a link inertia is not finite")
-        self._mass_matrix, self._bias = self._symbolic_dynamics()
+        self._symbols = self._symbolic_dynamics()
+        q, qd, link_scale, payload, M, b = self._symbols
+        self._mass_matrix = sx_function([q, link_scale, payload], M)
+        self._bias = sx_function([q, qd, link_scale, payload], b)
 
-    def _symbolic_dynamics(self):
-        """JAX functions M(q, link_scale, payload) (without armature) and C qd + G(q, qd, link_scale,
-        payload): adam's algorithms through its CasADi backend on symbols (see the module docstring)."""
-        import casadi as ca
-
-        from .casadi_jax import sx_function
+    def _symbolic_dynamics(self) -> tuple:
+        """(q, qd, link_scale, payload, M, C qd + G): the symbols and adam's CRBA and RNEA of them through
+        its CasADi backend, M without armature (see the module docstring)."""
+        import casadi as ca  # the `arms` extra, checked in __init__
 
         q, qd = ca.SX.sym("q", self.n), ca.SX.sym("qd", self.n)
         link_scale, payload = ca.SX.sym("link_scale", self.n), ca.SX.sym("payload")
         kd = self._casadi
         cls = type(kd.rbdalgos._spatial_inertias[self._nodes[0]])
-        inertias = self.scaled_inertias(link_scale, payload, const=ca.DM)
-        with self._swapped(kd.rbdalgos, inertias, cls):
+        with self._swapped(kd.rbdalgos, self.scaled_inertias(link_scale, payload, const=ca.DM), cls):
             M = kd.mass_matrix(ca.SX.eye(4), q)[6:, 6:]
             b = kd.bias_force(ca.SX.eye(4), q, ca.SX.zeros(6), qd)[6:]
-        return sx_function([q, link_scale, payload], M), sx_function([q, qd, link_scale, payload], b)
+        return q, qd, link_scale, payload, M, b
 
     def scaled_inertias(self, link_scale, payload, const=np.asarray) -> list:
         """The moving links' 6x6 spatial inertias of the plant (link_scale, payload), in joint order:
@@ -173,17 +176,13 @@ class RigidBodyModel:
 
     def casadi_functions(self, link_scale, payload, armature):
         """(M, bias) as casadi Functions of q and (q, qd), for numeric link scales, payload and armature:
-        the same URDF through adam's CasADi backend (the optimal-control bound's model of this arm)."""
+        the simulator's expressions with the plant's numbers in (the optimal-control bound's model)."""
         import casadi as ca
 
-        kd = self._casadi
-        algos = kd.rbdalgos
-        cls = type(algos._spatial_inertias[self._nodes[0]])
-        q, qd = ca.SX.sym("q", self.n), ca.SX.sym("qd", self.n)
-        inertias = self.scaled_inertias(np.asarray(link_scale, np.float64), float(payload))
-        with self._swapped(algos, inertias, lambda a: cls(ca.DM(a))):
-            M = kd.mass_matrix(ca.SX.eye(4), q)[6:, 6:] + ca.diag(ca.DM(np.asarray(armature, np.float64)))
-            b = kd.bias_force(ca.SX.eye(4), q, ca.SX.zeros(6), qd)[6:]
+        q, qd, s, p, M_sym, b_sym = self._symbols
+        symbols, values = ca.vertcat(s, p), ca.DM([*np.asarray(link_scale, np.float64), float(payload)])
+        M = ca.substitute(M_sym, symbols, values) + ca.diag(ca.DM(np.asarray(armature, np.float64)))
+        b = ca.substitute(b_sym, symbols, values)
         return ca.Function("M", [q], [M]), ca.Function("bias", [q, qd], [b])
 
     def link_frames(self, q):
