@@ -1,7 +1,7 @@
 """Does a cheaper solver tier reproduce ACCURATE's Monte-Carlo statistics? The check behind `--solver stiff`.
 
     python -m benchmarks.validate_tier [--tier stiff] [--rtols 1e-6,1e-7] [--n 1024] [--seed 1]
-                                       [--controllers sfftac,nsftsmc]
+                                       [--controllers sfftac,nsftsmc] [--pi]
 
 The same states of the default distribution (paper gains, 10 s, disturbance and saturation on) run through
 `sfftac_jax.montecarlo.run_rollouts` with ACCURATE and with --tier. The tier passes if every rollout succeeds,
@@ -38,6 +38,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the tier checked against ACCURATE (default stiff)")
     p.add_argument("--rtols", type=float_list, default=None,
                    help="rtol = atol values of the tier to check, against one ACCURATE run (default: the tier's own)")
+    p.add_argument("--pi", action="store_true",
+                   help="the tier with PI step-size control (pcoeff 0.4, icoeff 0.3) instead of its I control")
     p.add_argument("--n", type=positive_int, default=1024, help="initial states (default 1024)")
     p.add_argument("--controllers", default="sfftac,nsftsmc", help="comma-separated (default sfftac,nsftsmc)")
     p.add_argument("--t1", type=positive_float, default=10.0, help="horizon [s] (default 10)")
@@ -85,9 +87,10 @@ def main(argv=None) -> int:
         loop = paper_closed_loop(name)
         accurate = run_rollouts(loop, x0s, args.t1, solver=SOLVERS["accurate"], desc=f"{name} accurate")
         for rtol in rtols:
-            tier = run_rollouts(loop, x0s, args.t1, solver=solver_from_args(args.tier, rtol=rtol),
+            tier = run_rollouts(loop, x0s, args.t1, solver=solver_from_args(args.tier, rtol=rtol, pi=args.pi),
                                 desc=f"{name} {args.tier} {rtol:g}")
-            row = {"controller": name, "tier": args.tier, "rtol": rtol, **compare(accurate.metrics, tier.metrics, args)}
+            row = {"controller": name, "tier": args.tier, "rtol": rtol, "pi": args.pi,
+                   **compare(accurate.metrics, tier.metrics, args)}
             for key, mc in (("accurate", accurate), ("tier", tier)):
                 row[f"{key}_run_s"] = mc.run_s
                 row[f"{key}_compile_s"] = mc.compile_s
