@@ -48,9 +48,11 @@ DEFAULT_CHUNK = 512
 
 ENGINES = ("queue", "map")
 
-QUEUE_LANES_CPU = 32
-"""Most rollouts in flight per CPU device for the queue: 32 ran 1024 states at 13.6 rollouts/s against
-14.1 for 128 lanes, which took 77 s instead of 3 s to compile (benchmarks/RESULTS.md)."""
+QUEUE_LANES_CPU = 64
+"""Most rollouts in flight per CPU device for the queue. 512 states on 2 cores, paper gains, quiet machine
+(2026-12-15): STIFF 43.7 rollouts/s with 64 lanes against 40.3 with 32, 41.1 with 128 and 33.5 with 16;
+ACCURATE 10.0 against 9.7 with 32; compile 3.0 s (ACCURATE) and 8.1 s (STIFF). An earlier measurement with
+ACCURATE: 128 lanes took 77 s instead of 3 s to compile (benchmarks/RESULTS.md)."""
 
 ROLLOUTS_PER_LANE = 4
 """On a CPU the queue gives each lane at least this many rollouts of its block: with fewer, the

@@ -112,9 +112,9 @@ def test_failed_rollouts_fail_alike_in_both_engines():
     np.testing.assert_allclose(queue["final_error"][~failed], mapped["final_error"][~failed], rtol=1e-4, atol=1e-5)
 
 
-def test_default_lanes_on_cpu_keep_four_rollouts_per_lane_up_to_32():
+def test_default_lanes_on_cpu_keep_four_rollouts_per_lane_up_to_64():
     mesh = rollout_mesh()
-    assert [default_lanes(mesh, b) for b in (1, 3, 4, 32, 128, 512)] == [1, 1, 1, 8, 32, 32]
+    assert [default_lanes(mesh, b) for b in (1, 3, 4, 32, 128, 256, 512)] == [1, 1, 1, 8, 32, 64, 64]
     assert default_lanes(mesh, 512, engine="map") == 1
 
 
