@@ -5,8 +5,8 @@ batched matrix products and 500 reshapes per call, and XLA's CPU backend execute
 kernel (~19 us per PUMA 560 state for the closed loop, benchmarks/RESULTS.md section 7). The same
 algorithms run through adam's CasADi backend give M(q) and C qd + G as flat scalar expression graphs
 (a few thousand multiply-adds, common subexpressions shared); replayed here as scalar jnp operations
-they vmap to elementwise operations over the batch, which XLA fuses into a few loops (14x faster
-for M, 32x for C qd + G, measured over 512 states). The result is still jit-, vmap- and jvp/grad-able, on any backend.
+they vmap to elementwise operations over the batch, which XLA fuses into a few loops (15x faster
+for M, 33x for C qd + G, measured over 512 states). The result is still jit-, vmap- and jvp/grad-able, on any backend.
 
 jaxadi (pypi) does this translation too; on the PUMA 560's M and C qd + G it compiled for 33 s and
 ran at 32 us per state (it writes every level of the graph into one work array with scatters), so

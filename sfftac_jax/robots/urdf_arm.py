@@ -5,7 +5,7 @@ Newton-Euler algorithm (C qd + G) on a parsed URDF, with the same code for sever
 adam models a floating base; a fixed base is its joint-space block with the base at the identity
 and at rest. The simulation runs adam's algorithms once through its CasADi backend, on symbols for
 q, qd and the plant parameters, and evaluates the resulting scalar expressions in JAX
-(`casadi_jax.sx_function`: jit-, vmap- and autodiff-able, float64; on a CPU 14x (M) and 32x
+(`casadi_jax.sx_function`: jit-, vmap- and autodiff-able, float64; on a CPU 15x (M) and 33x
 (C qd + G) faster than adam's JAX backend, benchmarks/RESULTS.md section 7). adam's JAX backend on
 the same URDF is kept as the independent check (`RigidBodyModel.adam_mass_matrix`, `adam_bias`;
 tests/test_robots.py).
