@@ -31,7 +31,9 @@ SCALED = ("m1", "m2", "J1", "J2")
 
 
 class PlantSpread(NamedTuple):
-    """spread S in [0, 1): each of m1, m2, J1, J2 times U[1 - S, 1 + S]; payload (lo, hi) kg added to m2."""
+    """spread S in [0, 1): each of m1, m2, J1, J2 times U[1 - S, 1 + S]; payload (lo, hi) kg added to m2.
+    On an arm from a URDF: every link's spatial inertia times its own factor, the payload a point mass at the
+    last link's frame origin (`sample_plants`)."""
 
     spread: float = 0.0
     payload: tuple[float, float] = (0.0, 0.0)
@@ -41,8 +43,14 @@ class PlantSpread(NamedTuple):
         """True when every drawn plant is the true nominal plant itself."""
         return self.spread == 0.0 and self.payload == (0.0, 0.0)
 
-    def describe(self) -> dict:
-        return {"plant_spread": self.spread, "payload": list(self.payload), "scaled": list(SCALED)}
+    def describe(self, nominal: AbstractManipulator | None = None) -> dict:
+        """The spread as written to summaries; `nominal` is the arm it perturbs (default the paper's), which
+        decides what is scaled (`sample_plants`): m1, m2, J1, J2, or every link of an arm from a URDF."""
+        if nominal is None or isinstance(nominal, TwoLinkArm):
+            scaled = list(SCALED)
+        else:
+            scaled = [f"{link} (spatial inertia)" for link in nominal.model.link_names]
+        return {"plant_spread": self.spread, "payload": list(self.payload), "scaled": scaled}
 
 
 def check_spread(spread: float) -> float:

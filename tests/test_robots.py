@@ -197,6 +197,15 @@ def test_plant_spread_scales_every_link(puma):
     assert not np.allclose(np.asarray(p.mass_matrix(q)), np.asarray(puma.true_arm.mass_matrix(q)))
 
 
+def test_plant_spread_describes_what_it_scales(puma):
+    """Summaries name the scaled parameters of the arm the spread perturbs: the two-link fields, or every link."""
+    spread = PlantSpread(0.2, (0.0, 0.5))
+    assert spread.describe()["scaled"] == ["m1", "m2", "J1", "J2"]
+    assert spread.describe(paper_true_arm())["scaled"] == ["m1", "m2", "J1", "J2"]
+    scaled = spread.describe(puma.true_arm)["scaled"]
+    assert scaled == [f"{name} (spatial inertia)" for name in puma.true_arm.model.link_names] and len(scaled) == 6
+
+
 def test_nominal_model_is_0_8_of_every_link(puma):
     q, qd = jnp.array([0.1, 0.7, -1.2, 0.3, 0.5, -0.4]), jnp.array([0.3, -0.2, 0.5, 1.0, -1.0, 0.4])
     A = np.diag(np.asarray(puma.true_arm.armature))

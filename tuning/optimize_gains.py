@@ -472,7 +472,8 @@ def write_outputs(
             "solver": f"ACCURATE ({type(ACCURATE.solver).__name__}, rtol {ACCURATE.rtol:g}, atol {ACCURATE.atol:g})",
             "distribution": distribution,
             "sets": list(before["stats"]),
-            "plants": None if spread.is_nominal else {**spread.describe(), "seed": args.heldout_plant_seed},
+            "plants": (None if spread.is_nominal
+                       else {**spread.describe(robot.true_arm), "seed": args.heldout_plant_seed}),
         },
         "certificate": {"max_t_max": state["config"]["max_t_max"], "zeta": args.zeta, "n_joints": n,
                         "paper_t_max": paper_t_max(n)},

@@ -246,7 +246,8 @@ def run(args: argparse.Namespace) -> int:
             "disturbance_terms": DISTURBANCE_TERMS[args.disturbance],
             "plant": ({"name": "paper_true_arm", **plant_parameters(robot.true_arm)} if robot.is_paper_arm
                       else {"name": robot.name, **plant_parameters(robot.true_arm)}),
-            "plants": {**PlantSpread(args.plant_spread, args.payload).describe(), "seed": args.plant_seed},
+            "plants": {**PlantSpread(args.plant_spread, args.payload).describe(robot.true_arm),
+                       "seed": args.plant_seed},
             "solver": f"direct multiple shooting, CasADi {import_casadi().__version__} + IPOPT (MUMPS), exact Hessian",
             "control": "piecewise constant on equal intervals",
             "integrator": f"fixed-step RK4, steps <= {H_MAX[args.disturbance]:g} s, ISE integrand as an extra state",

@@ -229,7 +229,7 @@ def run(args: argparse.Namespace) -> int:
         "saturation": not args.no_saturation,
         "disturbance": not args.no_disturbance,
         "solver": args.solver,
-        "plants": {**spread.describe(), "seed": args.seed, "key": f"fold_in(PRNGKey(seed), {PLANT_KEY})"},
+        "plants": {**spread.describe(robot.true_arm), "seed": args.seed, "key": f"fold_in(PRNGKey(seed), {PLANT_KEY})"},
         "gains": gains_to_dict(gains),
         "bounds": bounds_summary(gains, args.zeta, robot.n),
         "execution": devices,
