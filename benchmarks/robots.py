@@ -61,14 +61,15 @@ class AdamURDFArm(URDFArm):
         return self.model.adam_bias(q, qd, self.link_scale, self.payload)
 
 
+def to_adam(arm: URDFArm) -> AdamURDFArm:
+    return AdamURDFArm(model=arm.model, link_scale=arm.link_scale, payload=arm.payload, armature=arm.armature)
+
+
 def loops(robot, controller: str) -> dict:
     """{dynamics: closed loop}: the robot's own and, for an arm from a URDF, the adam.jax baseline."""
     loop = robot.closed_loop(controller)
     out = {"": loop}
     if isinstance(robot.true_arm, URDFArm):
-        def to_adam(arm):
-            return AdamURDFArm(model=arm.model, link_scale=arm.link_scale, payload=arm.payload, armature=arm.armature)
-
         base = eqx.tree_at(lambda lp: lp.plant, loop, to_adam(loop.plant))
         out[", adam.jax"] = eqx.tree_at(lambda lp: lp.controller.nominal, base, to_adam(loop.controller.nominal))
     return out
@@ -92,12 +93,10 @@ def vector_field_rows(name: str, batches: list[int], repeats: int) -> list[dict]
         "M solve": lambda t, xx: jnp.zeros_like(xx).at[:n].set(arm.solve_mass(arm.mass_matrix(xx[:n]), xx[n: 2 * n])),
         "lambda_min(M)": lambda t, xx: jnp.zeros_like(xx).at[0].set(arm.min_mass_eigenvalue(arm.mass_matrix(xx[:n]))),
     }
-    if hasattr(arm, "model"):  # an arm from a URDF: the same M and C qd + G by adam's JAX backend, the baseline
-        model, s, p = arm.model, arm.link_scale, arm.payload
-        parts["M(q), adam.jax"] = lambda t, xx: jnp.zeros_like(xx).at[:n].set(
-            jnp.sum(model.adam_mass_matrix(xx[:n], s, p), axis=1))
-        parts["C qd + G, adam.jax"] = lambda t, xx: jnp.zeros_like(xx).at[:n].set(
-            model.adam_bias(xx[:n], xx[n: 2 * n], s, p))
+    if isinstance(arm, URDFArm):  # the same M and C qd + G by adam's JAX backend, the baseline
+        adam = to_adam(arm)
+        parts["M(q), adam.jax"] = lambda t, xx: jnp.zeros_like(xx).at[:n].set(jnp.sum(adam.mass_matrix(xx[:n]), axis=1))
+        parts["C qd + G, adam.jax"] = lambda t, xx: jnp.zeros_like(xx).at[:n].set(adam.bias(xx[:n], xx[n: 2 * n]))
     for part, fn in parts.items():
         rows.append({"robot": name, "part": part, "batch": b, "us_per_state": per_state_us(fn, x, repeats)})
     return rows
