@@ -148,7 +148,7 @@ def add_common_args(parser: argparse.ArgumentParser, name: str) -> None:
 
 def check_out(path: Path) -> Path:
     """Check the output folder before any work is done (nothing is written on bad input)."""
-    prepare_out_dir(path.parent)
+    prepare_out_dir(path.parent, lock=False)  # benchmarks/results is shared by every benchmark
     return path
 
 

@@ -138,13 +138,14 @@ def main(argv=None) -> int:
     if not methods or any(m not in METHODS for m in methods):
         parser.error(f"--methods: choose from {','.join(METHODS)}")
     work = prepare_out_dir(args.work)
-    prepare_out_dir(args.out.parent)
+    prepare_out_dir(args.out.parent, lock=False)  # shared, as benchmarks/results
 
     runs = {}
     for method in methods:
         run_dir = work / method
+        # The committed comparison (results/tuner*.json) is of the continuous loop, the tuner's default when it ran.
         cmd = [sys.executable, "-m", "tuning.optimize_gains", "--method", method, "--out", str(run_dir),
-               *shlex.split(args.tuner_args), *shlex.split(getattr(args, f"{method}_args"))]
+               "--rate", "continuous", *shlex.split(args.tuner_args), *shlex.split(getattr(args, f"{method}_args"))]
         runs[method] = {"command": shlex.join(cmd)}
         if args.no_run:
             continue

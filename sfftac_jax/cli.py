@@ -8,13 +8,15 @@ written; `main` turns it into one line on stderr and exit code 2.
 import argparse
 import importlib
 import math
+import re
 import sys
 
+from .digital import DigitalError
 from .gains import GainsError
-from .io import OutputError
+from .io import OutputError, release_out_dirs
 from .uncertainty import check_spread, parse_payload
 
-COMMANDS = ("simulate", "reproduce", "montecarlo", "bound")
+COMMANDS = ("simulate", "reproduce", "montecarlo", "envelope", "bound")
 """Submodules of sfftac_jax.commands, in --help order."""
 
 
@@ -100,6 +102,97 @@ def add_robot_argument(p: argparse.ArgumentParser) -> None:
                         "docs/robots.md)")
 
 
+def rate_hz(text: str) -> int | None:
+    """--rate: a whole number of Hz in [1, MAX_RATE], or 'continuous' (None)."""
+    from .digital import MAX_RATE
+
+    if text == "continuous":
+        return None
+    try:
+        x = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (math.isfinite(x) and x == int(x) and 1 <= x <= MAX_RATE):
+        raise argparse.ArgumentTypeError(f"must be a whole number of Hz in [1, {MAX_RATE}], got {text}")
+    return int(x)
+
+
+def noise_level(text: str) -> float:
+    """--noise-q, --noise-qd, --quantization: a finite number in [0, 1]."""
+    x = finite_float(text)
+    if not 0.0 <= x <= 1.0:
+        raise argparse.ArgumentTypeError(f"must lie in [0, 1], got {text}")
+    return x
+
+
+def velocity_mode(text: str) -> tuple[str, float]:
+    """--velocity measured | diff:CUTOFF_HZ."""
+    from .digital import DigitalError, parse_velocity
+
+    try:
+        return parse_velocity(text)
+    except DigitalError as e:
+        raise argparse.ArgumentTypeError(str(e).removeprefix(f"--velocity {text!r}: ")) from None
+
+
+def seed_int(text: str) -> int:
+    """A seed: an integer in [0, 2^32)."""
+    try:
+        x = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if not 0 <= x < 2**32:
+        raise argparse.ArgumentTypeError(f"must be an integer in [0, 2^32), got {text}")
+    return x
+
+
+def add_digital_arguments(
+    p: argparse.ArgumentParser, rate: int | None = None, noise_q: float = 0.0, noise_qd: float = 0.0
+) -> None:
+    """The digital loop (sfftac_jax/digital.py, docs/digital.md): off unless --rate is given (or `rate` is the
+    command's default)."""
+    from .digital import ADAPTIVE_UPDATES
+
+    loop = "continuous, exact measurements" if rate is None else f"{rate} Hz"
+    g = p.add_argument_group(f"digital controller (default: {loop}; docs/digital.md)")
+    g.add_argument("--rate", type=rate_hz, default=rate, metavar="HZ",
+                   help="sample the controller at HZ (a whole number), holding u between samples; 'continuous': "
+                        f"the continuous loop with exact measurements (default {rate or 'continuous'})")
+    g.add_argument("--delay", type=int, choices=(0, 1), default=0, help="samples of computation delay (default 0)")
+    g.add_argument("--noise-q", type=noise_level, default=noise_q, metavar="RAD",
+                   help=f"std of the Gaussian noise on each measured q_i, per sample (default {noise_q:g})")
+    g.add_argument("--noise-qd", type=noise_level, default=noise_qd, metavar="RAD_PER_S",
+                   help=f"std of the Gaussian noise on each measured qd_i, per sample (default {noise_qd:g})")
+    g.add_argument("--noise-seed", type=seed_int, default=0, help="seed of the sensor noise (default 0)")
+    g.add_argument("--quantization", type=noise_level, default=0.0, metavar="RAD",
+                   help="encoder resolution: measured q rounded to a multiple of RAD (default 0: none)")
+    g.add_argument("--velocity", type=velocity_mode, default=("measured", 0.0), metavar="measured|diff:HZ",
+                   help="measured: the noisy qd; diff:HZ: finite difference of the measured q through a "
+                        "first-order low-pass with cutoff HZ (default measured)")
+    g.add_argument("--adaptive-update", choices=ADAPTIVE_UPDATES, default="euler",
+                   help="discretisation of the adaptive states: euler (the definition) or exact (eta's linear "
+                        "decay integrated exactly over a sample)")
+
+
+def digital_loop(args: argparse.Namespace):
+    """The DigitalLoop that the options name, or None for the continuous loop. Digital options without
+    --rate are refused: they would be silently ignored."""
+    from .digital import DigitalLoop
+
+    if args.rate is None:
+        given = [flag for flag, value, default in (
+            ("--delay", args.delay, 0), ("--noise-q", args.noise_q, 0.0), ("--noise-qd", args.noise_qd, 0.0),
+            ("--quantization", args.quantization, 0.0), ("--velocity", args.velocity, ("measured", 0.0)),
+            ("--adaptive-update", args.adaptive_update, "euler")) if value != default]
+        if given:
+            raise UsageError(f"{', '.join(given)}: only with --rate HZ (the continuous loop has no samples)")
+        return None
+    velocity, cutoff = args.velocity
+    return DigitalLoop(rate=args.rate, delay=args.delay, noise_q=args.noise_q, noise_qd=args.noise_qd,
+                       quantization=args.quantization, velocity=velocity, cutoff=cutoff,
+                       adaptive=args.adaptive_update)
+
+
 def resolve_robot(args: argparse.Namespace):
     """The Robot that --robot names; a bad name or description raises a one-line RobotDescriptionError."""
     from .robots import get_robot
@@ -107,8 +200,22 @@ def resolve_robot(args: argparse.Namespace):
     return get_robot(args.robot)
 
 
+NEGATIVE_NUMBER = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$|^-(inf|infinity|nan)$", re.IGNORECASE)
+"""A negative number as an argument. argparse's own pattern (Python <= 3.12) has no exponent, so that
+`--q-range -1e300 1e300` read -1e300 as an unknown option ("expected 2 arguments")."""
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse.ArgumentParser that also reads -1e3 (and -inf, which the types then refuse) as a negative number,
+    not an option; its subparsers are of this class too."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._negative_number_matcher = NEGATIVE_NUMBER  # argparse's (private) hook for this; none of ours looks so
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = ArgumentParser(
         prog="python -m sfftac_jax",
         description="Simulate SFFTAC and NSFTSMC on the paper's two-link manipulator or an n-joint arm (--robot).",
     )
@@ -123,12 +230,14 @@ def run_reporting_errors(run, args) -> int:
     Shared by every command line of the project (this one and `python -m tuning.optimize_gains`)."""
     try:
         return run(args)
-    except (UsageError, GainsError, OutputError, RolloutError, ValueError) as e:
+    except (UsageError, GainsError, OutputError, RolloutError, DigitalError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    finally:
+        release_out_dirs()  # unlock --out, and remove it if this run created it and wrote nothing
 
 
 def main(argv: list[str] | None = None) -> int:

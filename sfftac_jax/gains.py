@@ -67,6 +67,10 @@ def admissible_range(key: str) -> str:
     return f"{'[' if lo_in else '('}{lo:g}, {hi:g}{']' if hi_in else ')'}"
 
 
+GAMMA2_MAX = 1000.0
+"""Largest gamma2 accepted: |x|^1000 is already no control law anyone runs, and 2^((1 + gamma2) / 2) stays finite."""
+
+
 def check_admissible(gains: SFFTACGains) -> SFFTACGains:
     """Raise GainsError naming the first key outside its range; return `gains` otherwise."""
     for key in GAIN_KEYS:
@@ -79,6 +83,20 @@ def check_admissible(gains: SFFTACGains) -> SFFTACGains:
         ok = math.isfinite(x) and (x >= lo if lo_in else x > lo) and (x <= hi if hi_in else x < hi)
         if not ok:
             raise GainsError(f"gain {key!r} = {x!r} is outside its admissible range {admissible_range(key)}")
+    # The exponents of eq. (52), rho1 = (1 + gamma1) / 2 < 1 < rho2 = (1 + gamma2) / 2, must hold in float64 too, or
+    # T_max (eq. 54) divides by zero after the whole solve: gamma1 = 0.9999999999999999 rounds rho1 to 1.
+    for key, bad, limit in (("gamma1", lambda r: not r < 1.0, "<= 0.9999999999999998"),
+                            ("gamma2", lambda r: not r > 1.0, ">= 1.0000000000000004")):
+        x = float(jnp.asarray(getattr(gains, key)))
+        if bad((1.0 + x) / 2.0):
+            raise GainsError(f"gain {key!r} = {x!r} is outside its admissible range {admissible_range(key)} in "
+                             f"float64: (1 + {key}) / 2 rounds to 1 and the fixed-time bound is undefined; "
+                             f"use {key} {limit}")
+    # 2^((1 + gamma2) / 2) of eq. (52) overflows float64 beyond gamma2 ~ 2047, and T_max with it.
+    x = float(jnp.asarray(gains.gamma2))
+    if x > GAMMA2_MAX:
+        raise GainsError(f"gain 'gamma2' = {x!r} is above {GAMMA2_MAX:g}: the fixed-time bound (eq. 52, 54) "
+                         f"overflows float64; use 1 < gamma2 <= {GAMMA2_MAX:g}")
     return gains
 
 
@@ -102,22 +120,52 @@ def gains_from_dict(data: dict, source: str = "gains") -> SFFTACGains:
     values = {}
     for key, value in data.items():
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise GainsError(f"{source}: gain {key!r} must be a number, got {value!r}")
-        values[key] = float(value)
+            raise GainsError(f"{source}: gain {key!r} must be a number, got {_short(value)}")
+        try:
+            values[key] = float(value)
+        except OverflowError:  # an integer beyond float64 (400 digits)
+            raise GainsError(f"{source}: gain {key!r} is an integer too large for a float64 "
+                             f"({value.bit_length()} bits)") from None
     return check_admissible(SFFTACGains(**values))
+
+
+def _short(value, limit: int = 80) -> str:
+    """repr(value) cut to `limit` characters, so that an error stays one readable line."""
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+class _DuplicateKey(ValueError):
+    pass
+
+
+def _no_duplicates(pairs: list) -> dict:
+    """json object_pairs_hook: a key given twice is an error (json.load would keep the last silently)."""
+    out = {}
+    for key, value in pairs:
+        if key in out:
+            raise _DuplicateKey(key)
+        out[key] = value
+    return out
 
 
 def load_gains(path: str | os.PathLike) -> SFFTACGains:
     """Read a gains JSON file (docs/metrics.md format) and check it."""
     try:
         with open(path) as f:
-            data = json.load(f)
+            data = json.load(f, object_pairs_hook=_no_duplicates)
+    except _DuplicateKey as e:
+        raise GainsError(f"gains file {str(path)!r}: key {e.args[0]!r} is given more than once") from None
+    except RecursionError:
+        raise GainsError(f"gains file {str(path)!r} is nested too deeply to be a gains object") from None
     except FileNotFoundError:
         raise GainsError(f"gains file {str(path)!r} does not exist") from None
     except (OSError, UnicodeDecodeError) as e:
         raise GainsError(f"gains file {str(path)!r} cannot be read: {e}") from None
     except json.JSONDecodeError as e:
         raise GainsError(f"gains file {str(path)!r} is not valid JSON: {e}") from None
+    except ValueError as e:  # an integer of more than 4300 digits (Python's int-to-str limit)
+        raise GainsError(f"gains file {str(path)!r} cannot be read as JSON: {e}") from None
     return gains_from_dict(data, source=f"gains file {str(path)!r}")
 
 

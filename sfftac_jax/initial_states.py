@@ -10,6 +10,9 @@ Q_RANGE = (-math.pi, math.pi)
 """Default range of each q_i(0) [rad]."""
 QD_RANGE = (-1.0, 1.0)
 """Default range of each qd_i(0) [rad/s]."""
+STATE_MAX = 100.0
+"""Largest |q_i(0)| [rad] and |qd_i(0)| [rad/s] a command accepts (--ics, --q-range, --qd-range): 16 turns and 30x
+the default speeds; 1e300 ran to meaningless results (z1 = q - q_d is not wrapped, so every rad is tracked back)."""
 
 
 def sample_initial_states(

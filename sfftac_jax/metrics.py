@@ -14,8 +14,13 @@ STEADY_WINDOW = 2.0
 
 
 def tracking_error(z1: Float[Array, "N n"]) -> Float[Array, " N"]:
-    """err(t) = max_i |z1_i(t)|."""
-    return jnp.max(jnp.abs(z1), axis=-1)
+    """err(t) = max_i |z1_i(t)|; +inf where any z1_i is not finite.
+
+    The guard is not redundant: under vmap, XLA's CPU max-reduction can return -inf for a row of NaN
+    (measured: a diverged digital rollout then "settled" at 0.18 s), so NaN must not reach the max.
+    """
+    finite = jnp.all(jnp.isfinite(z1), axis=-1)
+    return jnp.where(finite, jnp.max(jnp.abs(jnp.where(jnp.isfinite(z1), z1, 0.0)), axis=-1), jnp.inf)
 
 
 def settling_time(t: Float[Array, " N"], err: Float[Array, " N"], tol: float = TOL) -> Float[Array, ""]:

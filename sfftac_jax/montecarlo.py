@@ -20,6 +20,7 @@ See docs/montecarlo.md for the measurements.
 """
 
 import math
+import os
 import time
 from dataclasses import dataclass
 
@@ -33,6 +34,7 @@ from tqdm import tqdm
 
 from .batch import rollout_metrics
 from .closed_loop import ClosedLoop
+from .digital import DigitalLoop, digital_rollout_metrics, row_key
 from .metrics import TOL
 from .plant import AbstractManipulator
 from .queue import queue_metrics
@@ -53,6 +55,10 @@ QUEUE_LANES_CPU = 64
 (2026-12-15): STIFF 43.7 rollouts/s with 64 lanes against 40.3 with 32, 41.1 with 128 and 33.5 with 16;
 ACCURATE 10.0 against 9.7 with 32; compile 3.0 s (ACCURATE) and 8.1 s (STIFF). An earlier measurement with
 ACCURATE: 128 lanes took 77 s instead of 3 s to compile (benchmarks/RESULTS.md)."""
+
+DIGITAL_LANES = 16
+"""Digital rollouts vmapped together per device (`sfftac_jax.digital`): a fixed grid, so no lane waits for
+another; measured in docs/digital.md."""
 
 ROLLOUTS_PER_LANE = 4
 """On a CPU the queue gives each lane at least this many rollouts of its block: with fewer, the
@@ -76,6 +82,51 @@ def default_lanes(mesh: Mesh, per_device: int, engine: str = "queue") -> int:
     if all(d.platform == "cpu" for d in mesh.devices.flat):
         return min(QUEUE_LANES_CPU, max(1, per_device // ROLLOUTS_PER_LANE)) if engine == "queue" else 1
     return per_device
+
+
+BYTES_PER_POINT_HOST = 3 * 8
+"""Host bytes per (rollout, saved time) of a batch: err (float64) is gathered per chunk, concatenated and put
+back in row order by `run_rollouts`, three copies at the peak."""
+BYTES_PER_POINT_CHUNK = 8 + 8 + 1
+"""Device bytes per (rollout in a chunk, saved time): the queue's err and sq (float64) and finite (bool)."""
+
+
+def available_memory() -> int | None:
+    """Bytes of memory this machine can still hand out (Linux MemAvailable, else free pages); None if unknown."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def batch_memory(n: int, t1: float, chunk: int = DEFAULT_CHUNK) -> int:
+    """Estimated peak bytes of `run_rollouts` over n states to t1: the per-rollout error curves on the SAVE_DT
+    grid dominate (the rest is O(n) or O(chunk) without the grid's factor)."""
+    points = len(save_grid(t1, SAVE_DT))
+    return n * points * BYTES_PER_POINT_HOST + min(chunk, n) * points * BYTES_PER_POINT_CHUNK
+
+
+def check_batch_fits(n: int, t1: float, chunk: int = DEFAULT_CHUNK, available: int | None = None) -> None:
+    """ValueError, before anything is allocated, if n rollouts to t1 need more memory than is available
+    (`available_memory` unless given), naming the largest batch that fits. A batch of 10^12 states otherwise
+    ends in an XLA abort (exit 134) while the states are drawn."""
+    available = available_memory() if available is None else available
+    need = batch_memory(n, t1, chunk)
+    if available is None or need <= available:
+        return
+    points = len(save_grid(t1, SAVE_DT))
+    fits = available // (points * (BYTES_PER_POINT_HOST + BYTES_PER_POINT_CHUNK))
+    raise ValueError(
+        f"{n} rollouts to t1 = {t1:g} s need about {need / 2**30:.3g} GiB ({points} saved times each), more than "
+        f"the {available / 2**30:.3g} GiB of memory available: at most about {fits} rollouts fit at this horizon"
+    )
 
 
 @dataclass
@@ -128,10 +179,20 @@ def shard_over_states(per_device, mesh: Mesh):
     )
 
 
-def _compile(loop: ClosedLoop, mesh: Mesh, chunk: int, rows, t1: float, solver, tol, lanes: int, engine):
-    """Lower and compile the sharded rollout function for a block of `chunk` rows like `rows` = (x0s, plants)."""
+def _compile(loop: ClosedLoop, mesh: Mesh, chunk: int, rows, t1: float, solver, tol, lanes: int, engine,
+             digital: DigitalLoop | None = None, noise_seed: int = 0):
+    """Lower and compile the sharded rollout function for a block of `chunk` rows like `rows` = (x0s, plants),
+    or (x0s, plants, row numbers) for the digital loop (each row's noise key is folded from its number)."""
 
     def per_device(loop, rows):
+        if digital is not None:  # a fixed grid: every rollout costs the same, so vmapped lanes waste nothing
+
+            def one_digital(row):
+                x0, plant, idx = row
+                key = row_key(noise_seed, idx)
+                return digital_rollout_metrics(loop.with_plant(plant), x0, t1, digital, key, tol)
+
+            return jax.lax.map(one_digital, rows, batch_size=lanes if lanes > 1 else None)
         if engine == "queue":
             return queue_metrics(loop, rows, jnp.asarray(save_grid(t1, SAVE_DT)), solver, lanes, tol)
 
@@ -145,6 +206,16 @@ def _compile(loop: ClosedLoop, mesh: Mesh, chunk: int, rows, t1: float, solver, 
     sharding = NamedSharding(mesh, PartitionSpec(AXIS))
     spec = jax.tree.map(lambda a: jax.ShapeDtypeStruct((chunk, *a.shape[1:]), jnp.float64, sharding=sharding), rows)
     return fn.lower(loop, spec).compile()
+
+
+_COMPILED: dict = {}
+"""run_rollouts' compiled programs by everything that shapes them (a few MB each; a process compiles a few)."""
+
+
+def _signature(tree) -> tuple:
+    """What a compiled program depends on in a pytree: its structure (static fields included) and leaf shapes."""
+    leaves = jax.tree.leaves(tree)
+    return jax.tree.structure(tree), tuple((np.shape(a), str(getattr(a, "dtype", type(a)))) for a in leaves)
 
 
 def _deal(rows: np.ndarray, n_dev: int) -> np.ndarray:
@@ -178,14 +249,18 @@ def run_rollouts(
     devices=None,
     progress: bool = True,
     desc: str = "rollouts",
+    digital: DigitalLoop | None = None,
+    noise_seed: int = 0,
 ) -> MonteCarloRun:
     """`rollout_metrics` for every row of x0s (N, 2n), sharded over `devices` in chunks, in row order.
 
     plants: the true plant of each rollout, a batch with leading axis N (`sfftac_jax.uncertainty`);
     default: the loop's own plant for every row. chunk is rounded up to a multiple of the device
     count (and down to what N needs); lanes defaults to `default_lanes`; engine is "queue" or "map"
-    (see the module docstring). Every process of a jax.distributed run must call this with the same
-    arguments; each gets the full result.
+    (see the module docstring). digital: the sampled controller of `sfftac_jax.digital` instead of the
+    continuous loop (engine and solver are then unused), row i's sensor noise keyed by
+    fold_in(PRNGKey(noise_seed), i), so a row's noise does not depend on the chunking. Every process of a
+    jax.distributed run must call this with the same arguments; each gets the full result.
     """
     x0s = np.asarray(x0s, dtype=np.float64)
     if x0s.ndim != 2 or x0s.shape[0] < 1:
@@ -198,11 +273,17 @@ def run_rollouts(
     n = x0s.shape[0]
     plants = batch_of(loop.plant, n) if plants is None else plants
     rows = jax.tree.map(lambda a: np.asarray(a, np.float64), (x0s, plants))
+    if digital is not None:
+        rows = (*rows, np.arange(n, dtype=np.float64))
+        engine = "digital"
     if any(a.shape[:1] != (n,) for a in jax.tree.leaves(rows)):
         raise ValueError(f"every leaf of plants needs a leading axis of {n} (one plant per initial state)")
     chunk = n_dev * math.ceil(min(chunk, n) / n_dev)
     per_device = chunk // n_dev
-    lanes = default_lanes(mesh, per_device, engine) if lanes is None else min(lanes, per_device)
+    if lanes is None:
+        lanes = min(DIGITAL_LANES, per_device) if digital is not None else default_lanes(mesh, per_device, engine)
+    else:
+        lanes = min(lanes, per_device)
 
     # Longest rollouts first (the queue's tail is then short ones), and each chunk dealt round-robin
     # to the devices, so that every device gets an equal share of long and short rollouts.
@@ -212,7 +293,13 @@ def run_rollouts(
     loop = _replicated(_as_arrays(loop), mesh)  # its plant is replaced by each row's inside the compiled function
     row_sharding = NamedSharding(mesh, PartitionSpec(AXIS))
     t_start = time.perf_counter()
-    compiled = _compile(loop, mesh, chunk, rows, t1, solver, tol, lanes, engine)
+    # One compile serves every call with the same program: other gains, plants or states are arguments.
+    key = (_signature(loop), _signature(rows), tuple(mesh.devices.flat), chunk, t1, solver, tol, lanes, engine, digital,
+           noise_seed)
+    compiled = _COMPILED.get(key)
+    if compiled is None:
+        compiled = _COMPILED[key] = _compile(loop, mesh, chunk, rows, t1, solver, tol, lanes, engine, digital,
+                                             noise_seed)
     compile_s = time.perf_counter() - t_start
 
     parts = []

@@ -18,8 +18,11 @@ and it is open-loop with perfect knowledge, so no causal controller of the same 
 limit can do better than the infimum. casadi is imported on first use, never by the simulator.
 """
 
+import contextlib
 import functools
 import math
+import os
+import tempfile
 import time
 from typing import NamedTuple
 
@@ -278,9 +281,27 @@ def nlp_solver(model: CasadiModel, disturbance: str, grid: Grid, jit: bool, ipop
     ca = import_casadi()
     nlp, _ = nlp_problem(model, disturbance, grid)
     opts = {"print_time": False, "show_eval_warnings": False, "ipopt": {"print_level": 0, "sb": "yes", **dict(ipopt)}}
-    if jit:
-        opts |= {"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O1"], "verbose": False}}
-    return ca.nlpsol("bound", "ipopt", nlp, opts)
+    if not jit:
+        return ca.nlpsol("bound", "ipopt", nlp, opts)
+    # CasADi writes the generated C (jit_tmp*.c, ~1 MB) into the current folder and the objects into `directory`,
+    # and leaves them there if the process is killed: compile inside a private temporary folder, removed even on
+    # error. The loaded library needs no file once built, so CasADi's own clean-up (which would warn about the
+    # removed folder at exit) is off.
+    with tempfile.TemporaryDirectory(prefix="sfftac-bound-jit-") as tmp, _working_directory(tmp):
+        opts |= {"jit": True, "compiler": "shell", "jit_cleanup": False,
+                 "jit_options": {"flags": ["-O1"], "verbose": False, "directory": tmp + os.sep, "cleanup": False}}
+        return ca.nlpsol("bound", "ipopt", nlp, opts)
+
+
+@contextlib.contextmanager
+def _working_directory(path: str):
+    """Run the body with `path` as the current folder, restoring the previous one even on error."""
+    previous = os.getcwd()
+    os.chdir(path)
+    try:
+        yield
+    finally:
+        os.chdir(previous)
 
 
 def start_point(fg, x0, grid: Grid, u_max, u_guess, x_guess):

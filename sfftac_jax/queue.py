@@ -20,7 +20,6 @@ Forward only: the loop is a `lax.while_loop`, which reverse-mode autodiff does n
 """
 
 import diffrax
-import equinox.internal as eqxi
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
@@ -65,8 +64,8 @@ def queue_metrics(
     controller = solver_cfg.stepsize_controller()
     error_order = solver.error_order(terms)
     t_clip_floor = t_end
-    for _ in range(100):  # as diffeqsolve: a tnext within 100 ULP of t1 is stretched to t1
-        t_clip_floor = eqxi.prevbefore(t_clip_floor)
+    for _ in range(100):  # as diffeqsolve: a tnext within 100 ULP of t1 is stretched to t1 (t1 > 0 here)
+        t_clip_floor = jnp.nextafter(t_clip_floor, -jnp.inf)
     n = x0s.shape[1] // 2
     dt0 = solver_cfg.dt
 
@@ -77,8 +76,9 @@ def queue_metrics(
         plant = plant_row(plants, row)
         args = loop.with_plant(plant)
         t0 = jnp.zeros((), y0.dtype)
-        tnext = jnp.minimum(t0 + dt0, t_end)
-        tnext, cstate = controller.init(terms, t0, tnext, y0, dt0, args, solver.func, error_order)
+        # As diffeqsolve: the controller sees the whole span (a constant step size counts its steps over it).
+        tnext, cstate = controller.init(terms, t0, t_end, y0, dt0, args, solver.func, error_order)
+        tnext = jnp.minimum(tnext, t_end)
         sstate = solver.init(terms, t0, tnext, y0, args)
         return dict(k=k, plant=plant, tprev=t0, tnext=tnext, y=y0, sstate=sstate, cstate=cstate,
                     made_jump=jnp.array(False), i_save=jnp.array(0), n_steps=jnp.array(0), ok=jnp.array(True))
@@ -93,6 +93,8 @@ def queue_metrics(
         keep, tprev, tnext, made_jump, cstate, cres = controller.adapt_step_size(
             lane["tprev"], lane["tnext"], lane["y"], y1, args, y_err, error_order, lane["cstate"]
         )
+        # ConstantStepSize returns Python bools (keep always True): as arrays, so that ~keep is a logical not.
+        keep, made_jump = jnp.asarray(keep, bool), jnp.asarray(made_jump, bool)
         tprev = jnp.minimum(tprev, t_end)
         clip = tnext > t_clip_floor
         tnext = jnp.where(clip, jnp.where(keep, t_end, tprev + 0.5 * (t_end - tprev)), tnext)

@@ -17,6 +17,12 @@ from .rosenbrock import Rodas5P
 SAVE_DT = 0.01
 """The saved grid [s] on which every metric is defined (docs/metrics.md)."""
 
+MAX_T1 = 1000.0
+"""The longest horizon [s] that `save_grid` (and so every command) accepts. Longer is no use: a 10 s rollout
+takes ~5.5k ACCURATE steps, so 1000 s already needs ~550k, past `max_steps`; and the saved grid is baked into
+each compiled program, so that XLA's constant folding took 33-46 s at 1e5 s (against 5 s at 1000 s) and the
+grid's arrays outgrow memory (`montecarlo --t1 1e9` asked for 745 GiB)."""
+
 
 class RK4(diffrax.AbstractERK):
     """Classical fourth-order Runge-Kutta, for fixed steps (diffrax ships no RK4).
@@ -121,7 +127,9 @@ SIGNAL_KEYS = ("t", "q", "qd", "q_ref", "u", "v", "z1", "z2", "eta", "theta_hat"
 
 
 def save_grid(t1: float, save_dt: float = SAVE_DT) -> np.ndarray:
-    """0, save_dt, ..., t1; t1 must be a positive multiple of save_dt."""
+    """0, save_dt, ..., t1; t1 must be a positive multiple of save_dt, at most MAX_T1."""
+    if not t1 <= MAX_T1:  # NaN too
+        raise ValueError(f"t1 = {t1:g} s exceeds the longest horizon accepted, {MAX_T1:g} s")
     n = int(round(t1 / save_dt))
     if n < 1 or abs(n * save_dt - t1) > 1e-9 * max(1.0, t1):
         raise ValueError(f"t1 = {t1} must be a positive multiple of the save step {save_dt}")

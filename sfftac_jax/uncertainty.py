@@ -61,8 +61,13 @@ def check_spread(spread: float) -> float:
     return spread
 
 
+PAYLOAD_MAX = 100.0
+"""Largest payload [kg] accepted: far beyond what any arm here holds against gravity within its torque limits (the
+two-link arm's 30 N m holds under 2 kg at its 1.8 m reach); 1e300 kg made M(q) of that size and the run meaningless."""
+
+
 def parse_payload(text: str) -> tuple[float, float]:
-    """'LO:HI' (kg) -> (lo, hi) with 0 <= lo <= hi < inf; ValueError naming what is wrong."""
+    """'LO:HI' (kg) -> (lo, hi) with 0 <= lo <= hi <= PAYLOAD_MAX; ValueError naming what is wrong."""
     parts = str(text).split(":")
     if len(parts) != 2:
         raise ValueError(f"--payload {text!r}: expected LO:HI in kg, e.g. 0:0.5")
@@ -76,6 +81,8 @@ def parse_payload(text: str) -> tuple[float, float]:
         raise ValueError(f"--payload {text!r}: a payload cannot be negative (LO = {lo:g} kg)")
     if lo > hi:
         raise ValueError(f"--payload {text!r}: the range is reversed (LO = {lo:g} > HI = {hi:g} kg)")
+    if hi > PAYLOAD_MAX:
+        raise ValueError(f"--payload {text!r}: HI = {hi:g} kg exceeds the largest payload accepted, {PAYLOAD_MAX:g} kg")
     return lo, hi
 
 
@@ -112,6 +119,26 @@ def sample_plants(
         values[f] = values[f] * factors[:, j]
     values["m2"] = values["m2"] + payload
     return TwoLinkArm(**values)
+
+
+def scaled_plant(nominal: AbstractManipulator, factors, payload) -> AbstractManipulator:
+    """One true plant inside the uncertainty box, differentiably (jnp): `nominal` with the fields a spread
+    scales times `factors` (two-link: m1, m2, J1, J2; an arm from a URDF: every link's inertia) and `payload`
+    kg added as `sample_plants` adds it. `box_size(nominal)` factors."""
+    factors = jnp.asarray(factors)
+    if not isinstance(nominal, TwoLinkArm):
+        return eqx.tree_at(lambda p: (p.link_scale, p.payload), nominal,
+                           (nominal.link_scale * factors, nominal.payload + payload))
+    values = {f: getattr(nominal, f) for f in PLANT_FIELDS}
+    for j, f in enumerate(SCALED):
+        values[f] = values[f] * factors[j]
+    values["m2"] = values["m2"] + payload
+    return TwoLinkArm(**values)
+
+
+def box_size(nominal: AbstractManipulator) -> int:
+    """How many factors `scaled_plant` takes for this arm."""
+    return len(SCALED) if isinstance(nominal, TwoLinkArm) else int(np.shape(nominal.link_scale)[0])
 
 
 def plant_row(plants: TwoLinkArm, i) -> TwoLinkArm:

@@ -192,3 +192,51 @@ def rollout(controller, x0, t1, *, method, rtol, atol, save_dt=0.01):
         closed_loop_rhs, (0.0, ts[-1]), y0, method=method, t_eval=ts, rtol=rtol, atol=atol, args=(controller,)
     )
     return ts, sol.y.T, sol
+
+
+def digital_rollout(controller, x0, t1, rate, eps=None, noise_q=0.0, noise_qd=0.0, delay=0, save_dt=0.01):
+    """The sampled controller of docs/digital.md, written from its definition: at t_k = k / rate the law
+    reads q + noise_q eps[k, 0] and qd + noise_qd eps[k, 1] (eps (K + 1, 2, 2) standard normals, or
+    none), u_k = sat(v_k) is held on [t_k, t_k+1) (from t_k+1 with delay=1), theta_hat and eta advance
+    by forward Euler with step 1 / rate, and the true plant is integrated between samples by solve_ivp
+    (DOP853, rtol 1e-11). Needs rate to be a multiple of 1 / save_dt.
+
+    Returns ts (N,), q (N, 2) on the save grid, and the torque variation sum_k>=1 |u_k - u_k-1|_1 / t1.
+    """
+    ts_ = 1.0 / rate
+    per_save = int(round(save_dt * rate))
+    n_samples = int(round(t1 * rate))
+    y = np.asarray(x0, dtype=float).copy()
+    ctrl = np.zeros(3)  # theta_hat, eta1, eta2
+    u_hold, u_next = np.zeros(2), np.zeros(2)
+    tv, qs = 0.0, []
+
+    def plant(t, y, u):
+        q, qd = y[:2], y[2:]
+        tau = u + disturbance(t)
+        qdd = inv2(mass_matrix(q, TRUE_MASSES)) @ (tau - coriolis(q, qd, TRUE_MASSES) @ qd - gravity(q, TRUE_MASSES))
+        return np.concatenate([qd, qdd])
+
+    for k in range(n_samples + 1):
+        t = k * ts_
+        if k % per_save == 0:
+            qs.append(y[:2].copy())
+        meas = y.copy()
+        if eps is not None:
+            meas[:2] += noise_q * eps[k, 0]
+            meas[2:] += noise_qd * eps[k, 1]
+        out = LAWS[controller](t, np.concatenate([meas, ctrl]))
+        u_k = sat(out["v"], U_MAX)
+        ctrl = ctrl + ts_ * np.concatenate([[out["theta_hat_dot"]], out["eta_dot"]])
+        if delay == 0:
+            u_apply = u_k
+        else:
+            u_apply, u_next = u_next, u_k
+        if k > 0:
+            tv += np.sum(np.abs(u_apply - u_hold))
+        u_hold = u_apply
+        if k < n_samples:
+            sol = solve_ivp(plant, (t, t + ts_), y, method="DOP853", rtol=1e-11, atol=1e-12, args=(u_hold,))
+            y = sol.y[:, -1]
+    ts = np.arange(len(qs)) * save_dt
+    return ts, np.asarray(qs), tv / t1

@@ -188,6 +188,11 @@ def test_cli_writes_documented_fields(tmp_path):
     s = json.loads((out / "summary.json").read_text())
     assert s["n"] == N and s["n_converged"] == N and s["n_not_converged"] == 0
     assert s["settings"]["t1"] == T1 and s["settings"]["u_max"] == 30.0 and s["settings"]["disturbance"] == "slow"
+    # bound.npz records them too, for the tuner's optimality gap, which uses a bound only at its own settings
+    assert (float(z["t1"]), float(z["u_max"]), str(z["disturbance"])) == (T1, 30.0, "slow")
+    from tuning import gap
+
+    assert gap.settings_mismatch(gap.load_bound(out / "bound.npz"), T1, 30.0) is None
     assert s["mean_ise_star"] == pytest.approx(float(np.mean(z["ise_star"])))
     row = s["states"][0]
     assert {"x0", "ise_star", "converged", "status", "history", "solve_s", "sfftac_ise", "nsftsmc_ratio"} <= set(row)
@@ -239,7 +244,7 @@ def test_cli_reports_a_state_that_did_not_converge(tmp_path):
         (["--rel-tol", "2"], ["--rel-tol"]),
         (["--plant-spread", "1"], ["--plant-spread", "[0, 1)"]),
         (["--payload", "0.5:0.1"], ["--payload", "reversed"]),
-        (["--ics", "HUGE"], ["state 1", "cannot start"]),
+        (["--ics", "HUGE"], ["above 100", "first row 1"]),
     ],
 )
 def test_cli_bad_input(tmp_path, capsys, argv, needles):

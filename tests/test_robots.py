@@ -271,3 +271,45 @@ def test_malformed_descriptions_are_refused(tmp_path, text, match):
 def test_unknown_robot_is_refused(name, match):
     with pytest.raises(RobotDescriptionError, match=match):
         get_robot(name)
+
+
+def one_joint_urdf(mass="1.0", ixx="0.1", iyy="0.1", izz="0.1", ixy="0", declaration=""):
+    """A one-link arm (revolute about z) with the given inertial of its moving link `arm`."""
+    return (f'{declaration}<robot name="r"><link name="base"/><link name="arm"><inertial><origin xyz="0.5 0 0"/>'
+            f'<mass value="{mass}"/><inertia ixx="{ixx}" ixy="{ixy}" ixz="0" iyy="{iyy}" iyz="0" izz="{izz}"/>'
+            '</inertial></link><joint name="j1" type="revolute"><parent link="base"/><child link="arm"/>'
+            '<axis xyz="0 0 1"/><limit effort="10" lower="-3" upper="3" velocity="1"/></joint></robot>')
+
+
+def test_a_urdf_with_an_encoding_declaration_loads(tmp_path):
+    # Most published URDFs begin so; lxml refused the text as a str ("Unicode strings with encoding declaration").
+    path = tmp_path / "declared.urdf"
+    path.write_bytes(one_joint_urdf(declaration='<?xml version="1.0" encoding="UTF-8"?>\n').encode())
+    robot = get_robot(str(path))
+    assert robot.n == 1
+    M = np.asarray(robot.true_arm.mass_matrix(jnp.zeros(1)))
+    np.testing.assert_allclose(M, [[0.1 + 1.0 * 0.5**2]], rtol=1e-12)  # izz + m r^2
+
+
+@pytest.mark.parametrize("inertial, match", [
+    (dict(mass="-1"), "mass -1 kg"),
+    (dict(mass="0"), "mass 0 kg"),
+    (dict(ixx="-0.1"), "not positive semi-definite"),
+    (dict(ixy="0.5"), "not positive semi-definite"),  # ixx = iyy = 0.1 with ixy = 0.5: eigenvalues -0.4, 0.6
+    (dict(ixx="0.01", iyy="0.01", izz="0.1"), "triangle inequality"),
+])
+def test_a_non_physical_link_is_refused_by_name(tmp_path, inertial, match):
+    path = tmp_path / "bad_link.urdf"
+    path.write_text(one_joint_urdf(**inertial))
+    with pytest.raises(RobotDescriptionError, match=match) as err:
+        get_robot(str(path))
+    assert "link 'arm'" in str(err.value) and "\n" not in str(err.value)
+
+
+def test_point_masses_and_the_shipped_puma_are_accepted(tmp_path):
+    # Zero moments (the point masses of the paper's arm) are physical; the published PUMA's link 1 (mass 0, one
+    # moment about its joint axis) is exempt by design (robots/__init__.py).
+    path = tmp_path / "point.urdf"
+    path.write_text(one_joint_urdf(ixx="0", iyy="0", izz="0"))
+    assert get_robot(str(path)).n == 1
+    assert get_robot("puma560").n == 6

@@ -26,7 +26,7 @@ from sfftac_jax.simulate import SolverConfig
 from sfftac_jax.uncertainty import PLANT_FIELDS, PlantSpread, batch_of, plant_row, sample_plants
 from tuning import compare, optimize_gains
 from tuning.objective import CostWeights, batch_gradient, robust_mean, rollout_cost
-from tuning.params import THETA_MAX, TUNABLE, Reparam, parse_freeze
+from tuning.params import ABOVE_ONE_THETA_MAX, THETA_MAX, TUNABLE, Reparam, parse_freeze
 
 HORIZON = 1.0
 # Small enough for a quick test, long enough that these states' gradients explode without the
@@ -38,7 +38,8 @@ HARD_STATES = np.array(
 FINE = SolverConfig(solver=diffrax.Tsit5(), rtol=1e-12, atol=1e-12, dt=1e-5, max_steps=2_000_000)
 
 QUICK = ["--iters", "2", "--batch", "1", "--horizon", str(HORIZON), "--heldout", "2", "--heldout-t1", "2",
-         "--eval-every", "1", "--checkpoint-every", "1"]  # fmt: skip
+         "--eval-every", "1", "--checkpoint-every", "1", "--no-deployment",
+         "--rate", "continuous"]  # fmt: skip; the digital default: tests/test_digital_tuning.py
 
 
 # ---- reparametrisation ---------------------------------------------------------------------------
@@ -87,6 +88,7 @@ def test_theta_round_trip(theta):
     expect = np.array([abs(t) if k in reflected else t for k, t in zip(TUNABLE, theta, strict=True)])
     # sigmoid and 1 + exp lose digits far out; compare where float64 still resolves them
     ok = np.abs(theta) < 15
+    ok[TUNABLE.index("gamma2")] &= theta[TUNABLE.index("gamma2")] < ABOVE_ONE_THETA_MAX  # gamma2's cap
     np.testing.assert_allclose(back[ok], expect[ok], rtol=1e-9, atol=1e-9)
 
 
@@ -185,6 +187,7 @@ def bound_file(tmp_path_factory):
             "converged": np.ones(len(rows), bool)}
     for f in PLANT_FIELDS:
         data[f"plant_{f}"] = np.array([float(np.asarray(getattr(sets[n], f))[i]) for n, i in rows])
+    data.update(t1=np.float64(QUICK[QUICK.index("--heldout-t1") + 1]), u_max=np.float64(30.0), disturbance="slow")
     path = tmp_path_factory.mktemp("bound") / "bound.npz"
     np.savez(path, **data)
     return path
@@ -193,13 +196,16 @@ def bound_file(tmp_path_factory):
 @pytest.fixture(scope="module")
 def quick_run(tmp_path_factory, bound_file):
     out = tmp_path_factory.mktemp("tuned")
-    assert optimize_gains.main(QUICK + ["--bound", str(bound_file), "--out", str(out)]) == 0
+    # The shipped 10 s bounds hold the same rows (held-out seeds 1000, 2000) but at another horizon than
+    # --heldout-t1 2: they must be passed over (with a note) for the fixture's bound of the right horizon.
+    shipped = [arg for p in optimize_gains.gap.DEFAULT_BOUND_FILES for arg in ("--bound", str(p))]
+    assert optimize_gains.main(QUICK + shipped + ["--bound", str(bound_file), "--out", str(out)]) == 0
     return out
 
 
 def test_quick_run_writes_every_output(quick_run):
     out = quick_run
-    for name in ("gains.json", "history.csv", "report.json", "checkpoint.pkl", *optimize_gains.figures.FILENAMES):
+    for name in ("gains.json", "history.csv", "report.json", "checkpoint.npz", *optimize_gains.figures.FILENAMES):
         assert (out / name).is_file(), name
     for name in optimize_gains.figures.FILENAMES:
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -237,6 +243,7 @@ def test_quick_run_writes_every_output(quick_run):
     assert np.all(compare.load_history(out)["t_max"] <= bound)
     # the optimality gap: each held-out row matched with its ISE* by state and plant
     assert (out / "tuning_gap.png").is_file()
+    assert report["optimality_gap_notes"] == []  # the fixture's bound serves both sets
     for name in ("nominal", "uncertain"):
         g = report["optimality_gap"][name]
         assert g["n"] == g["n_bound_converged"] == 2
@@ -386,7 +393,7 @@ def test_bad_certificate_and_plant_flags_are_usage_errors(tmp_path, capsys, extr
 
 
 def test_resume_of_a_folder_that_is_not_a_checkpoint(tmp_path, capsys):
-    (tmp_path / "checkpoint.pkl").write_bytes(b"not a pickle")
+    (tmp_path / "checkpoint.npz").write_bytes(b"not an npz")
     before = snapshot(tmp_path)
     assert optimize_gains.main(["--resume", str(tmp_path)]) == 2
     assert "cannot be read" in capsys.readouterr().err
@@ -414,14 +421,3 @@ def test_help_runs():
     with pytest.raises(SystemExit) as e:
         optimize_gains.main(["--help"])
     assert e.value.code == 0
-
-
-def test_checkpoint_without_robot_is_a_two_link_run(tmp_path):
-    """A checkpoint written before --robot existed resumes as the two-link run it was, and no other."""
-    from tuning import checkpoint
-
-    config = {"robot": "two-link", "seed": 0}
-    checkpoint.save(tmp_path, {"config": {"seed": 0}, "iteration": 3})
-    assert checkpoint.load(tmp_path, config)["iteration"] == 3
-    with pytest.raises(checkpoint.CheckpointError, match="robot: checkpoint 'two-link', now 'puma560'"):
-        checkpoint.load(tmp_path, dict(config, robot="puma560"))

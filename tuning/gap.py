@@ -4,20 +4,27 @@ ISE* of a held-out (state, plant) row comes from a bound.npz of `python -m sffta
 (docs/bound.md): an open-loop optimum with the plant and the disturbance known in advance, so no
 causal controller reaches it and ISE / ISE* >= 1 says how much headroom is left. The bound is
 expensive (seconds per state), so the tuner does not compute it: it reads bound files and uses the
-one whose states and plants are exactly those of a held-out set. The committed files cover the
-default held-out sets (64 states, seed 1000; nominal plant, and held-out plants of seed 2000):
+one whose states and plants are exactly those of a held-out set and whose settings are those of the
+held-out rollouts: the horizon t1, the torque limit u_max, and a disturbance that stands for the full
+one they face (full, or slow, which moves ISE* by < 1e-4, docs/bound.md). A file that holds the
+rows but differs in a setting, or does not record it, is not used, and the tuner says why
+(`settings_mismatch`): an ISE* of another horizon would give a meaningless ratio. The committed files
+cover the default held-out sets (64 states, seed 1000; nominal plant, and held-out plants of seed 2000;
+t1 = 10 s, u_max = 30 N m, disturbance slow):
 
     python -m sfftac_jax bound --n 64 --seed 1000 --out DIR
     python -m sfftac_jax bound --n 64 --seed 1000 --plant-spread 0.2 --payload 0:0.5 --plant-seed 2000 \
         --no-jit --out DIR
 """
 
+import zipfile
 from pathlib import Path
 
 import numpy as np
 from matplotlib.figure import Figure
 
 from sfftac_jax.montecarlo import initial_error_norm
+from sfftac_jax.optimal_control import DISTURBANCES
 from sfftac_jax.plant import paper_true_arm
 from sfftac_jax.reference import PaperReference
 from sfftac_jax.uncertainty import PLANT_FIELDS
@@ -28,25 +35,71 @@ DEFAULT_BOUND_FILES = (HERE / "heldout_bound_nominal.npz", HERE / "heldout_bound
 
 FIGURE = "tuning_gap.png"
 
-SHIPPED_FIELDS = ("x0", "ise_star", "converged", "intervals", "sfftac_ise", "nsftsmc_ise")
+SETTINGS = ("t1", "u_max", "disturbance")
+"""The settings of `bound` that change ISE*, recorded in bound.npz (t1 also as the grid t's end)."""
+
+SHIPPED_FIELDS = ("x0", "ise_star", "converged", "intervals", "sfftac_ise", "nsftsmc_ise", *SETTINGS)
 """The fields of a bound.npz kept in the shipped files, with every plant_<field>."""
 
+ROLLOUT_DISTURBANCES = ("full", "slow")
+"""The bound disturbances that stand for the full one of the held-out rollouts (slow: ISE* within 1e-4)."""
 
-def load_bound(path: str | Path) -> dict[str, np.ndarray]:
-    """x0 (N, 4), ise_star (N,), converged (N,) and plant_<field> (N,) of a bound.npz; a file written
-    without plant fields is on the paper's true plant. ValueError if it is not a bound file."""
+
+def load_bound(path: str | Path) -> dict:
+    """x0 (N, 4), ise_star (N,), converged (N,), plant_<field> (N,) and those of SETTINGS it records
+    (t1 and u_max floats, disturbance a str) of a bound.npz, and its path; a file written without plant
+    fields is on the paper's true plant. ValueError (one line) if it is not a bound file of the two-link arm."""
+    name = f"--bound: {str(path)!r}"
     try:
-        with np.load(path, allow_pickle=False) as z:
+        loaded = np.load(path, allow_pickle=False)
+        if not isinstance(loaded, np.lib.npyio.NpzFile):  # a .npy holds one array
+            raise ValueError("a single .npy array, not an .npz archive")
+        with loaded as z:
             data = {k: np.asarray(z[k]) for k in z.files}
-    except (OSError, ValueError) as e:
-        raise ValueError(f"--bound: {str(path)!r} is not a readable bound.npz ({e})") from None
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
+        raise ValueError(f"{name} is not a readable bound.npz ({' '.join(str(e).split())})") from None
     missing = {"x0", "ise_star", "converged"} - set(data)
     if missing:
-        raise ValueError(f"--bound: {str(path)!r} has no {', '.join(sorted(missing))}: not a bound.npz")
-    n = len(data["x0"])
+        raise ValueError(f"{name} has no {', '.join(sorted(missing))}: not a bound.npz")
+    x0 = data["x0"]
+    if x0.ndim != 2 or x0.shape[1] != 4 or x0.dtype.kind not in "iuf":
+        raise ValueError(f"{name}: x0 is a {x0.dtype} array of shape {x0.shape}, not (N, 4) states of the two-link arm")
+    n = len(x0)
     for f in PLANT_FIELDS:
         data.setdefault(f"plant_{f}", np.full(n, float(getattr(paper_true_arm(), f))))
-    return data
+    for key in ("ise_star", "converged", *(f"plant_{f}" for f in PLANT_FIELDS)):
+        if data[key].shape != (n,) or data[key].dtype.kind not in "biuf":
+            raise ValueError(f"{name}: {key} is a {data[key].dtype} array of shape {data[key].shape}, not ({n},)")
+    out = {**data, "path": str(path)}
+    if "t1" not in data and "t" in data and data["t"].ndim == 1 and data["t"].size:
+        out["t1"] = data["t"][-1]  # bound files written before t1 was recorded have the grid
+    for key in ("t1", "u_max"):
+        if key in out:
+            v = np.asarray(out[key])
+            if v.shape != () or v.dtype.kind not in "iuf" or not float(v) > 0:
+                raise ValueError(f"{name}: {key} is not one positive number")
+            out[key] = float(v)
+    if "disturbance" in out:
+        v = np.asarray(out["disturbance"])
+        if v.shape != () or v.dtype.kind != "U" or str(v) not in DISTURBANCES:
+            raise ValueError(f"{name}: disturbance is not one of {', '.join(DISTURBANCES)}")
+        out["disturbance"] = str(v)
+    return out
+
+
+def settings_mismatch(bound: dict, t1: float, u_max: float) -> str | None:
+    """Why the bound's ISE* is not the least ISE of the held-out rollouts (horizon t1, torque limit
+    u_max on each joint, full disturbance), or None if its settings are theirs."""
+    missing = [k for k in SETTINGS if k not in bound]
+    if missing:
+        return f"{bound['path']} records no {', '.join(missing)} (written by an older `bound`; run it again)"
+    if abs(bound["t1"] - t1) > 1e-9 * max(1.0, t1):
+        return f"{bound['path']} is over t1 = {bound['t1']:g} s, the held-out rollouts over {t1:g} s"
+    if abs(bound["u_max"] - u_max) > 1e-12 * u_max:
+        return f"{bound['path']} has u_max = {bound['u_max']:g} N m, the held-out rollouts {u_max:g} N m"
+    if bound["disturbance"] not in ROLLOUT_DISTURBANCES:
+        return f"{bound['path']} has disturbance {bound['disturbance']!r}, the held-out rollouts the full one"
+    return None
 
 
 def matching_rows(bound: dict, x0s: np.ndarray, plants) -> np.ndarray | None:
@@ -124,6 +177,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         data = load_bound(args.bound)
         write_npz(args.out, **{k: v for k, v in data.items() if k in SHIPPED_FIELDS or k.startswith("plant_")})
+        missing = [k for k in SETTINGS if k not in data]
+        if missing:
+            print(f"note: {args.bound} records no {', '.join(missing)}: the tuner will not use it", file=sys.stderr)
     except (ValueError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

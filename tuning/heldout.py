@@ -13,15 +13,18 @@ import jax
 import numpy as np
 
 from sfftac_jax.batch import rollout_metrics
+from sfftac_jax.digital import DigitalLoop, digital_rollout_metrics, row_key
 from sfftac_jax.gains import SFFTACGains, as_arrays
 from sfftac_jax.metrics import TOL
 from sfftac_jax.montecarlo import percentile_inf
 from sfftac_jax.robots import get_robot
 from sfftac_jax.simulate import ACCURATE
 
-from .objective import CostWeights, band_integrand
+from .objective import CostWeights, band_integrand, tail_mean
 from .sharding import map_states
 
+DIGITAL_LANES = 16
+"""Held-out digital rollouts vmapped together per device (as montecarlo.DIGITAL_LANES)."""
 ARM_LANES = 8
 """Held-out rollouts vmapped together per device for a robot other than the two-link arm."""
 HELDOUT_T1 = 10.0
@@ -29,16 +32,22 @@ HELDOUT_T1 = 10.0
 
 
 class HeldOutRollout(NamedTuple):
-    """`rollout_metrics` of one (state, plant) row for `controller` ("sfftac" | "nsftsmc"); hashable for the cache."""
+    """`rollout_metrics` of one (state, plant, noise id) row for `controller` ("sfftac" | "nsftsmc"), on the
+    continuous loop (ACCURATE) or on `digital` with the noise of fold_in(PRNGKey(noise_seed), noise id);
+    hashable for the cache."""
 
     controller: str
     t1: float
     robot: str = "two-link"
+    digital: DigitalLoop | None = None
+    noise_seed: int = 0
 
     def __call__(self, gains, row):
-        x0, plant = row
+        x0, plant, noise_id = row
         loop = get_robot(self.robot).closed_loop(self.controller, gains).with_plant(plant)
-        return rollout_metrics(loop, x0, self.t1, solver=ACCURATE, tol=TOL)
+        if self.digital is None:
+            return rollout_metrics(loop, x0, self.t1, solver=ACCURATE, tol=TOL)
+        return digital_rollout_metrics(loop, x0, self.t1, self.digital, row_key(self.noise_seed, noise_id), TOL)
 
 
 def initial_states(key, n: int, robot: str = "two-link") -> np.ndarray:
@@ -52,39 +61,72 @@ def heldout_states(seed: int, n: int, robot: str = "two-link") -> np.ndarray:
 
 
 def evaluate(
-    gains: SFFTACGains, batch: tuple, t1: float = HELDOUT_T1, controller: str = "sfftac", robot: str = "two-link"
+    gains: SFFTACGains, batch: tuple, t1: float = HELDOUT_T1, controller: str = "sfftac", robot: str = "two-link",
+    digital: DigitalLoop | None = None, noise_seed: int = 0, noise_ids=None,
 ) -> dict:
     """Per-row metrics (see rollout_metrics) of every held-out (state, plant) row of batch = (x0s,
-    plants), host arrays with leading axis N."""
+    plants), host arrays with leading axis N; on `digital`, row i's noise is fold_in(PRNGKey(noise_seed), id_i),
+    id_i = noise_ids[i] (default i), and the metrics add torque_variation."""
     # An n-joint arm's vector field is library code of many small ops: one state at a time costs 5x per
-    # state what 8 vmapped states do (benchmarks/robots.py). The two-link arm keeps one at a time.
+    # state what 8 vmapped states do (benchmarks/robots.py). The two-link arm keeps one at a time, except on
+    # the digital loop, whose fixed grid costs the same for every row (no lane waits for another).
     lanes = None if get_robot(robot).is_paper_arm else ARM_LANES
-    return map_states(HeldOutRollout(controller, float(t1), robot), as_arrays(gains), batch, lanes=lanes)
+    if digital is not None:
+        lanes = DIGITAL_LANES
+    x0s, plants = batch
+    ids = np.arange(len(x0s)) if noise_ids is None else noise_ids
+    rows = (x0s, plants, np.asarray(ids, dtype=np.float64))
+    fn = HeldOutRollout(controller, float(t1), robot, digital, noise_seed)
+    return map_states(fn, as_arrays(gains), rows, lanes=lanes)
 
 
-def heldout_cost(metrics: dict, weights: CostWeights, t1: float = HELDOUT_T1) -> float:
-    """Mean of ISE + w_time * ITAE + w_band * band over the set; inf if any rollout failed or is non-finite."""
+def row_costs(metrics: dict, weights: CostWeights, t1: float = HELDOUT_T1, u_max=None) -> np.ndarray:
+    """ISE + w_time * ITAE + w_band * band (+ w_tv * tv on the digital loop, u_max the actuator limit) per row."""
     err = metrics["err"]
     t = np.linspace(0.0, t1, err.shape[1])
     itae = np.trapezoid(t * err, t, axis=1)
     band = np.trapezoid(band_integrand(err), t, axis=1)
     per_state = metrics["ise"] + weights.time * itae + weights.band * band
+    if "torque_variation" in metrics and weights.tv > 0:
+        n = np.shape(metrics["max_abs_u"])[1]
+        per_state = per_state + weights.tv * metrics["torque_variation"] / (n * float(np.mean(u_max)))
+    return per_state
+
+
+def heldout_cost(metrics: dict, weights: CostWeights, t1: float = HELDOUT_T1, u_max=30.0) -> float:
+    """mean + w_tail * CVaR of the row costs (`row_costs`) over the set; inf if any rollout failed or is
+    non-finite."""
+    per_state = row_costs(metrics, weights, t1, u_max)
     if not (np.all(metrics["success"]) and np.all(np.isfinite(per_state))):
         return math.inf
-    return float(np.mean(per_state))
+    total = float(np.mean(per_state))
+    if weights.tail > 0:
+        total += weights.tail * tail_mean(per_state, weights.tail_level)[0]
+    return total
 
 
-def statistics(metrics: dict, weights: CostWeights, t1: float = HELDOUT_T1) -> dict:
+def statistics(metrics: dict, weights: CostWeights, t1: float = HELDOUT_T1, u_max=30.0) -> dict:
     """The report's numbers for one controller on the held-out set (means over states).
 
     settle_time_p50/p95: percentiles over all states at tol 0.01 rad, never settled = +inf (null
-    in JSON); steady_state_error: mean over states of the RMS of err over [t1 - 2, t1];
-    peak_abs_u: max over states and time, per joint [N m].
+    in JSON); settle_time_max: the worst row; steady_state_error: mean over states of the RMS of err
+    over [t1 - 2, t1]; peak_abs_u: max over states and time, per joint [N m]; worst_row: the row of
+    the highest cost (`row_costs`) with its numbers; torque_variation_mean (digital sets only) [N m / s].
     """
     settle = np.asarray(metrics["settle_time"], np.float64)
     settle = np.where(np.isnan(settle), np.inf, settle)
+    per_row = row_costs(metrics, weights, t1, u_max)
+    worst = int(np.argmax(np.where(np.isfinite(per_row), per_row, np.inf)))
+    extra = {}
+    if "torque_variation" in metrics:
+        extra["torque_variation_mean"] = float(np.mean(metrics["torque_variation"]))
     return {
-        "heldout_cost": heldout_cost(metrics, weights, t1),
+        **extra,
+        "settle_time_max": float(np.max(settle)),
+        "worst_row": {"index": worst, "cost": float(per_row[worst]), "ise": float(metrics["ise"][worst]),
+                      "settle_time": float(settle[worst]),
+                      "steady_state_error": float(metrics["steady_state_error"][worst])},
+        "heldout_cost": heldout_cost(metrics, weights, t1, u_max),
         "mean_ise": float(np.mean(metrics["ise"])),
         "settle_time_p50": percentile_inf(settle, 50.0),
         "settle_time_p95": percentile_inf(settle, 95.0),

@@ -2,19 +2,26 @@
 
 Cost of one rollout from x0 over [0, T] (saved grid every 0.01 s, trapezoidal rule):
 
-    J = ISE + w_time * ITAE + w_band * band + w_effort * effort + w_chatter * chatter
+    J = ISE + w_time * ITAE + w_band * band + w_effort * effort + w_chatter * chatter + w_tv * tv
     ISE     = int ||z1||^2 dt                                   [rad^2 s]   (sfftac_jax.metrics.ise)
     ITAE    = int t err(t) dt,  err = max_i |z1_i|             [rad s^2]   late error weighs more
     band    = int err^2 / (err^2 + tol^2) dt,  tol = 0.01 rad  [s]         soft time outside the band
     effort  = int ||u / u_max||^2 dt / n                        [s]
     chatter = sum_k ||u(t_k+1) - u(t_k)||^2 / (n u_max^2)       [-]        torque chattering
+    tv      = sum_k |u_k - u_(k-1)|_1 / (t1 n u_max)            [1/s]      the digital loop's torque
+                                                                           variation per second, normalised
 
 ISE alone is blind to the small errors that decide the settling time and the steady-state error
 (an error of 0.005 rad adds 2.5e-5 rad^2 per second to an ISE of 1..15): `band` is a smooth count
 of the seconds spent outside the settling tolerance, so its gradient pulls the error into the band
 sooner and deeper (an error of tol / 4 still costs 0.06 per second).
 
-The batch cost is the mean of J over the states whose gradient is kept (`robust_mean`).
+With `CostWeights.digital` set, every rollout is the sampled controller of `sfftac_jax.digital`, each
+row with its own sensor noise, keyed by its noise id (common random numbers: the same rows see the
+same noise at every iterate).
+
+The batch cost is mean(J) + w_tail * CVaR_a(J) over the rows whose gradient is kept (`robust_mean`):
+CVaR_a is the mean of the worst ceil(a B) of the B rows, the tail that a mean alone neglects.
 Gradients are forward-mode sensitivities (`jax.jacfwd` through diffrax.ForwardMode) of the
 Tsit5 solve at rtol = atol = 1e-9: with 13 parameters they took 1.25x the wall time of reverse
 mode (RecursiveCheckpointAdjoint) on a measured batch but compiled in half the time (23 s against
@@ -22,6 +29,7 @@ mode (RecursiveCheckpointAdjoint) on a measured batch but compiled in half the t
 needs. See docs/tuning.md for why this solver and the varpi2 floor.
 """
 
+import math
 from typing import NamedTuple
 
 import diffrax
@@ -30,6 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from sfftac_jax.digital import DigitalLoop, row_key, simulate_digital
 from sfftac_jax.gains import SFFTACGains
 from sfftac_jax.metrics import TOL, ise, tracking_error
 from sfftac_jax.plant import AbstractManipulator
@@ -53,12 +62,19 @@ this is the % change of J per % change of a gain: finite differences of converge
 
 
 class CostWeights(NamedTuple):
-    """Weights of the optional terms of J (ISE always has weight 1)."""
+    """Weights of the optional terms of J (ISE always has weight 1), of the batch's tail, and the loop J
+    is measured on: `digital` None for the continuous loop, else the sampled controller with noise keyed
+    by fold_in(PRNGKey(noise_seed), row's noise id)."""
 
     time: float = 0.1
     band: float = 1.0
     effort: float = 0.0
     chatter: float = 0.0
+    tv: float = 0.0
+    tail: float = 0.0
+    tail_level: float = 0.25
+    digital: DigitalLoop | None = None
+    noise_seed: int = 0
 
 
 def band_integrand(err, tol: float = TOL):
@@ -66,12 +82,15 @@ def band_integrand(err, tol: float = TOL):
     return err**2 / (err**2 + tol**2)
 
 
-def cost_terms(t: Float[Array, " N"], z1: Float[Array, "N n"], u: Float[Array, "N n"], u_max) -> dict[str, Array]:
-    """The five terms of J on a saved trajectory."""
+def cost_terms(
+    t: Float[Array, " N"], z1: Float[Array, "N n"], u: Float[Array, "N n"], u_max, tv=0.0
+) -> dict[str, Array]:
+    """The six terms of J on a saved trajectory; tv the digital loop's torque variation per second [N m / s]."""
     n = z1.shape[-1]
     un = u / u_max
     err = tracking_error(z1)
     return {
+        "tv": tv / (n * jnp.mean(jnp.asarray(u_max))),
         "ise": ise(t, z1),
         "itae": jnp.trapezoid(t * err, t),
         "band": jnp.trapezoid(band_integrand(err), t),
@@ -88,18 +107,31 @@ def combine(terms: dict, weights: CostWeights):
         + weights.band * terms["band"]
         + weights.effort * terms["effort"]
         + weights.chatter * terms["chatter"]
+        + weights.tv * terms["tv"]
     )
+
+
+def tail_mean(values: np.ndarray, level: float) -> tuple[float, np.ndarray]:
+    """(CVaR_level, the indices it averages): the mean of the worst ceil(level * B) of B values."""
+    values = np.asarray(values, np.float64)
+    k = max(1, math.ceil(level * values.size))
+    worst = np.argsort(-values, kind="stable")[:k]
+    return float(values[worst].mean()), worst
 
 
 def rollout_cost(
     gains: SFFTACGains, x0, plant: AbstractManipulator, t1: float, weights: CostWeights,
-    solver: SolverConfig = TRAIN_SOLVER, robot: str = "two-link",
+    solver: SolverConfig = TRAIN_SOLVER, robot: str = "two-link", noise_id=0,
 ):
     """(J, success) of one SFFTAC rollout of `robot`'s loop (disturbance and saturation on) around
-    the true plant `plant` (the controller keeps the robot's nominal model)."""
+    the true plant `plant` (the controller keeps the robot's nominal model); on the digital loop of
+    `weights.digital` with the noise of `noise_id` if it is set."""
     loop = get_robot(robot).closed_loop("sfftac", gains).with_plant(plant)
-    traj = simulate(loop, x0, t1, solver=solver)
-    J = combine(cost_terms(traj.t, traj.z1, traj.u, loop.controller.u_max), weights)
+    if weights.digital is None:
+        traj, tv = simulate(loop, x0, t1, solver=solver), 0.0
+    else:
+        traj, tv = simulate_digital(loop, x0, t1, weights.digital, row_key(weights.noise_seed, noise_id))
+    J = combine(cost_terms(traj.t, traj.z1, traj.u, loop.controller.u_max, tv), weights)
     return J, traj.success
 
 
@@ -113,10 +145,12 @@ class StateGradient(NamedTuple):
 
     def __call__(self, args, row):
         theta, reparam = args
-        x0, plant = row
+        x0, plant, *rest = row  # (x0, plant) or (x0, plant, noise id)
+        noise_id = rest[0] if rest else 0
 
         def f(th):
-            J, ok = rollout_cost(reparam.to_gains(th), x0, plant, self.t1, self.weights, self.solver, self.robot)
+            J, ok = rollout_cost(reparam.to_gains(th), x0, plant, self.t1, self.weights, self.solver, self.robot,
+                                 noise_id)
             return J, (J, ok)
 
         grad, (J, ok) = jax.jacfwd(f, has_aux=True)(theta)
@@ -124,7 +158,7 @@ class StateGradient(NamedTuple):
 
 
 class CandidateCost(NamedTuple):
-    """J of one (candidate, state, plant) row (theta (P), x0 (2n), plant), without gradients (CMA-ES).
+    """J of one (candidate, state, plant, noise id) row (theta (P), x0 (2n), plant, ()), without gradients (CMA-ES).
 
     Pairs rather than a vmap over candidates: a vmapped solve runs in lockstep until its stiffest
     lane is done, and CMA-ES samples stiff gains (one measured generation took 2 min that way).
@@ -136,8 +170,10 @@ class CandidateCost(NamedTuple):
     robot: str = "two-link"
 
     def __call__(self, reparam, row):
-        theta, x0, plant = row
-        J, ok = rollout_cost(reparam.to_gains(theta), x0, plant, self.t1, self.weights, self.solver, self.robot)
+        theta, x0, plant, *rest = row
+        noise_id = rest[0] if rest else 0
+        J, ok = rollout_cost(reparam.to_gains(theta), x0, plant, self.t1, self.weights, self.solver, self.robot,
+                             noise_id)
         return {"cost": J, "success": ok}
 
 
@@ -150,9 +186,12 @@ class BatchGradient(NamedTuple):
     per_state_cost: np.ndarray
 
 
-def robust_mean(cost: np.ndarray, grad: np.ndarray, success: np.ndarray) -> BatchGradient:
-    """Mean cost and gradient over the states whose rollout succeeded and whose gradient is finite
-    with relative sensitivity <= MAX_RELATIVE_SENSITIVITY; zero gradient and inf cost if none."""
+def robust_mean(
+    cost: np.ndarray, grad: np.ndarray, success: np.ndarray, tail: float = 0.0, tail_level: float = 0.25
+) -> BatchGradient:
+    """Cost mean(J) + tail * CVaR_tail_level(J) and its gradient over the states whose rollout succeeded and
+    whose gradient is finite with relative sensitivity <= MAX_RELATIVE_SENSITIVITY; zero gradient and inf
+    cost if none."""
     cost, grad = np.asarray(cost, np.float64), np.asarray(grad, np.float64)
     finite = np.isfinite(cost) & np.all(np.isfinite(grad), axis=1) & np.asarray(success, bool)
     with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
@@ -160,24 +199,29 @@ def robust_mean(cost: np.ndarray, grad: np.ndarray, success: np.ndarray) -> Batc
     keep = finite & (rel <= MAX_RELATIVE_SENSITIVITY)
     if not keep.any():
         return BatchGradient(np.inf, np.zeros(grad.shape[1]), int(cost.size), cost)
-    return BatchGradient(float(cost[keep].mean()), grad[keep].mean(axis=0), int((~keep).sum()), cost)
+    kept_cost, kept_grad = cost[keep], grad[keep]
+    total, total_grad = float(kept_cost.mean()), kept_grad.mean(axis=0)
+    if tail > 0:
+        cvar, worst = tail_mean(kept_cost, tail_level)
+        total, total_grad = total + tail * cvar, total_grad + tail * kept_grad[worst].mean(axis=0)
+    return BatchGradient(total, total_grad, int((~keep).sum()), cost)
 
 
 def batch_gradient(
     theta, reparam: Reparam, batch: tuple, t1: float, weights: CostWeights, robot: str = "two-link"
 ) -> BatchGradient:
-    """Per-row forward-mode gradients over batch = (x0s (B, 2n), plants with leading axis B), sharded
-    over every device, robustly averaged."""
+    """Per-row forward-mode gradients over batch = (x0s (B, 2n), plants with leading axis B, noise ids (B,)),
+    sharded over every device, robustly averaged (with the tail term of `weights`)."""
     save_grid(t1)
     out = map_states(StateGradient(t1, weights, robot=robot), (jnp.asarray(theta), reparam), batch)
-    return robust_mean(out["cost"], out["grad"], out["success"])
+    return robust_mean(out["cost"], out["grad"], out["success"], weights.tail, weights.tail_level)
 
 
 def candidate_costs(
     thetas, reparam: Reparam, batch: tuple, t1: float, weights: CostWeights, robot: str = "two-link"
 ) -> np.ndarray:
-    """Mean J over the batch's (state, plant) rows for each candidate theta (K, P) -> (K,); inf where
-    any rollout failed."""
+    """mean(J) + tail * CVaR(J) over the batch's (state, plant, noise id) rows for each candidate theta (K, P)
+    -> (K,); inf where any rollout failed."""
     save_grid(t1)
     thetas = np.asarray(thetas, np.float64)
     k, b = len(thetas), len(batch[0])
@@ -188,4 +232,7 @@ def candidate_costs(
     rows = (np.repeat(thetas, b, axis=0), *jax.tree.map(tile, tuple(batch)))
     out = map_states(CandidateCost(t1, weights, robot=robot), reparam, rows)
     cost = np.where(out["success"], out["cost"], np.inf).reshape(k, b)
-    return np.mean(cost, axis=1)
+    total = np.mean(cost, axis=1)
+    if weights.tail > 0:
+        total = total + weights.tail * np.array([tail_mean(c, weights.tail_level)[0] for c in cost])
+    return total

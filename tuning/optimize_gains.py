@@ -12,7 +12,7 @@ DIR/gains.json always holds the best gains so far on that held-out cost, with th
 `--robot puma560` (or a URDF) tunes on that n-joint arm instead of the paper's (docs/robots.md).
 
 Writes in DIR (atomically, through sfftac_jax.io): gains.json, history.csv, report.json,
-tuning_cost.png, tuning_tracking.png, tuning_settling.png and checkpoint.pkl. docs/tuning.md
+tuning_cost.png, tuning_tracking.png, tuning_settling.png and checkpoint.npz. docs/tuning.md
 describes the cost, the gradient hazard and how it is handled, and every file.
 """
 
@@ -32,12 +32,15 @@ from tqdm import tqdm  # noqa: E402
 from sfftac_jax.bounds import DEFAULT_ZETA, bounds_summary, gains_with_certificate, t_max  # noqa: E402
 from sfftac_jax.cli import (  # noqa: E402
     UsageError,
+    add_digital_arguments,
     add_plant_arguments,
     add_robot_argument,
+    digital_loop,
     positive_float,
     positive_int,
     resolve_robot,
     run_reporting_errors,
+    seed_int,
     zeta_type,
 )
 from sfftac_jax.gains import SFFTACGains, gains_from_dict, gains_to_dict, load_gains  # noqa: E402
@@ -47,7 +50,7 @@ from sfftac_jax.robots import get_robot  # noqa: E402
 from sfftac_jax.simulate import ACCURATE, SAVE_DT, save_grid  # noqa: E402
 from sfftac_jax.uncertainty import PlantSpread, batch_of, sample_plants  # noqa: E402
 
-from . import checkpoint, figures, gap, heldout  # noqa: E402
+from . import checkpoint, deployment, figures, gap, heldout  # noqa: E402
 from .certificate import Certificate  # noqa: E402
 from .methods import METHODS, make_method  # noqa: E402
 from .objective import CostWeights  # noqa: E402
@@ -82,6 +85,29 @@ def nonnegative_float(text: str) -> float:
     return x
 
 
+def tail_level(text: str) -> float:
+    x = nonnegative_float(text)
+    if not 0.0 < x <= 1.0:
+        raise argparse.ArgumentTypeError(f"must lie in (0, 1], got {text}")
+    return x
+
+
+def nonnegative_int(text: str) -> int:
+    try:
+        x = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if not 0 <= x <= 1000:
+        raise argparse.ArgumentTypeError(f"must be an integer in [0, 1000], got {text}")
+    return x
+
+
+TRAIN_RATE = 1000
+TRAIN_NOISE = (1e-3, 0.1)
+"""The default training loop: the digital controller at 1 kHz with sensor noise of std 1e-3 rad on q and
+0.1 rad/s on qd, the harder of the deployment conditions (tuning/deployment.py); chosen by measurement
+(docs/tuning.md). `--rate continuous` trains on the continuous loop, without these noise defaults."""
+
 PLANT_KEY = 1
 """Training plants of iteration k use key fold_in(fold_in(PRNGKey(seed), k), PLANT_KEY)."""
 
@@ -114,18 +140,19 @@ def build_parser() -> argparse.ArgumentParser:
             "random initial states plus the paper's two cases, each on a true plant drawn around the "
             "paper's (robust tuning), keeping the certified fixed-time bound T_max <= --max-t-max, with "
             "best-so-far selection on a held-out set. Writes DIR/gains.json, history.csv, report.json, "
-            "three figures and checkpoint.pkl (docs/tuning.md)."
+            "three figures and checkpoint.npz (docs/tuning.md)."
         ),
     )
     p.add_argument("--out", metavar="DIR", help="output folder (created if missing; with --resume: that one)")
     add_robot_argument(p)
-    p.add_argument("--iters", type=positive_int, default=60, help="iterations in total (default 60)")
-    p.add_argument("--batch", type=positive_int, default=6, help="random states per iteration, plus the 2 paper cases")
+    p.add_argument("--iters", type=positive_int, default=80, help="iterations in total (default 80)")
+    p.add_argument("--batch", type=positive_int, default=12,
+                   help="random states per iteration, plus the 2 paper cases (default 12)")
     p.add_argument("--lr", type=positive_float, default=0.15, help="Adam step size on the log-scale theta (0.15)")
     p.add_argument("--method", choices=METHODS, default="adam", help="default adam; cmaes needs [bench]")
     p.add_argument("--sigma0", type=positive_float, default=0.3,
                    help="CMA-ES initial step / random search's spread in theta, a log scale (default 0.3)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the training batches (default 0)")
+    p.add_argument("--seed", type=seed_int, default=0, help="seed of the training batches (default 0)")
     p.add_argument("--init", metavar="FILE.json", help="starting gains, docs/metrics.md format (default: the paper's)")
     p.add_argument("--freeze", metavar="KEYS", help="comma-separated gains held at their start value, e.g. k1,lambda1")
     p.add_argument("--resume", metavar="DIR", help="continue the checkpoint in DIR (same options; --iters may grow)")
@@ -135,25 +162,37 @@ def build_parser() -> argparse.ArgumentParser:
                         "(17.57 s for the paper's gains); inf: no certificate")
     c.add_argument("--zeta", type=zeta_type, default=DEFAULT_ZETA, help=f"zeta of T_max (default {DEFAULT_ZETA:g})")
     add_plant_arguments(p, spread=0.2, payload="0:0.5")
+    add_digital_arguments(p, rate=TRAIN_RATE, noise_q=TRAIN_NOISE[0], noise_qd=TRAIN_NOISE[1])
     g = p.add_argument_group("cost (docs/tuning.md)")
-    g.add_argument("--horizon", type=positive_float, default=3.0, help="training horizon [s], multiple of 0.01 (3)")
+    g.add_argument("--horizon", type=positive_float, default=4.0, help="training horizon [s], multiple of 0.01 (4)")
     g.add_argument("--w-time", type=nonnegative_float, default=0.1, help="weight of ITAE = int t err dt (0.1)")
-    g.add_argument("--w-band", type=nonnegative_float, default=1.0, help="weight of the seconds outside 0.01 rad (1)")
+    g.add_argument("--w-band", type=nonnegative_float, default=2.0, help="weight of the seconds outside 0.01 rad (2)")
     g.add_argument("--w-effort", type=nonnegative_float, default=0.0, help="weight of int |u/u_max|^2 dt / n (0)")
     g.add_argument("--w-chatter", type=nonnegative_float, default=0.0, help="weight of sum |du/u_max|^2 / n (0)")
+    g.add_argument("--w-tv", type=nonnegative_float, default=0.006,
+                   help="weight of the digital loop's torque variation, sum |du|_1 / (t1 n u_max) (0.006)")
+    g.add_argument("--w-tail", type=nonnegative_float, default=0.5,
+                   help="weight of CVaR, the mean cost of the worst --tail-level of the batch's rows (0.5)")
+    g.add_argument("--tail-level", type=tail_level, default=0.25, help="the tail's fraction, in (0, 1] (0.25)")
     g.add_argument(
         "--varpi2-floor", type=positive_float, default=VARPI2_FLOOR, help=f"lower bound on varpi2 ({VARPI2_FLOOR:g})"
     )
     h = p.add_argument_group("held-out set")
     h.add_argument("--heldout", type=positive_int, default=64, help="held-out initial states (default 64)")
-    h.add_argument("--heldout-seed", type=int, default=1000, help="their seed, distinct from --seed's (1000)")
-    h.add_argument("--heldout-plant-seed", type=int, default=2000,
+    h.add_argument("--heldout-seed", type=seed_int, default=1000, help="their seed, distinct from --seed's (1000)")
+    h.add_argument("--heldout-plant-seed", type=seed_int, default=2000,
                    help="seed of the held-out plants, one per held-out state (2000)")
     h.add_argument("--heldout-t1", type=positive_float, default=heldout.HELDOUT_T1, help="their horizon [s] (10)")
     h.add_argument("--bound", action="append", metavar="FILE.npz",
                    help="bound.npz of `python -m sfftac_jax bound` for the optimality gap ISE / ISE* of a held-out "
                         "set whose states and plants it holds exactly (repeatable; default: the bounds shipped "
                         "for the default held-out sets, tuning/heldout_bound_*.npz)")
+    h.add_argument("--heldout-noise-seed", type=seed_int, default=3000,
+                   help="seed of the held-out sensor noise, row i keyed fold_in(PRNGKey(seed), i) (3000)")
+    h.add_argument("--adversary", type=nonnegative_int, default=3, metavar="K",
+                   help="worst-plant search by gradient ascent for the K hardest held-out states (3; 0: off)")
+    h.add_argument("--no-deployment", action="store_true",
+                   help="skip the deployment check (tuning.deployment.CONDITIONS) and the worst-plant search")
     h.add_argument("--eval-every", type=positive_int, default=5, help="held-out evaluation period, iterations (5)")
     h.add_argument("--checkpoint-every", type=positive_int, default=5, help="checkpoint period, iterations (5)")
     return p
@@ -179,6 +218,11 @@ def configuration(args: argparse.Namespace, init: SFFTACGains, free: tuple[str, 
         "w_effort": args.w_effort,
         "w_chatter": args.w_chatter,
         "varpi2_floor": args.varpi2_floor,
+        "w_tv": args.w_tv,
+        "w_tail": args.w_tail,
+        "tail_level": args.tail_level,
+        "digital": None if digital_loop(args) is None else digital_loop(args).describe(),
+        "heldout_noise_seed": args.heldout_noise_seed,
         "heldout": args.heldout,
         "heldout_seed": args.heldout_seed,
         "heldout_t1": args.heldout_t1,
@@ -189,12 +233,14 @@ def configuration(args: argparse.Namespace, init: SFFTACGains, free: tuple[str, 
 
 
 def training_batch(seed: int, iteration: int, n: int, spread: PlantSpread, robot: str = "two-link") -> tuple:
-    """Iteration k's rows (x0s, plants): n states from the default distribution (key fold_in(PRNGKey(seed), k))
-    + the cases 1 and 2 (two-link: the paper's), each with a true plant drawn from `spread` (key
-    fold_in(that key, PLANT_KEY))."""
+    """Iteration k's rows (x0s, plants, noise ids): n states from the default distribution (key
+    fold_in(PRNGKey(seed), k)) + the cases 1 and 2 (two-link: the paper's), each with a true plant drawn from
+    `spread` (key fold_in(that key, PLANT_KEY)) and, on the digital loop, the sensor noise of its id k B + i
+    (B rows; keyed fold_in(PRNGKey(seed), id), see CostWeights)."""
     key = jax.random.fold_in(jax.random.PRNGKey(seed), iteration)
     x0s = heldout.with_paper_cases(heldout.initial_states(key, n, robot), robot)
-    return x0s, sample_plants(jax.random.fold_in(key, PLANT_KEY), len(x0s), spread, get_robot(robot).true_arm)
+    plants = sample_plants(jax.random.fold_in(key, PLANT_KEY), len(x0s), spread, get_robot(robot).true_arm)
+    return x0s, plants, iteration * len(x0s) + np.arange(len(x0s), dtype=np.float64)
 
 
 def history_csv(rows: list[dict]) -> str:
@@ -216,14 +262,24 @@ class Evaluator:
     cases, for the tracking figure) on the nominal true plant, and, when the plant is uncertain, the
     same held-out states on the held-out plants. The selection cost is the mean of the sets' costs."""
 
-    def __init__(self, x_heldout: np.ndarray, plants_heldout, t1: float, weights: CostWeights, robot: str = "two-link"):
+    def __init__(self, x_heldout: np.ndarray, plants_heldout, t1: float, weights: CostWeights, robot: str = "two-link",
+                 noise_seed: int = 0, u_max=30.0):
         x_nominal = heldout.with_paper_cases(x_heldout, robot)
-        self.sets = {"nominal": (x_nominal, batch_of(get_robot(robot).true_arm, len(x_nominal)))}
+        true_arm = get_robot(robot).true_arm
+        self.sets = {"nominal": (x_nominal, batch_of(true_arm, len(x_nominal)))}
         self.robot = robot
         if plants_heldout is not None:
             self.sets["uncertain"] = (x_heldout, plants_heldout)
+        # Training on the digital loop: its held-out sets too (same states and plants, noise of its own seed).
+        self.digital = {name: None for name in self.sets}
+        if weights.digital is not None:
+            self.sets["digital_nominal"] = (x_heldout, batch_of(true_arm, len(x_heldout)))
+            self.digital["digital_nominal"] = weights.digital
+            if plants_heldout is not None:
+                self.sets["digital_uncertain"] = (x_heldout, plants_heldout)
+                self.digital["digital_uncertain"] = weights.digital
         self.n_heldout = len(x_heldout)
-        self.t1, self.weights = t1, weights
+        self.t1, self.weights, self.noise_seed, self.u_max = t1, weights, noise_seed, u_max
         self.t = save_grid(t1, SAVE_DT)
 
     def heldout_rows(self, name: str) -> tuple:
@@ -233,10 +289,11 @@ class Evaluator:
     def __call__(self, gains: SFFTACGains, controller: str = "sfftac") -> dict:
         stats, settle, ise, traces = {}, {}, {}, None
         for name, batch in self.sets.items():
-            metrics = heldout.evaluate(gains, batch, self.t1, controller, self.robot)
+            metrics = heldout.evaluate(gains, batch, self.t1, controller, self.robot, self.digital[name],
+                                       self.noise_seed)
             if name == "nominal":
                 metrics, traces = heldout.split_paper_cases(metrics, self.robot)
-            stats[name] = heldout.statistics(metrics, self.weights, self.t1)
+            stats[name] = heldout.statistics(metrics, self.weights, self.t1, self.u_max)
             settle[name], ise[name] = metrics["settle_time"], metrics["ise"]
         cost = float(np.mean([s["heldout_cost"] for s in stats.values()]))
         return {"cost": cost, "stats": stats, "settle": settle, "ise": ise, "traces": traces}
@@ -256,6 +313,8 @@ def targets(before: dict, after: dict, nsftsmc: dict, after_t_max: float, u_max,
     out = {"t_max_within_paper": {"t_max": after_t_max, "paper_t_max": paper, "met": bool(after_t_max <= paper)}}
     u_max = np.broadcast_to(np.asarray(u_max, np.float64), (n,))
     for name, b in before.items():
+        if name not in TARGET_ISE_RATIO:  # the digital sets: their targets are the deployment section's
+            continue
         a, ns = after[name], nsftsmc[name]
         ratio = a["mean_ise"] / b["mean_ise"]
         out[f"{name}_mean_ise_ratio"] = {"ratio": ratio, "at_most": TARGET_ISE_RATIO[name],
@@ -286,6 +345,8 @@ def targets(before: dict, after: dict, nsftsmc: dict, after_t_max: float, u_max,
 
 def check_inputs(args: argparse.Namespace):
     """Everything that can be wrong with the command line, before anything is written."""
+    if args.rate is None and (args.noise_q, args.noise_qd) == TRAIN_NOISE:
+        args.noise_q, args.noise_qd = 0.0, 0.0  # the continuous loop has exact measurements
     init = SFFTACGains() if args.init is None else load_gains(args.init)
     robot = resolve_robot(args)
     free = parse_freeze(args.freeze)
@@ -314,7 +375,7 @@ def check_inputs(args: argparse.Namespace):
     if args.resume is not None:
         if args.out is not None and Path(args.out).resolve() != Path(args.resume).resolve():
             raise UsageError(f"--out {args.out!r} differs from --resume {args.resume!r}; a resumed run writes there")
-        state = checkpoint.load(Path(args.resume), config)
+        state = checkpoint.load(Path(args.resume), config, method, reparam.start(), HISTORY_COLUMNS)
         if state["iteration"] > args.iters:
             raise UsageError(f"--iters {args.iters} is below the checkpoint's iteration {state['iteration']}")
         out_arg = args.resume
@@ -334,14 +395,18 @@ def run(args: argparse.Namespace) -> int:
     init, robot, reparam, certificate, bounds, method, config, state, out_arg = check_inputs(args)
     out = prepare_out_dir(out_arg)
     t_start = time.perf_counter()
-    weights = CostWeights(args.w_time, args.w_band, args.w_effort, args.w_chatter)
+    digital = digital_loop(args)
+    weights = CostWeights(args.w_time, args.w_band, args.w_effort, args.w_chatter, args.w_tv, args.w_tail,
+                          args.tail_level, digital, args.seed)
+    u_max = np.asarray(robot.actuator_limit(init), np.float64)
     spread = PlantSpread(args.plant_spread, args.payload)
     x_heldout = heldout.heldout_states(args.heldout_seed, args.heldout, args.robot)
     plants_heldout = (
         None if spread.is_nominal
         else sample_plants(jax.random.PRNGKey(args.heldout_plant_seed), args.heldout, spread, robot.true_arm)
     )
-    evaluate = Evaluator(x_heldout, plants_heldout, args.heldout_t1, weights, args.robot)
+    evaluate = Evaluator(x_heldout, plants_heldout, args.heldout_t1, weights, args.robot, args.heldout_noise_seed,
+                         u_max)
     say = tqdm.write
 
     if state is None:
@@ -412,11 +477,50 @@ def run(args: argparse.Namespace) -> int:
     say("evaluating NSFTSMC (paper parameters) on the held-out set ...")
     nsftsmc = evaluate(init, controller="nsftsmc")
     wall = wall0 + time.perf_counter() - t_start
-    gaps = optimality_gaps(evaluate, bounds, state, nsftsmc)
-    write_outputs(out, args, robot, state, nsftsmc, gaps, evaluate.t, wall)
+    gaps, gap_notes = optimality_gaps(evaluate, bounds, state, nsftsmc)
+    for note in gap_notes:
+        say(f"note: {note}")
+    checks = {} if args.no_deployment else robustness_checks(args, robot, state, evaluate, spread, say)
+    wall = wall0 + time.perf_counter() - t_start
+    write_outputs(out, args, robot, state, nsftsmc, gaps, evaluate.t, wall, gap_notes, checks)
     checkpoint.save(out, dict(state, wall_s=wall))
     _print_summary(out, state, nsftsmc, gaps, args.zeta, robot.n)
+    if checks:
+        goals = checks["deployment"]["targets"]
+        missed = [k for k, v in goals.items() if not v["met"]]
+        print(f"deployment targets (report.json: deployment): {len(goals) - len(missed)} of {len(goals)} met"
+              + (f"; missed: {', '.join(missed)}" if missed else ""))
     return 0
+
+
+def robustness_checks(args, robot, state: dict, evaluate: Evaluator, spread: PlantSpread, say) -> dict:
+    """The report's deployment section (tuning.deployment.CONDITIONS on the held-out states, for the starting
+    gains, the tuned gains and NSFTSMC, with its targets) and the worst plants of the adversarial search."""
+    init, after = gains_from_dict(state["config"]["init"]), gains_from_dict(state["best"]["gains"])
+    sets = {name: evaluate.heldout_rows(name) for name in ("nominal", "uncertain") if name in evaluate.sets}
+    t1, weights, seed = evaluate.t1, evaluate.weights, evaluate.noise_seed
+    say(f"deployment check: {', '.join(deployment.CONDITIONS)} on {len(sets)} held-out set(s) ...")
+    stats = {label: deployment.evaluate_conditions(g, sets, t1, weights, args.robot, seed, controller, evaluate.u_max)
+             for label, g, controller in (("before", init, "sfftac"), ("after", after, "sfftac"),
+                                          ("nsftsmc", init, "nsftsmc"))}
+    out = {"deployment": {"conditions": {k: d.describe() for k, d in deployment.CONDITIONS.items()},
+                          "noise_seed": seed, **stats,
+                          "targets": deployment.deployment_targets(stats["before"], stats["after"])},
+           "worst_plants": None}
+    if args.adversary > 0 and "uncertain" in sets:
+        say(f"worst-plant search for the {args.adversary} hardest held-out states ...")
+        x0s, plants = sets["uncertain"]
+        m = heldout.evaluate(after, (x0s, plants), t1, "sfftac", args.robot, weights.digital, seed)
+        costs = heldout.row_costs(m, weights, t1, evaluate.u_max)
+        nominal = robot.true_arm
+        cases = deployment.worst_plants(after, x0s, costs, nominal, spread, t1, weights._replace(noise_seed=seed),
+                                        args.robot, n_states=args.adversary)
+        for case in cases:
+            case["after"] = deployment.settle_on(after, case, nominal, t1, args.robot, weights.digital, seed)
+            case["before"] = deployment.settle_on(init, case, nominal, t1, args.robot, weights.digital, seed)
+        out["worst_plants"] = {"loop": "continuous" if weights.digital is None else weights.digital.describe(),
+                               "box": spread.describe(nominal), "cases": cases}
+    return out
 
 
 def _row(k, train, held, best, grad_norm, n_dropped, rollouts, wall, t_max_now) -> dict:
@@ -428,24 +532,34 @@ def _with_wall(state: dict, t_start: float) -> dict:
     return dict(state, wall_s=state["wall_s"] + time.perf_counter() - t_start)
 
 
-def optimality_gaps(evaluate: Evaluator, bounds: list[dict], state: dict, nsftsmc: dict) -> dict:
-    """{set: tuning.gap.optimality_gap, or None if no bound holds its rows} for before, after and NSFTSMC."""
-    gaps = {}
+def optimality_gaps(evaluate: Evaluator, bounds: list[dict], state: dict, nsftsmc: dict) -> tuple[dict, list]:
+    """({set: tuning.gap.optimality_gap, or None if no usable bound holds its rows} for before, after and
+    NSFTSMC, [notes]): a bound that holds a set's rows is used only if its settings are those of the
+    held-out rollouts (horizon, torque limit, disturbance); each note says why one was not."""
+    u_max = float(gains_from_dict(state["config"]["init"]).u_max)
+    gaps, notes = {}, []
     for name in evaluate.sets:
         x0s, plants = evaluate.heldout_rows(name)
         ise = {"before": state["before"]["ise"][name], "after": state["best"]["ise"][name],
                "nsftsmc": nsftsmc["ise"][name]}
-        gaps[name] = None
+        gaps[name], why = None, []
         for b in bounds:
             idx = gap.matching_rows(b, x0s, plants)
-            if idx is not None:
+            if idx is None:
+                continue
+            mismatch = gap.settings_mismatch(b, evaluate.t1, u_max)
+            if mismatch is None:
                 gaps[name] = gap.optimality_gap(x0s, ise, b, idx)
                 break
-    return gaps
+            why.append(mismatch)
+        if gaps[name] is None and why:
+            notes.append(f"no optimality gap on the {name} held-out set: {'; '.join(why)}")
+    return gaps, notes
 
 
 def write_outputs(
-    out: Path, args, robot, state: dict, nsftsmc: dict, gaps: dict, t: np.ndarray, wall: float
+    out: Path, args, robot, state: dict, nsftsmc: dict, gaps: dict, t: np.ndarray, wall: float, gap_notes=(),
+    checks: dict | None = None,
 ) -> None:
     """report.json and the figures (gains.json and history.csv are kept current by the loop)."""
     before, best = state["before"], state["best"]
@@ -485,6 +599,8 @@ def write_outputs(
         # The T_max target is the paper's bound at zeta = 0.5, whatever --zeta the certificate used.
         "targets": targets(before["stats"], best["stats"], nsftsmc["stats"], t_max(after, DEFAULT_ZETA, n), u_max, n),
         "optimality_gap": gaps,
+        "optimality_gap_notes": list(gap_notes),  # why a bound file that holds a set's rows was not used
+        **(checks or {}),
     }
     write_json(out / "report.json", report)
     history = state["history"]
@@ -502,6 +618,10 @@ def write_outputs(
         save_figure(gap.figure(found), out / gap.FIGURE)
 
 
+SET_LABELS = {"nominal": "nominal plant", "uncertain": "held-out plants",
+              "digital_nominal": "digital loop, nominal plant", "digital_uncertain": "digital loop, held-out plants"}
+
+
 def _print_summary(out: Path, state: dict, nsftsmc: dict, gaps: dict, zeta: float, n: int = 2) -> None:
     it = state["best"]["iteration"]
     where = f"iteration {it}" if it is not None else "the --init gains (no iterate beat them)"
@@ -512,7 +632,7 @@ def _print_summary(out: Path, state: dict, nsftsmc: dict, gaps: dict, zeta: floa
           f"(paper gains {paper_t_max(n):.4g} s at zeta = 0.5)")
     for name in state["before"]["stats"]:
         b, a, n = state["before"]["stats"][name], state["best"]["stats"][name], nsftsmc["stats"][name]
-        label = "nominal plant" if name == "nominal" else "held-out plants"
+        label = SET_LABELS.get(name, name)
         print(f"{label}: mean ISE {b['mean_ise']:.4g} -> {a['mean_ise']:.4g} (x{a['mean_ise'] / b['mean_ise']:.3f}); "
               f"settling p95 {b['settle_time_p95']:.3g} -> {a['settle_time_p95']:.3g} s (NSFTSMC "
               f"{n['settle_time_p95']:.3g} s); steady-state error {b['steady_state_error']:.3g} -> "

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from sfftac_jax.gains import ADMISSIBLE, GAIN_KEYS, SFFTACGains, as_arrays
+from sfftac_jax.gains import ADMISSIBLE, GAIN_KEYS, GAMMA2_MAX, SFFTACGains, as_arrays
 
 TUNABLE: tuple[str, ...] = (
     "k1",
@@ -51,7 +51,13 @@ VARPI2_FLOOR = 0.03
 """Default lower bound on varpi2 while tuning [-]: the smallest value at which every gradient of
 the measured panel was finite and matched finite differences (docs/tuning.md)."""
 
+VARPI2_FLOOR_MAX = 1.0
+"""Largest --varpi2-floor accepted: varpi2 is the width of rho's boundary layer (eq. 36; the paper's 0.001), and a
+floor above 1 would hold it wider than the whole tracking error the tuner works on (1e300 ran to meaningless gains)."""
+
 THETA_MAX = 30.0
+ABOVE_ONE_THETA_MAX = math.log(GAMMA2_MAX - 2.0)
+"""theta's cap for gamma2 = 1 + exp(theta): gamma2 <= GAMMA2_MAX - 1 (round-off margin), as check_admissible needs."""
 """|theta| bound: sigmoid(30) = 1 - 9e-14 < 1 and 1 + exp(-30) > 1 in float64."""
 
 
@@ -87,6 +93,8 @@ class Reparam(eqx.Module):
             raise ValueError(f"not tunable: {', '.join(unknown)}; tunable keys: {' '.join(TUNABLE)}")
         self.free = tuple(k for k in TUNABLE if k in free)
         self.varpi2_floor = float(varpi2_floor)
+        if not 0.0 < self.varpi2_floor <= VARPI2_FLOOR_MAX:
+            raise ValueError(f"--varpi2-floor must lie in (0, {VARPI2_FLOOR_MAX:g}], got {self.varpi2_floor:g}")
         start = eqx.tree_at(lambda g: g.varpi2, start, max(float(start.varpi2), self.varpi2_floor))
         self.base = as_arrays(start)
 
@@ -108,8 +116,8 @@ class Reparam(eqx.Module):
                 values.append(lo * jnp.exp(jnp.where(th >= 0, th, -th)))
             elif kind == "unit":
                 values.append(jax.nn.sigmoid(th))
-            else:
-                values.append(1.0 + jnp.exp(th))
+            else:  # capped so that gamma2 stays within GAMMA2_MAX (beyond it the certificate overflows)
+                values.append(1.0 + jnp.exp(jnp.minimum(th, ABOVE_ONE_THETA_MAX)))
         return eqx.tree_at(lambda g: [getattr(g, k) for k in self.free], self.base, values)
 
     def from_gains(self, gains: SFFTACGains) -> np.ndarray:
@@ -126,7 +134,7 @@ class Reparam(eqx.Module):
             elif kind == "unit":
                 th = math.log(g) - math.log1p(-g)
             else:
-                th = math.log(g - 1.0)
+                th = min(math.log(g - 1.0), ABOVE_ONE_THETA_MAX)
             theta.append(min(max(th, -THETA_MAX), THETA_MAX))
         return np.asarray(theta, dtype=np.float64)
 
@@ -136,10 +144,13 @@ class Reparam(eqx.Module):
 
 
 def parse_freeze(text: str | None) -> tuple[str, ...]:
-    """'k1,lambda1' -> the free keys (TUNABLE minus those); ValueError naming any unknown key."""
-    if not text:
+    """'k1,lambda1' -> the free keys (TUNABLE minus those); ValueError naming any unknown key. None (no --freeze)
+    frees every key; a list without a key (',' or '') is an error, not "nothing frozen"."""
+    if text is None:
         return TUNABLE
     frozen = [k.strip() for k in text.split(",") if k.strip()]
+    if not frozen:
+        raise ValueError(f"--freeze {text!r} names no gain; list keys (e.g. k1,lambda1) or leave it out")
     unknown = [k for k in frozen if k not in TUNABLE]
     if unknown:
         hint = " (a gain of the JSON, but not tuned)" if all(k in GAIN_KEYS for k in unknown) else ""

@@ -37,6 +37,9 @@ from .simulate import check_horizon
 CONTROLLERS = ("sfftac", "nsftsmc")
 DEFAULT_REL_TOL = 5e-3
 DEFAULT_MAX_REFINEMENTS = 3
+U_MAX_LIMIT = 1000.0
+"""Largest --u-max [N m]: 33x the paper's 30 N m, far past any torque the two-link arm's tracking asks for; a limit
+of 1e300 N m reaches IPOPT as bounds it cannot scale, and the bound that comes back means nothing."""
 
 
 def add_parser(sub) -> None:
@@ -100,6 +103,8 @@ def check_args(args) -> None:
         raise UsageError(f"--rel-tol must lie in (0, 1), got {args.rel_tol:g}")
     if args.max_refinements < 1:
         raise UsageError(f"--max-refinements must be >= 1 (refinement needs two grids), got {args.max_refinements}")
+    if args.u_max is not None and args.u_max > U_MAX_LIMIT:
+        raise UsageError(f"--u-max must be at most {U_MAX_LIMIT:g} N m, got {args.u_max:g}")
     try:
         import_casadi()
     except CasadiMissing as e:
@@ -211,6 +216,10 @@ def run(args: argparse.Namespace) -> int:
         "qd": np.stack([x[:, n:] for _, x in grids]),
         "intervals": np.array([r.u.shape[0] for r in results]),
         **plants_to_arrays(plant_batch),
+        # The settings that change ISE*, so that a reader (the tuner's optimality gap) can check them.
+        "t1": np.float64(args.t1),
+        "u_max": np.float64(u_max) if robot.is_paper_arm else np.asarray(robot.u_max, np.float64),
+        "disturbance": np.str_(args.disturbance),
     }
     for name in CONTROLLERS:
         arrays[f"{name}_ise"] = rollouts[name]["ise"]

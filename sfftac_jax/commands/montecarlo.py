@@ -2,7 +2,9 @@
 
 import argparse
 import math
+import os
 import sys
+import threading
 
 import jax
 import numpy as np
@@ -10,8 +12,10 @@ import numpy as np
 from ..bounds import DEFAULT_ZETA, bounds_summary
 from ..cli import (
     UsageError,
+    add_digital_arguments,
     add_plant_arguments,
     add_robot_argument,
+    digital_loop,
     finite_float,
     positive_float,
     positive_int,
@@ -19,7 +23,7 @@ from ..cli import (
     zeta_type,
 )
 from ..gains import gains_to_dict
-from ..initial_states import QD_RANGE, sample_initial_states
+from ..initial_states import QD_RANGE, STATE_MAX, sample_initial_states
 from ..io import prepare_out_dir, save_figure, write_json, write_npz
 from ..metrics import TOL
 from ..montecarlo import (
@@ -28,6 +32,7 @@ from ..montecarlo import (
     ENVELOPE_PERCENTILES,
     QUEUE_LANES_CPU,
     batch_statistics,
+    check_batch_fits,
     error_envelope,
     initial_error_norm,
     run_rollouts,
@@ -41,6 +46,9 @@ NPZ_FIELDS = ("settle_time", "ise", "final_error", "max_abs_u", "steady_state_er
 """Per-rollout metrics stored in montecarlo.npz, each as `<controller>_<field>`."""
 PLANT_KEY = 1
 """The true plants are drawn with key fold_in(PRNGKey(--seed), PLANT_KEY)."""
+COORDINATOR_TIMEOUT_S = 60.0
+"""Default --coordinator-timeout [s]: how long a process waits for the coordinator and the other processes
+(jax.distributed's own default is 300 s)."""
 
 
 def add_parser(sub) -> None:
@@ -86,19 +94,33 @@ def add_parser(sub) -> None:
                         f"at most {QUEUE_LANES_CPU}, for the queue, 1 for map; the whole block on GPU)")
     p.add_argument("--zeta", type=zeta_type, default=DEFAULT_ZETA, help="zeta of eq. (53)-(54) for T_max (default 0.5)")
     add_plant_arguments(p)
+    add_digital_arguments(p)
     p.add_argument("--coordinator", metavar="HOST:PORT",
                    help="jax.distributed coordinator: run as one of --num-processes processes (all get the same flags)")
     p.add_argument("--num-processes", type=positive_int, help="with --coordinator: number of processes")
     p.add_argument("--process-id", type=int, help="with --coordinator: this process's id, 0..num-processes-1")
+    p.add_argument("--coordinator-timeout", type=positive_float, default=COORDINATOR_TIMEOUT_S, metavar="S",
+                   help="with --coordinator: give up with an error if the job has not started (coordinator reached, "
+                        f"every process joined) within S seconds (default {COORDINATOR_TIMEOUT_S:g})")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder (created if missing)")
     p.set_defaults(run=run)
+
+
+def torque_variation_statistics(tv: np.ndarray) -> dict:
+    """The digital loop's chattering over the batch: mean and p95 of sum_k |u_k - u_(k-1)|_1 / t1 [N m / s]."""
+    tv = np.asarray(tv, np.float64)
+    ok = np.isfinite(tv)
+    return {"torque_variation_mean": float(np.mean(tv[ok])) if ok.any() else None,
+            "torque_variation_p95": float(np.percentile(tv[ok], 95.0)) if ok.any() else None}
 
 
 def check_range(name: str, lo_hi) -> tuple[float, float]:
     lo, hi = (float(v) for v in lo_hi)
     if lo > hi:
         raise UsageError(f"{name}: the low end {lo:g} exceeds the high end {hi:g}")
+    if max(abs(lo), abs(hi)) > STATE_MAX:
+        raise UsageError(f"{name}: {lo:g} {hi:g} leaves [-{STATE_MAX:g}, {STATE_MAX:g}], the initial states accepted")
     return lo, hi
 
 
@@ -125,6 +147,10 @@ def load_ics(path: str, n_joints: int = 2) -> np.ndarray:
     bad = np.flatnonzero(~np.all(np.isfinite(x), axis=1))
     if bad.size:
         raise UsageError(f"--ics: {path!r} holds NaN or inf ({bad.size} row(s), first row {bad[0]})")
+    bad = np.flatnonzero(np.any(np.abs(x) > STATE_MAX, axis=1))
+    if bad.size:
+        raise UsageError(f"--ics: {path!r} has |q| or |qd| above {STATE_MAX:g} (rad, rad/s) in {bad.size} row(s), "
+                         f"first row {bad[0]}")
     return x
 
 
@@ -147,9 +173,26 @@ def start_distributed(args) -> None:
     """Join the jax.distributed job; must run before JAX touches a device."""
     # CPU processes exchange results (the final gather) through gloo; GPUs use their own runtime.
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
-    jax.distributed.initialize(
-        coordinator_address=args.coordinator, num_processes=args.num_processes, process_id=args.process_id
-    )
+    timeout = args.coordinator_timeout
+
+    def give_up():
+        # At its deadline jax.distributed aborts the whole process (SIGABRT, a C++ stack trace), which no
+        # except clause can catch: end it first, with one line and exit code 2. Nothing is written yet.
+        print(f"error: --coordinator {args.coordinator}: the jax.distributed job did not start within {timeout:g} s "
+              f"(coordinator unreachable, or not all {args.num_processes} processes joined; see "
+              "--coordinator-timeout)", file=sys.stderr, flush=True)
+        os._exit(2)
+
+    timer = threading.Timer(timeout, give_up)
+    timer.daemon = True
+    timer.start()
+    try:
+        jax.distributed.initialize(
+            coordinator_address=args.coordinator, num_processes=args.num_processes, process_id=args.process_id,
+            initialization_timeout=math.ceil(timeout) + 30,  # a backstop: the timer ends the process first
+        )
+    finally:
+        timer.cancel()
 
 
 def run(args: argparse.Namespace) -> int:
@@ -165,7 +208,12 @@ def run(args: argparse.Namespace) -> int:
     qd_range = check_range("--qd-range", args.qd_range)
     check_distributed(args)
     check_solver_covered(args)
+    digital = digital_loop(args)
     ics = load_ics(args.ics, robot.n) if args.ics is not None else None
+    try:  # before the states are drawn: 10^12 of them would end in an XLA abort
+        check_batch_fits(len(ics) if ics is not None else 4096 if args.n is None else args.n, args.t1, args.chunk)
+    except ValueError as e:
+        raise UsageError(f"{'--ics' if ics is not None else '--n'}: {e}") from None
     if args.coordinator is not None:
         start_distributed(args)
     writer = jax.process_index() == 0
@@ -196,16 +244,19 @@ def run(args: argparse.Namespace) -> int:
         loop = robot.closed_loop(name, gains, disturbance=not args.no_disturbance, saturation=not args.no_saturation)
         mc = run_rollouts(
             loop, x0s, args.t1, plants=plants, solver=SOLVERS[args.solver], tol=args.tol, chunk=args.chunk,
-            lanes=args.lanes, engine=args.engine, progress=not args.no_progress, desc=name,
+            lanes=args.lanes, engine=args.engine, progress=not args.no_progress, desc=name, digital=digital,
+            noise_seed=args.noise_seed,
         )
         m = mc.metrics
         devices = {"devices": mc.devices, "n_devices": len(mc.devices), "process_count": jax.process_count(),
                    "engine": mc.engine, "chunk": mc.chunk, "lanes": mc.lanes}
-        for key in NPZ_FIELDS:
+        for key in NPZ_FIELDS + (("torque_variation",) if digital is not None else ()):
             arrays[f"{name}_{key}"] = m[key]
         arrays[f"{name}_err_envelope"] = error_envelope(m["err"])
         stats = batch_statistics(m, x0s, norm, u_max)
         stats["n_in_envelope"] = int(np.sum(np.all(np.isfinite(m["err"]), axis=1)))
+        if digital is not None:
+            stats.update(torque_variation_statistics(m["torque_variation"]))
         stats["timing"] = {"compile_s": mc.compile_s, "run_s": mc.run_s, "rollouts_per_s": mc.rollouts_per_s}
         per_controller[name] = stats
         if stats["failed"]["count"] and writer:
@@ -228,7 +279,9 @@ def run(args: argparse.Namespace) -> int:
         "tol": args.tol,
         "saturation": not args.no_saturation,
         "disturbance": not args.no_disturbance,
-        "solver": args.solver,
+        "solver": args.solver if digital is None else "digital",
+        "digital": None if digital is None else {**digital.describe(), "noise_seed": args.noise_seed,
+                                                 "noise_key": "fold_in(PRNGKey(noise_seed), row)"},
         "plants": {**spread.describe(robot.true_arm), "seed": args.seed, "key": f"fold_in(PRNGKey(seed), {PLANT_KEY})"},
         "gains": gains_to_dict(gains),
         "bounds": bounds_summary(gains, args.zeta, robot.n),

@@ -17,8 +17,9 @@ from tqdm import tqdm
 
 from .. import PAPER_CASES
 from ..bounds import DEFAULT_ZETA, bounds_summary, certificate_line
-from ..cli import positive_float
+from ..cli import add_digital_arguments, digital_loop, positive_float
 from ..closed_loop import paper_closed_loop
+from ..digital import DigitalLoop, row_key, simulate_digital
 from ..gains import SFFTACGains, gains_to_dict
 from ..io import jsonable, prepare_out_dir, save_figure, write_json, write_text
 from ..metrics import STEADY_WINDOW, TOL, summarize
@@ -59,23 +60,32 @@ def add_parser(sub) -> None:
     p.add_argument(
         "--t1", type=positive_float, default=10.0, help="horizon [s], a multiple of 0.01 (default 10)"
     )
+    add_digital_arguments(p)
     p.add_argument("--out", required=True, metavar="DIR", help="output folder (created if missing)")
     p.set_defaults(run=run)
 
 
-def rollouts(gains: SFFTACGains, t1: float) -> dict[tuple[str, int], Trajectory]:
-    """(controller, case) -> its rollout saved every FINE_DT; RolloutError if any solve fails."""
+def rollouts(
+    gains: SFFTACGains, t1: float, digital: DigitalLoop | None = None, noise_seed: int = 0
+) -> dict[tuple[str, int], Trajectory]:
+    """(controller, case) -> its rollout saved every FINE_DT; RolloutError if any solve fails. With `digital`,
+    the sampled loop, case K's noise keyed by fold_in(PRNGKey(noise_seed), K - 1) (that of simulate for case 1)."""
     solver = simulate_cmd.SOLVERS["accurate"]
     runs = list(itertools.product(CONTROLLERS, sorted(PAPER_CASES)))
-    trajectories = {}
+    trajectories, torque_variation = {}, {}
     # A context manager, so that a failed solve closes the bar before the error line is printed.
     with tqdm(runs, desc="reproduce", unit="rollout") as bar:
         for controller, case in bar:
             loop = paper_closed_loop(controller, gains, disturbance=True, saturation=True)
-            traj = simulate(loop, jnp.array(PAPER_CASES[case]), t1, solver=solver, save_dt=FINE_DT)
+            if digital is None:
+                traj = simulate(loop, jnp.array(PAPER_CASES[case]), t1, solver=solver, save_dt=FINE_DT)
+            else:
+                traj, tv = simulate_digital(loop, jnp.array(PAPER_CASES[case]), t1, digital,
+                                            row_key(noise_seed, case - 1), save_dt=FINE_DT)
+                torque_variation[(controller, case)] = float(tv)
             check_success(traj, f"case {case}, {controller}")
             trajectories[(controller, case)] = traj
-    return trajectories
+    return trajectories, torque_variation
 
 
 def on_save_grid(traj: Trajectory, t1: float) -> Trajectory:
@@ -227,15 +237,24 @@ def evaluate_claims(rows: dict, u_max: float) -> list[dict]:
     return [claim_fixed_time(rows), claim_precision(rows), claim_smooth_torque(rows, u_max), claim_theta_constant(rows)]
 
 
+def solving_line(report: dict) -> str:
+    """How the rollouts were computed: the continuous solver, or the digital loop's setting."""
+    solver, d = report["solver"], report.get("digital")
+    if d is None:
+        return f"{solver['name']} (rtol = {_g(solver['rtol'])}, atol = {_g(solver['atol'])})"
+    noise = f"noise q {d['noise_q_rad']:g} rad, qd {d['noise_qd_rad_per_s']:g} rad/s (seed {d['noise_seed']})"
+    return (f"digital controller at {d['rate_hz']} Hz (delay {d['delay_samples']}, {noise}, velocity "
+            f"{d['velocity']}, quantization {d['quantization_rad']:g} rad, {d['adaptive_update']} adaptive update)")
+
+
 def comparison_markdown(report: dict) -> str:
     """comparison.md, rendered from the comparison.json object (non-finite numbers as null)."""
     report = jsonable(report)
-    solver = report["solver"]
     gains = f"from {report['gains_file']}" if report["gains_file"] else "the paper's"
     lines = [
         "# SFFTAC vs NSFTSMC on the paper's two cases",
         "",
-        f"t1 = {report['t1']:g} s, {solver['name']} (rtol = {_g(solver['rtol'])}, atol = {_g(solver['atol'])}), "
+        f"t1 = {report['t1']:g} s, {solving_line(report)}, "
         f"disturbance and saturation on, u_max = {report['gains']['u_max']:g} N m, SFFTAC gains {gains}.",
         f"Settling time: earliest time from which err = max_i |z1_i| <= {report['tol']:g} rad up to t1 "
         f"({SAVE_DT:g} s grid); ISE = integral of ||z1||^2 dt; steady-state error = RMS of err over the last "
@@ -261,17 +280,22 @@ def comparison_markdown(report: dict) -> str:
 def run(args: argparse.Namespace) -> int:
     gains = load_gains_arg(args.gains)
     check_horizon(args.t1)
+    digital = digital_loop(args)
     out = prepare_out_dir(args.out)
     u_max = float(gains.u_max)
-    trajectories = rollouts(gains, args.t1)
+    trajectories, torque_variation = rollouts(gains, args.t1, digital, args.noise_seed)
 
     rows = {key: rollout_row(traj, args.t1, u_max) for key, traj in trajectories.items()}
+    for key, tv in torque_variation.items():
+        rows[key]["torque_variation"] = tv
     solver = simulate_cmd.SOLVERS["accurate"]
     report = {
         "t1": args.t1,
         "tol": TOL,
         "fine_dt": FINE_DT,
-        "solver": {"name": type(solver.solver).__name__, "rtol": solver.rtol, "atol": solver.atol},
+        "solver": {"name": type(solver.solver).__name__, "rtol": solver.rtol, "atol": solver.atol}
+        if digital is None else {"name": "digital"},
+        "digital": None if digital is None else {**digital.describe(), "noise_seed": args.noise_seed},
         "disturbance": True,
         "saturation": True,
         "gains_file": args.gains,

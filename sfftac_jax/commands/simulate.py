@@ -7,7 +7,16 @@ import numpy as np
 
 from .. import PAPER_CASES
 from ..bounds import DEFAULT_ZETA, bounds_summary
-from ..cli import RolloutError, UsageError, add_robot_argument, positive_float, resolve_robot
+from ..cli import (
+    RolloutError,
+    UsageError,
+    add_digital_arguments,
+    add_robot_argument,
+    digital_loop,
+    positive_float,
+    resolve_robot,
+)
+from ..digital import row_key, simulate_digital
 from ..gains import SFFTACGains, gains_to_dict, load_gains
 from ..io import prepare_out_dir, save_figure, write_json, write_npz
 from ..metrics import TOL, summarize
@@ -39,6 +48,7 @@ def add_parser(sub) -> None:
     p.add_argument("--solver", choices=sorted(SOLVERS), default="accurate",
                    help="accurate: adaptive Tsit5 (default); stiff: Rodas5P rtol 1e-7, several times faster, "
                         "looser mid-trajectory (README, Solver); fast: RK4 dt=2e-4, quick looks only")
+    add_digital_arguments(p)
     p.add_argument("--out", required=True, metavar="DIR", help="output folder (created if missing)")
     p.set_defaults(run=run)
 
@@ -69,10 +79,15 @@ def run(args: argparse.Namespace) -> int:
     gains = load_gains_arg(args.gains)
     check_horizon(args.t1)
     robot = resolve_robot(args)
+    digital = digital_loop(args)
     out = prepare_out_dir(args.out)
     loop = robot.closed_loop(args.controller, gains, disturbance=not args.no_disturbance)
     x0 = robot.cases[args.case]
-    traj = simulate(loop, jnp.array(x0), args.t1, solver=SOLVERS[args.solver])
+    if digital is None:
+        traj, extra = simulate(loop, jnp.array(x0), args.t1, solver=SOLVERS[args.solver]), {}
+    else:  # the noise of row 0 of a Monte-Carlo with the same --noise-seed
+        traj, tv = simulate_digital(loop, jnp.array(x0), args.t1, digital, row_key(args.noise_seed, 0))
+        extra = {"digital": {**digital.describe(), "noise_seed": args.noise_seed}, "torque_variation": float(tv)}
     check_success(traj, f"{robot.name}, case {args.case}, {args.controller}")
 
     summary = {
@@ -82,9 +97,10 @@ def run(args: argparse.Namespace) -> int:
         "controller": args.controller,
         "t1": args.t1,
         "disturbance": not args.no_disturbance,
-        "solver": args.solver,
+        "solver": args.solver if digital is None else "digital",
         "num_steps": int(traj.num_steps),
         **summarize(traj, TOL),
+        **extra,
         "gains": gains_to_dict(gains),
         "bounds": bounds_summary(gains, DEFAULT_ZETA, robot.n),
     }

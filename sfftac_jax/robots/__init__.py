@@ -30,7 +30,7 @@ from ..gains import NSFTSMCParams, SFFTACGains
 from ..initial_states import Q_RANGE, QD_RANGE, sample_initial_states
 from ..plant import AbstractManipulator, TwoLinkArm, paper_nominal_arm, paper_true_arm
 from ..reference import ExponentialReference, PaperReference
-from .urdf_arm import RobotDescriptionError, URDFArm, load_urdf
+from .urdf_arm import RobotDescriptionError, URDFArm, check_physical, load_urdf
 
 DATA = pathlib.Path(__file__).parent / "data"
 NAMES = ("two-link", "puma560")
@@ -141,10 +141,13 @@ def paper_like_disturbance(u_max: np.ndarray) -> JointDisturbance:
 
 def urdf_robot(
     name: str, path: pathlib.Path, *, gravity=(0.0, 0.0, -9.81), armature=None, u_max=None, q_start=None,
-    q_final=None, source: str = "",
+    q_final=None, source: str = "", check_links: bool = True,
 ) -> Robot:
-    """A robot from a URDF: limits and ranges from the description unless given."""
+    """A robot from a URDF: limits and ranges from the description unless given. Unless check_links is False,
+    a link that no rigid body can be (`urdf_arm.check_physical`) is refused."""
     model = load_urdf(str(path), tuple(float(g) for g in gravity))
+    if check_links:
+        check_physical(model, path.name)
     n = model.n
     if u_max is None:
         u_max = model.effort
@@ -193,6 +196,9 @@ def make_puma560() -> Robot:
         q_start=spec.Q_START,
         q_final=spec.Q_FINAL,
         source="Corke & Armstrong-Helouvry (ICRA 1994) via Robotics Toolbox's Puma560 (sfftac_jax/robots/puma560.py)",
+        # The published link 1 is mass 0 with one moment, about joint 1's axis: the only part of a link turning
+        # about a fixed axis that enters the dynamics. Not a rigid body, but exact for this arm, so not refused.
+        check_links=False,
     )
 
 

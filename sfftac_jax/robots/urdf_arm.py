@@ -58,7 +58,9 @@ class RigidBodyModel:
             ) from None
         self.path = pathlib.Path(path)
         try:
-            text = self.path.read_text()
+            # Bytes, not text: lxml refuses a str that carries an encoding declaration
+            # (<?xml version="1.0" encoding="UTF-8"?>, as most published URDFs begin), and decodes bytes itself.
+            text = self.path.read_bytes()
         except OSError as err:
             raise RobotDescriptionError(f"cannot read robot description {self.path}: {err.strerror}") from None
         try:
@@ -104,6 +106,9 @@ class RigidBodyModel:
         self._nodes = [algos._joint_index_to_node[i] for i in range(self.n)]
         self._inertia_type = type(algos._spatial_inertias[self._nodes[0]])  # adam's array wrapper
         self.link_names = [by_name[j].child for j in self.joint_names]
+        links = {link.name: link for link in robot.links}
+        # Each moving link's mass [kg] and rotational inertia about its centre of mass [kg m^2], as written.
+        self.link_mass_inertia = [_mass_inertia(links.get(name)) for name in self.link_names]
         self.link_inertias = np.stack([np.asarray(algos._spatial_inertias[k].array) for k in self._nodes])
         if not np.all(np.isfinite(self.link_inertias)):
             raise RobotDescriptionError(f"{self.path.name}: a link inertia is not finite")
@@ -193,6 +198,49 @@ class RigidBodyModel:
 def _first_line(err: Exception) -> str:
     text = str(err).strip().splitlines()
     return text[0] if text else type(err).__name__
+
+
+def _mass_inertia(link) -> tuple[float, np.ndarray]:
+    """A URDF link's mass and 3x3 inertia matrix; 0 where it has no <inertial>, <mass> or <inertia>."""
+    inertial = None if link is None else link.inertial
+    if inertial is None:
+        return 0.0, np.zeros((3, 3))
+    mass = 0.0 if inertial.mass is None else float(inertial.mass)
+    i = inertial.inertia
+    if i is None:
+        return mass, np.zeros((3, 3))
+    return mass, np.array([[i.ixx, i.ixy, i.ixz], [i.ixy, i.iyy, i.iyz], [i.ixz, i.iyz, i.izz]], np.float64)
+
+
+INERTIA_RTOL = 1e-3
+"""Slack of `check_physical`'s inertia tests, relative to the largest principal moment: published URDFs print
+moments to 3-4 digits, so that a thin rod or a flat plate (on the boundary Ixx + Iyy = Izz) may miss it by that."""
+
+
+def check_physical(model: "RigidBodyModel", name: str) -> None:
+    """RobotDescriptionError naming the first moving link that no rigid body can be: a mass <= 0, a rotational
+    inertia that is not positive semi-definite, or principal moments that break the triangle inequality (the two
+    smaller must add up to at least the largest). Zero moments are allowed (a point mass, a thin rod)."""
+    for link, (mass, inertia) in zip(model.link_names, model.link_mass_inertia, strict=True):
+        if not (np.isfinite(mass) and mass > 0):
+            raise RobotDescriptionError(
+                f"{name}: link {link!r} has mass {mass:g} kg; every moving link needs a mass > 0"
+            )
+        if not np.all(np.isfinite(inertia)):
+            raise RobotDescriptionError(f"{name}: link {link!r} has a non-finite inertia")
+        moments = np.linalg.eigvalsh(inertia)  # ascending
+        slack = INERTIA_RTOL * np.max(np.abs(moments))
+        shown = ", ".join(f"{m:.4g}" for m in moments)
+        if moments[0] < -slack:
+            raise RobotDescriptionError(
+                f"{name}: link {link!r} has an inertia that is not positive semi-definite (principal moments {shown} "
+                "kg m^2)"
+            )
+        if moments[0] + moments[1] < moments[2] - slack:
+            raise RobotDescriptionError(
+                f"{name}: link {link!r} has principal moments {shown} kg m^2 that break the triangle inequality "
+                "(the two smaller must add up to at least the largest)"
+            )
 
 
 def _limit(joint, side: str) -> float:

@@ -1,0 +1,56 @@
+"""The tuner on the digital loop: the tail term, the digital held-out sets, the deployment check and the
+worst-plant search (tuning/objective.py, tuning/deployment.py)."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from tuning import optimize_gains
+from tuning.objective import robust_mean, tail_mean
+
+
+def test_tail_mean_is_the_mean_of_the_worst_fraction():
+    values = np.array([1.0, 9.0, 3.0, 7.0, 5.0, 2.0, 8.0, 4.0])
+    cvar, worst = tail_mean(values, 0.25)
+    assert cvar == pytest.approx((9.0 + 8.0) / 2) and sorted(worst.tolist()) == [1, 6]
+    assert tail_mean(values, 1.0)[0] == pytest.approx(values.mean())
+    assert tail_mean(values, 0.01)[0] == 9.0  # at least one row
+
+
+def test_robust_mean_adds_the_tail_and_its_gradient():
+    cost = np.array([1.0, 4.0, 2.0, 3.0])
+    grad = np.array([[1.0, 0.0], [0.0, 1.0], [2.0, 0.0], [0.0, 3.0]])
+    bg = robust_mean(cost, grad, np.ones(4, bool), tail=0.5, tail_level=0.5)
+    assert bg.cost == pytest.approx(2.5 + 0.5 * 3.5)
+    np.testing.assert_allclose(bg.grad, grad.mean(axis=0) + 0.5 * grad[[1, 3]].mean(axis=0))
+
+
+DIGITAL = ["--iters", "1", "--batch", "1", "--horizon", "0.3", "--heldout", "2", "--heldout-t1", "0.5",
+           "--eval-every", "1", "--rate", "500", "--noise-q", "1e-3", "--noise-qd", "0.1", "--w-tv", "0.01",
+           "--w-tail", "0.5", "--adversary", "1"]  # fmt: skip
+
+
+def test_a_digital_run_reports_its_sets_the_deployment_and_the_worst_plant(tmp_path):
+    out = tmp_path / "tuned"
+    assert optimize_gains.main([*DIGITAL, "--out", str(out)]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["config"]["digital"]["rate_hz"] == 500 and report["config"]["w_tail"] == 0.5
+    for part in ("before", "after", "nsftsmc"):
+        assert set(report[part]) >= {"nominal", "uncertain", "digital_nominal", "digital_uncertain"}
+        assert report[part]["digital_uncertain"]["torque_variation_mean"] > 0
+        worst = report[part]["digital_uncertain"]["worst_row"]
+        assert 0 <= worst["index"] < 2 and math.isfinite(worst["cost"])
+    dep = report["deployment"]
+    assert set(dep["conditions"]) == {"1khz_noise_1e-3", "500hz_noise_1e-4"}
+    for cond in dep["conditions"]:
+        for plants in ("nominal", "uncertain"):
+            assert dep["after"][cond][plants]["n"] == 2
+    assert "1khz_noise_1e-3_uncertain_torque_variation_ratio" in dep["targets"]
+    assert all(isinstance(t["met"], bool) for t in dep["targets"].values())
+    (case,) = report["worst_plants"]["cases"]
+    assert case["worst_cost"] >= case["centre_cost"]  # the search keeps the worst point it saw
+    assert all(0.8 - 1e-12 <= f <= 1.2 + 1e-12 for f in case["worst_factors"])
+    assert 0.0 <= case["worst_payload"] <= 0.5
+    assert set(case["after"]) == {"settle_time", "ise", "success"}
