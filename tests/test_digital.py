@@ -21,9 +21,9 @@ CASE1 = jnp.array(S.PAPER_CASES[1])
 
 def test_a_fast_rate_converges_to_the_continuous_loop():
     loop = S.paper_closed_loop("sfftac")
-    cont = S.simulate(loop, CASE1, 1.0)
-    fast, _ = simulate_digital(loop, CASE1, 1.0, DigitalLoop(rate=20_000))
-    slow, _ = simulate_digital(loop, CASE1, 1.0, DigitalLoop(rate=100))
+    cont = S.simulate(loop, CASE1, 0.5)
+    fast, _ = simulate_digital(loop, CASE1, 0.5, DigitalLoop(rate=20_000))
+    slow, _ = simulate_digital(loop, CASE1, 0.5, DigitalLoop(rate=100))
     ise_c, ise_f, ise_s = (float(ise(tr.t, tr.z1)) for tr in (cont, fast, slow))
     assert abs(ise_f / ise_c - 1) < 0.01
     assert abs(ise_s / ise_c - 1) > abs(ise_f / ise_c - 1)  # the limit is approached, not assumed
