@@ -273,3 +273,17 @@ def test_random_ics_arrays_load_or_give_one_line(tmp_path, capsys, x):
         return
     assert ics.dtype == np.float64 and ics.ndim == 2 and ics.shape[1] == 4 and ics.shape[0] >= 1
     assert np.all(np.isfinite(ics)) and np.all(np.abs(ics) <= 100)
+
+
+@pytest.mark.parametrize("command", [["montecarlo", "--n", "2"], ["bound", "--n", "1"]])
+def test_a_seed_beyond_64_bits_is_one_line(command, tmp_path, capsys):
+    from sfftac_jax.cli import main
+
+    out = tmp_path / "out"
+    try:
+        code = main([*command, "--seed", "9223372036854775808", "--out", str(out)])
+    except SystemExit as e:
+        code = e.code
+    assert code == 2
+    assert len([line for line in capsys.readouterr().err.splitlines() if "error:" in line]) == 1
+    assert not out.exists()

@@ -10,7 +10,15 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
-from ..cli import UsageError, add_plant_arguments, add_robot_argument, positive_float, positive_int, resolve_robot
+from ..cli import (
+    UsageError,
+    add_plant_arguments,
+    add_robot_argument,
+    positive_float,
+    positive_int,
+    resolve_robot,
+    seed_int,
+)
 from ..gains import SFFTACGains
 from ..io import prepare_out_dir, write_json, write_npz
 from ..metrics import ise
@@ -61,7 +69,7 @@ def add_parser(sub) -> None:
                           "qd in [-1, 1]^2)")
     src.add_argument("--ics", metavar="FILE.npy", help="initial states: an (N, 2n) array of rows [q, qd]")
     add_robot_argument(p)
-    p.add_argument("--seed", type=int, default=0, help="with --n: PRNG seed of the draw (default 0)")
+    p.add_argument("--seed", type=seed_int, default=0, help="with --n: PRNG seed of the draw (default 0)")
     p.add_argument("--t1", type=positive_float, default=10.0, help="horizon [s], a multiple of 0.01 (default 10)")
     p.add_argument("--u-max", type=positive_float, default=None,
                    help="torque limit on each joint [N m] (two-link only; default 30; other robots: their own limits)")

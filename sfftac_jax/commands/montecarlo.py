@@ -20,6 +20,7 @@ from ..cli import (
     positive_float,
     positive_int,
     resolve_robot,
+    seed_int,
     zeta_type,
 )
 from ..gains import gains_to_dict
@@ -71,7 +72,7 @@ def add_parser(sub) -> None:
     add_robot_argument(p)
     p.add_argument("--controller", choices=sorted(CONTROLLERS), default="both", help="default: both")
     p.add_argument("--gains", metavar="FILE.json", help="SFFTAC gains JSON (docs/metrics.md); default: the paper's")
-    p.add_argument("--seed", type=int, default=0, help="PRNG seed of the sampled initial states (default 0)")
+    p.add_argument("--seed", type=seed_int, default=0, help="PRNG seed of the sampled initial states (default 0)")
     p.add_argument("--t1", type=positive_float, default=10.0, help="horizon [s], a multiple of 0.01 (default 10)")
     p.add_argument("--tol", type=positive_float, default=TOL, help="settling band on max_i |z1_i| [rad] (default 0.01)")
     p.add_argument("--q-range", nargs=2, type=finite_float, default=None, metavar=("LO", "HI"),
