@@ -27,7 +27,11 @@ def rollout_metrics(
     """One rollout reduced to: settle_time (), ise (), final_error (n,) = z1(t1),
     steady_state_error (), max_abs_u (n,), err (N,) = max_i |z1_i| on the saved grid,
     success (), t_reached ()."""
-    traj = simulate(loop, x0, t1, solver=solver, save_dt=save_dt)
+    return trajectory_metrics(simulate(loop, x0, t1, solver=solver, save_dt=save_dt), tol)
+
+
+def trajectory_metrics(traj, tol: float = TOL) -> dict[str, Array]:
+    """The metrics of `rollout_metrics` from a saved Trajectory (shared with the digital loop's)."""
     err = tracking_error(traj.z1)
     return {
         "settle_time": settling_time(traj.t, err, tol),

@@ -31,9 +31,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .batch import trajectory_metrics
 from .closed_loop import ClosedLoop
-from .metrics import TOL, peak_abs, settling_time, steady_state_error, tracking_error
-from .metrics import ise as ise_metric
+from .metrics import TOL
 from .simulate import SAVE_DT, Trajectory, _as_arrays, save_grid
 
 VELOCITY_MODES = ("measured", "diff")
@@ -272,19 +272,10 @@ def digital_rollout_metrics(
 ) -> dict[str, jax.Array]:
     """`batch.rollout_metrics` of one digital rollout, plus torque_variation () [N m / s]."""
     traj, tv = simulate_digital(loop, x0, t1, digital, key)
-    err = tracking_error(traj.z1)
-    return {
-        # A rollout that failed (non-finite) never settles.
-        "settle_time": jnp.where(traj.success, settling_time(traj.t, err, tol), jnp.inf),
-        "ise": ise_metric(traj.t, traj.z1),
-        "final_error": traj.z1[-1],
-        "steady_state_error": steady_state_error(traj.t, err),
-        "max_abs_u": peak_abs(traj.u),
-        "err": err,
-        "success": traj.success,
-        "t_reached": traj.t_reached,
-        "torque_variation": tv,
-    }
+    metrics = trajectory_metrics(traj, tol)
+    # A rollout that failed (non-finite) never settles.
+    metrics["settle_time"] = jnp.where(traj.success, metrics["settle_time"], jnp.inf)
+    return {**metrics, "torque_variation": tv}
 
 
 def row_key(noise_seed: int, row) -> jax.Array:
