@@ -49,7 +49,7 @@ from sfftac_jax.closed_loop import paper_closed_loop  # noqa: E402
 from sfftac_jax.gains import GAIN_KEYS  # noqa: E402
 from sfftac_jax.initial_states import sample_initial_states  # noqa: E402
 from sfftac_jax.metrics import ise  # noqa: E402
-from sfftac_jax.simulate import SolverConfig, _as_arrays, simulate  # noqa: E402
+from sfftac_jax.simulate import SolverConfig, as_traced, simulate  # noqa: E402
 
 from .common import SOLVERS, add_common_args, check_out, float_list, save, table, timed  # noqa: E402
 from .model_numpy import loop_parameters  # noqa: E402
@@ -124,10 +124,11 @@ class _ReverseStateGradient(NamedTuple):
     def __call__(self, args, row):
         from tuning.objective import rollout_cost
 
-        theta, reparam = args
+        theta, reparam, loop = args
         x0, plant = row
         (J, ok), grad = jax.value_and_grad(
-            lambda th: rollout_cost(reparam.to_gains(th), x0, plant, self.t1, self.weights, self.solver), has_aux=True
+            lambda th: rollout_cost(reparam.apply(th, loop), x0, plant, self.t1, self.weights, self.solver),
+            has_aux=True,
         )(theta)
         return {"cost": J, "grad": grad, "success": ok}
 
@@ -189,15 +190,16 @@ def tuner_programs(t1: float, x0s, checkpoints: int | None = None) -> dict:
     from sfftac_jax.uncertainty import batch_of
 
     reparam = Reparam(SFFTACGains())
+    loop = paper_closed_loop("sfftac", reparam.base)
     batch = (np.asarray(x0s, np.float64), batch_of(paper_true_arm(), len(x0s)))  # the nominal true plant
     theta = reparam.start()
     weights = CostWeights()
     reverse_solver = dataclasses.replace(TRAIN_SOLVER, adjoint=diffrax.RecursiveCheckpointAdjoint(checkpoints))
     reverse_fn = _ReverseStateGradient(t1, weights, reverse_solver)
-    grad_args = (jnp.asarray(theta), reparam)
+    grad_args = (jnp.asarray(theta), reparam, as_traced(loop))
 
     def forward_mode():
-        g = batch_gradient(theta, reparam, batch, t1, weights)
+        g = batch_gradient(theta, reparam, batch, t1, weights, loop)
         return g.cost, g.grad
 
     def reverse_mode():
@@ -207,8 +209,8 @@ def tuner_programs(t1: float, x0s, checkpoints: int | None = None) -> dict:
 
     triples = (np.repeat(theta[None], len(x0s), axis=0), *batch)
     return {
-        "tuner_forward": (lambda: (candidate_costs(theta[None], reparam, batch, t1, weights)[0], None),
-                          CandidateCost(t1, weights), reparam, triples),
+        "tuner_forward": (lambda: (candidate_costs(theta[None], reparam, batch, t1, weights, loop)[0], None),
+                          CandidateCost(t1, weights), (reparam, as_traced(loop)), triples),
         "tuner": (forward_mode, StateGradient(t1, weights), grad_args, batch),
         "tuner_reverse": (reverse_mode, reverse_fn, grad_args, batch),
     }
@@ -288,7 +290,7 @@ def main(argv=None) -> int:
     if args.varpi2 is not None:
         loop = eqx.tree_at(lambda l: l.controller.gains.varpi2, loop, args.varpi2)
     P = loop_parameters(loop)
-    loop = _as_arrays(loop)
+    loop = as_traced(loop)
     solver = SOLVERS[args.solver]
     x0s = jnp.asarray(batch_states(args.seed, args.batch))
     theta = jnp.array([float(getattr(loop.controller.gains, k)) for k in TUNED_KEYS])

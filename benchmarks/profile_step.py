@@ -37,7 +37,7 @@ import numpy as np  # noqa: E402
 from sfftac_jax.cli import positive_float, positive_int  # noqa: E402
 from sfftac_jax.closed_loop import paper_closed_loop  # noqa: E402
 from sfftac_jax.initial_states import sample_initial_states  # noqa: E402
-from sfftac_jax.simulate import ACCURATE, STIFF, _as_arrays, save_grid, simulate  # noqa: E402
+from sfftac_jax.simulate import ACCURATE, STIFF, as_traced, save_grid, simulate  # noqa: E402
 
 from .common import add_common_args, check_out, int_list, save, table  # noqa: E402
 
@@ -94,7 +94,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     out = check_out(args.out)
-    loop = _as_arrays(paper_closed_loop())
+    loop = as_traced(paper_closed_loop())
     y = jnp.asarray(HARD_STATE)
     rows = []
 

@@ -21,7 +21,6 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from sfftac_jax.closed_loop import initial_state  # noqa: E402
 from sfftac_jax.montecarlo import run_rollouts  # noqa: E402
 from sfftac_jax.robots import URDFArm, get_robot  # noqa: E402
 from sfftac_jax.simulate import ACCURATE, simulate  # noqa: E402
@@ -82,11 +81,11 @@ def vector_field_rows(name: str, batches: list[int], repeats: int) -> list[dict]
     for controller in ("sfftac", "nsftsmc"):
         for suffix, loop in loops(robot, controller).items():
             for b in batches:
-                x = jax.vmap(initial_state)(jnp.asarray(robot.sample_states(jax.random.PRNGKey(0), b)))
+                x = jax.vmap(loop.initial_state)(jnp.asarray(robot.sample_states(jax.random.PRNGKey(0), b)))
                 rows.append({"robot": name, "part": f"vector field, {controller}{suffix}", "batch": b,
                              "us_per_state": per_state_us(loop.vector_field, x, repeats)})
     b = batches[-1]
-    x = jax.vmap(initial_state)(jnp.asarray(robot.sample_states(jax.random.PRNGKey(0), b)))
+    x = jax.vmap(robot.closed_loop("sfftac").initial_state)(jnp.asarray(robot.sample_states(jax.random.PRNGKey(0), b)))
     parts = {
         "M(q)": lambda t, xx: jnp.zeros_like(xx).at[:n].set(jnp.sum(arm.mass_matrix(xx[:n]), axis=1)),
         "C qd + G": lambda t, xx: jnp.zeros_like(xx).at[:n].set(arm.bias(xx[:n], xx[n: 2 * n])),

@@ -42,10 +42,10 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from sfftac_jax.cli import positive_float, positive_int  # noqa: E402
-from sfftac_jax.closed_loop import initial_state, paper_closed_loop  # noqa: E402
+from sfftac_jax.closed_loop import paper_closed_loop  # noqa: E402
 from sfftac_jax.initial_states import sample_initial_states  # noqa: E402
 from sfftac_jax.rosenbrock import AbstractRosenbrock  # noqa: E402
-from sfftac_jax.simulate import SolverConfig, _as_arrays, _vector_field  # noqa: E402
+from sfftac_jax.simulate import SolverConfig, _vector_field, as_traced  # noqa: E402
 
 from .common import (  # noqa: E402
     SOLVERS,
@@ -279,8 +279,8 @@ def _project_stats(loop, x0s, t1, solver) -> dict:
 
 @eqx.filter_jit
 def _solve_stats(loop, x0, t1, solver):
-    sol = diffrax.diffeqsolve(diffrax.ODETerm(_vector_field), solver.solver, 0.0, t1, solver.dt, initial_state(x0),
-                              args=_as_arrays(loop), stepsize_controller=solver.stepsize_controller(),
+    sol = diffrax.diffeqsolve(diffrax.ODETerm(_vector_field), solver.solver, 0.0, t1, solver.dt, loop.initial_state(x0),
+                              args=as_traced(loop), stepsize_controller=solver.stepsize_controller(),
                               max_steps=solver.max_steps, saveat=diffrax.SaveAt(t1=True))
     return sol.stats["num_accepted_steps"], sol.stats["num_steps"]
 

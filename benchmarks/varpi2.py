@@ -19,6 +19,7 @@ use_all_cpu_cores()
 
 import jax  # noqa: E402
 
+from sfftac_jax.closed_loop import paper_closed_loop  # noqa: E402
 from sfftac_jax.gains import SFFTACGains, gains_to_dict, load_gains  # noqa: E402
 from sfftac_jax.plant import paper_true_arm  # noqa: E402
 from sfftac_jax.uncertainty import PlantSpread, batch_of, sample_plants  # noqa: E402
@@ -53,7 +54,7 @@ def main(argv=None) -> int:
             row = {"gains": name, "varpi2": varpi2}
             start = time.perf_counter()
             for set_name, batch in sets.items():
-                stats = heldout.statistics(heldout.evaluate(g, batch), CostWeights())
+                stats = heldout.statistics(heldout.evaluate(paper_closed_loop("sfftac", g), batch), CostWeights())
                 for key in ("mean_ise", "settle_time_p95", "steady_state_error", "n_not_settled"):
                     row[f"{set_name}_{key}"] = stats[key]
             row["wall_s"] = time.perf_counter() - start

@@ -9,9 +9,14 @@ import jax
 jax.config.update("jax_enable_x64", True)
 
 from .closed_loop import ClosedLoop, paper_closed_loop  # noqa: E402
-from .controllers import NSFTSMC, SFFTAC, AbstractController  # noqa: E402
+from .controllers import (  # noqa: E402
+    NSFTSMC,
+    SFFTAC,
+    AbstractController,
+    NSFTSMCParams,  # noqa: E402
+)
 from .disturbance import PaperDisturbance  # noqa: E402
-from .gains import GainsError, NSFTSMCParams, SFFTACGains, load_gains  # noqa: E402
+from .gains import GainsError, SFFTACGains, load_gains  # noqa: E402
 from .plant import AbstractManipulator, TwoLinkArm  # noqa: E402
 from .reference import PaperReference  # noqa: E402
 from .rosenbrock import Rodas4, Rodas5P  # noqa: E402

@@ -12,7 +12,7 @@ from jaxtyping import Array, Float
 
 from .closed_loop import ClosedLoop
 from .metrics import TOL, ise, peak_abs, settling_time, steady_state_error, tracking_error
-from .simulate import ACCURATE, SAVE_DT, SolverConfig, _as_arrays, simulate
+from .simulate import ACCURATE, SAVE_DT, SolverConfig, as_traced, simulate
 
 
 def rollout_metrics(
@@ -60,4 +60,4 @@ def batch_metrics(
     save_dt: float = SAVE_DT,
 ) -> dict[str, Array]:
     """`rollout_metrics` for every row of x0s, each output with a leading batch axis B."""
-    return _batch(_as_arrays(loop), jnp.asarray(x0s, dtype=jnp.float64), t1, solver, tol, save_dt)
+    return _batch(as_traced(loop), jnp.asarray(x0s, dtype=jnp.float64), t1, solver, tol, save_dt)

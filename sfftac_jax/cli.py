@@ -11,8 +11,9 @@ import math
 import re
 import sys
 
+from .controllers import controller_names, get_controller, load_params
 from .digital import DigitalError
-from .gains import GainsError
+from .gains import GainsError, SFFTACGains
 from .io import OutputError, release_out_dirs
 from .uncertainty import check_spread, parse_payload
 
@@ -26,6 +27,56 @@ class UsageError(ValueError):
 
 class RolloutError(RuntimeError):
     """A solve that failed or went non-finite: reported with the time reached, exit code 2."""
+
+
+def add_controller_argument(p: argparse.ArgumentParser, *, required: bool = True, extra: tuple[str, ...] = (),
+                            default: str | None = None) -> None:
+    """--controller NAME from the registry (sfftac_jax.controllers), plus `extra` choices (e.g. 'both')."""
+    names = (*controller_names(), *extra)
+    labels = "; ".join(f"{n}: {get_controller(n).label}" for n in controller_names())
+    p.add_argument("--controller", choices=names, required=required, default=default,
+                   help=f"the controller ({labels}; docs/controllers.md)")
+
+
+def controller_list(text: str) -> tuple[str, ...]:
+    """--controller for commands that run several: a registered name, NAME,NAME,..., 'both' (SFFTAC and
+    NSFTSMC, the paper's comparison) or 'all' (every registered controller)."""
+    names = controller_names()
+    if text == "both":
+        return ("sfftac", "nsftsmc")
+    if text == "all":
+        return names
+    chosen = tuple(dict.fromkeys(t.strip() for t in text.split(",") if t.strip()))
+    unknown = [c for c in chosen if c not in names]
+    if unknown or not chosen:
+        raise argparse.ArgumentTypeError(f"unknown controller(s) {', '.join(unknown) or repr(text)}; choose from "
+                                         f"{', '.join(names)}, a comma-separated list, 'both' or 'all'")
+    return chosen
+
+
+def gains_for(path: str | None, controllers: tuple[str, ...]) -> tuple[SFFTACGains, dict]:
+    """(the SFFTAC gains, {controller: its parameters or None for its defaults}) from --gains FILE: a file of
+    SFFTAC gains also lends its u_max to the others (one actuator limit for the comparison); a file that names
+    another controller sets that one's parameters."""
+    if path is None:
+        return SFFTACGains(), {c: None for c in controllers}
+    name, params = load_params(path)
+    if name == "sfftac":
+        return params, {c: params for c in controllers}
+    if name not in controllers:
+        raise GainsError(f"gains file {path!r} holds {name} parameters, but --controller runs {', '.join(controllers)}")
+    return SFFTACGains(), {c: params if c == name else None for c in controllers}
+
+
+def controller_gains(path: str | None, controller: str):
+    """The parameters of `controller` from --gains FILE (None: its defaults). A file of SFFTAC gains (no
+    "controller" key) given for another controller lends it its u_max, so that a comparison shares one limit."""
+    if path is None:
+        return None
+    name, params = load_params(path)
+    if name == controller or (name == "sfftac" and isinstance(params, SFFTACGains)):
+        return params
+    raise GainsError(f"gains file {path!r} holds {name} parameters, not {controller}'s")
 
 
 def positive_float(text: str) -> float:

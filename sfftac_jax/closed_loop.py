@@ -1,28 +1,18 @@
 """The closed loop: true plant + disturbance + saturation + a controller that knows the nominal plant.
 
-State layout (docs/equations.md), size 3n + 1: x = [q (n), qd (n), theta_hat (1), eta (n)].
+State layout (docs/equations.md): x = [q (n), qd (n), s (m)], s the controller's own state (m =
+controller.state_size(n): SFFTAC's [theta_hat, eta], m = n + 1; a PID's integral, m = n; none for NSFTSMC
+and the PDs), zero at t = 0.
 """
 
 import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from .controllers import NSFTSMC, SFFTAC, AbstractController
+from .controllers import AbstractController, build_controller, get_controller
 from .disturbance import PaperDisturbance
-from .gains import NSFTSMCParams, SFFTACGains
 from .plant import AbstractManipulator, paper_nominal_arm, paper_true_arm
 from .reference import PaperReference
-
-
-def unpack(x: Float[Array, " 3n+1"], n: int):
-    """(q, qd, theta_hat, eta) from the flat closed-loop state."""
-    return x[:n], x[n : 2 * n], x[2 * n], x[2 * n + 1 :]
-
-
-def initial_state(x0: Float[Array, " 2n"]) -> Float[Array, " 3n+1"]:
-    """[q(0), qd(0)] extended with theta_hat(0) = 0 and eta(0) = 0."""
-    n = x0.shape[-1] // 2
-    return jnp.concatenate([x0, jnp.zeros(n + 1, dtype=x0.dtype)])
 
 
 class ClosedLoop(eqx.Module):
@@ -34,6 +24,15 @@ class ClosedLoop(eqx.Module):
     disturbance: eqx.Module  # t -> d(t), with a `scale`: PaperDisturbance or disturbance.JointDisturbance
     saturation: bool = eqx.field(static=True, default=True)
     n: int = eqx.field(static=True, default=2)
+
+    @property
+    def state_size(self) -> int:
+        """Size of the closed-loop state, 2n + the controller's own."""
+        return 2 * self.n + self.controller.state_size(self.n)
+
+    def initial_state(self, x0: Float[Array, " 2n"]) -> Float[Array, " m"]:
+        """[q(0), qd(0)] extended with the controller's own state, zero."""
+        return jnp.concatenate([x0, jnp.zeros(self.controller.state_size(self.n), dtype=x0.dtype)])
 
     def with_plant(self, plant: AbstractManipulator) -> "ClosedLoop":
         """The same loop around another true plant (the controller's nominal model is unchanged)."""
@@ -48,19 +47,21 @@ class ClosedLoop(eqx.Module):
 
     def evaluate(self, t, x):
         """Everything at (t, x): the state derivative and the derived signals."""
-        q, qd, theta_hat, eta = unpack(x, self.n)
+        n = self.n
+        q, qd, s = x[:n], x[n : 2 * n], x[2 * n :]
         ref = self.reference(t)
-        out = self.controller(t, q, qd, theta_hat, eta, ref, self.saturation)
+        out = self.controller(t, q, qd, s, ref, self.saturation)
         u = self.actuator(out.v)
         qdd = self.plant.forward_dynamics(q, qd, u + self.disturbance(t))
-        xdot = jnp.concatenate([qd, qdd, out.theta_hat_dot[None], out.eta_dot])
+        xdot = jnp.concatenate([qd, qdd, out.state_dot])
+        theta_hat, eta = self.controller.adaptive_signals(s, n)
         signals = dict(
             q=q, qd=qd, q_ref=ref[0], u=u, v=out.v, z1=q - ref[0], z2=out.z2, eta=eta, theta_hat=theta_hat
         )
         return xdot, signals
 
     def vector_field(self, t, x):
-        """dx/dt, (3n + 1,)."""
+        """dx/dt, (2n + m,)."""
         return self.evaluate(t, x)[0]
 
     def signals(self, t, x) -> dict[str, Array]:
@@ -70,23 +71,21 @@ class ClosedLoop(eqx.Module):
 
 def paper_closed_loop(
     controller: str = "sfftac",
-    gains: SFFTACGains | None = None,
+    gains=None,
     *,
     disturbance: bool = True,
     saturation: bool = True,
 ) -> ClosedLoop:
-    """The paper's two-link example (Section IV) with SFFTAC or NSFTSMC.
+    """The paper's two-link example (Section IV) under any registered controller.
 
-    For NSFTSMC only `gains.u_max` is used, so that both controllers share one actuator limit.
+    `gains`: the controller's parameters (default its defaults). Another controller's parameters (e.g.
+    SFFTACGains given to NSFTSMC) lend it only their u_max, so that the controllers of a comparison share one
+    actuator limit (as the paper's comparison does).
     """
-    gains = SFFTACGains() if gains is None else gains
-    nominal = paper_nominal_arm()
-    if controller == "sfftac":
-        ctrl = SFFTAC(gains=gains, nominal=nominal)
-    elif controller == "nsftsmc":
-        ctrl = NSFTSMC(params=NSFTSMCParams(u_max=gains.u_max), nominal=nominal)
+    if gains is not None and not isinstance(gains, get_controller(controller).params_class):
+        ctrl = build_controller(controller, paper_nominal_arm(), None, u_max=gains.u_max)
     else:
-        raise ValueError(f"unknown controller {controller!r}; choose 'sfftac' or 'nsftsmc'")
+        ctrl = build_controller(controller, paper_nominal_arm(), gains)
     return ClosedLoop(
         plant=paper_true_arm(),
         controller=ctrl,

@@ -34,7 +34,7 @@ import numpy as np
 from .batch import trajectory_metrics
 from .closed_loop import ClosedLoop
 from .metrics import TOL
-from .simulate import SAVE_DT, Trajectory, _as_arrays, save_grid
+from .simulate import SAVE_DT, Trajectory, as_traced, save_grid
 
 VELOCITY_MODES = ("measured", "diff")
 ADAPTIVE_UPDATES = ("euler", "exact")
@@ -171,7 +171,7 @@ def simulate_digital(
         raise DigitalError("simulate_digital needs a DigitalLoop")
     a, b, n_save = digital.grid(t1, save_dt)
     key = jax.random.PRNGKey(0) if key is None else key
-    return _simulate_digital(_as_arrays(loop), jnp.asarray(x0, jnp.float64), key, digital, a, b, n_save, float(t1))
+    return _simulate_digital(as_traced(loop), jnp.asarray(x0, jnp.float64), key, digital, a, b, n_save, float(t1))
 
 
 @eqx.filter_jit
@@ -183,11 +183,11 @@ def _simulate_digital(loop: ClosedLoop, x0, key, digital: DigitalLoop, a: int, b
     n_samples = (n_save - 1) * b // a + 1
     eps = sensor_noise(digital, key, n_samples, n) if digital.noisy else None
     beta = 1.0 - math.exp(-2.0 * math.pi * digital.cutoff * ts) if digital.velocity == "diff" else 0.0
-    decay = math.exp(-ts)
     zeros = jnp.zeros(n, jnp.float64)
+    controller = loop.controller
 
     carry0 = dict(
-        y=x0, theta_hat=jnp.zeros((), jnp.float64), eta=zeros, u=zeros, u_next=zeros, v=zeros, z2=zeros,
+        y=x0, s=jnp.zeros(controller.state_size(n), jnp.float64), u=zeros, u_next=zeros, v=zeros, z2=zeros,
         q_prev=x0[:n], qd_filt=x0[n:], tv=jnp.zeros((), jnp.float64),
     )
 
@@ -205,18 +205,12 @@ def _simulate_digital(loop: ClosedLoop, x0, key, digital: DigitalLoop, a: int, b
             raw = (q_m - c["q_prev"]) / ts
             qd_filt = jnp.where(k > 0, qd_filt + beta * (raw - qd_filt), qd_filt)
             qd_m = qd_filt
-        out = loop.controller(t, q_m, qd_m, c["theta_hat"], c["eta"], loop.reference(t), loop.saturation)
+        out = controller(t, q_m, qd_m, c["s"], loop.reference(t), loop.saturation)
         u_k = loop.actuator(out.v)
-        if digital.adaptive == "euler":
-            theta_hat = c["theta_hat"] + ts * out.theta_hat_dot
-            eta = c["eta"] + ts * out.eta_dot
-        else:  # eta' = -eta + b exactly over the sample, b = eta_dot + eta held; theta_hat by Euler on its drive
-            drive = out.eta_dot + c["eta"]
-            eta = decay * c["eta"] + (1.0 - decay) * drive
-            theta_hat = c["theta_hat"] + ts * out.theta_hat_dot
+        s = controller.sampled_update(c["s"], out.state_dot, ts, exact=digital.adaptive == "exact")
         u_apply, u_next = (u_k, c["u_next"]) if digital.delay == 0 else (c["u_next"], u_k)
         tv = c["tv"] + jnp.where(k > 0, jnp.sum(jnp.abs(u_apply - c["u"])), 0.0)
-        return dict(c, theta_hat=theta_hat, eta=eta, u=u_apply, u_next=u_next, v=out.v, z2=out.z2,
+        return dict(c, s=s, u=u_apply, u_next=u_next, v=out.v, z2=out.z2,
                     q_prev=q_m, qd_filt=qd_filt, tv=tv)
 
     def tick(c, m):
@@ -232,8 +226,9 @@ def _simulate_digital(loop: ClosedLoop, x0, key, digital: DigitalLoop, a: int, b
     def record(c, t):
         q, qd = c["y"][:n], c["y"][n:]
         q_ref = loop.reference(t)[0]
-        return dict(q=q, qd=qd, q_ref=q_ref, u=c["u"], v=c["v"], z1=q - q_ref, z2=c["z2"], eta=c["eta"],
-                    theta_hat=c["theta_hat"])
+        theta_hat, eta = controller.adaptive_signals(c["s"], n)
+        return dict(q=q, qd=qd, q_ref=q_ref, u=c["u"], v=c["v"], z1=q - q_ref, z2=c["z2"], eta=eta,
+                    theta_hat=theta_hat)
 
     def advance(c, m):
         return dict(c, y=_rk4(loop, m * h, c["y"], c["u"], h, substeps))

@@ -38,7 +38,7 @@ from .digital import DigitalLoop, digital_rollout_metrics, row_key
 from .metrics import TOL
 from .plant import AbstractManipulator
 from .queue import queue_metrics
-from .simulate import ACCURATE, SAVE_DT, SolverConfig, _as_arrays, save_grid
+from .simulate import ACCURATE, SAVE_DT, SolverConfig, as_traced, save_grid
 from .uncertainty import batch_of
 
 AXIS = "rollouts"
@@ -290,7 +290,7 @@ def run_rollouts(
     q_d0 = np.asarray(loop.reference(jnp.asarray(0.0))[0])
     order = np.argsort(-initial_error_norm(x0s, q_d0), kind="stable")
 
-    loop = _replicated(_as_arrays(loop), mesh)  # its plant is replaced by each row's inside the compiled function
+    loop = _replicated(as_traced(loop), mesh)  # its plant is replaced by each row's inside the compiled function
     row_sharding = NamedSharding(mesh, PartitionSpec(AXIS))
     t_start = time.perf_counter()
     # One compile serves every call with the same program: other gains, plants or states are arguments.

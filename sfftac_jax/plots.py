@@ -10,9 +10,8 @@ from typing import NamedTuple
 import numpy as np
 from matplotlib.figure import Figure
 
+from .controllers import get_controller
 from .simulate import Trajectory
-
-CONTROLLER_NAMES = {"sfftac": "SFFTAC", "nsftsmc": "NSFTSMC"}
 
 
 class PaperFigure(NamedTuple):
@@ -41,7 +40,7 @@ class PaperFigure(NamedTuple):
 
 
 def _fig(number, quantity, joint, case, controller, text) -> PaperFigure:
-    caption = f"{text} (Case {case}, {CONTROLLER_NAMES[controller]})."
+    caption = f"{text} (Case {case}, {get_controller(controller).label})."
     return PaperFigure(number, quantity, joint, case, controller, caption)
 
 

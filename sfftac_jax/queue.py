@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from .closed_loop import ClosedLoop, initial_state
+from .closed_loop import ClosedLoop
 from .metrics import settling_time, steady_state_error
 from .plant import AbstractManipulator
 from .simulate import SolverConfig, _vector_field
@@ -72,7 +72,7 @@ def queue_metrics(
     def init_lane(k):
         """A lane starting row k (k = M: an idle lane, which integrates row M - 1 and saves nothing)."""
         row = jnp.minimum(k, M - 1)
-        y0 = initial_state(x0s[row])
+        y0 = loop.initial_state(x0s[row])
         plant = plant_row(plants, row)
         args = loop.with_plant(plant)
         t0 = jnp.zeros((), y0.dtype)

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from .closed_loop import ClosedLoop, initial_state
+from .closed_loop import ClosedLoop
 from .rosenbrock import Rodas5P
 
 SAVE_DT = 0.01
@@ -144,7 +144,7 @@ def _save_signals(t, x, loop: ClosedLoop):
     return loop.signals(t, x)
 
 
-def _as_arrays(tree):
+def as_traced(tree):
     """Python scalars in a Module become float64 arrays, so jit traces them instead of baking
     them in (one compile serves every gain value) and grad can see them."""
     return jax.tree.map(lambda a: jnp.asarray(a, dtype=jnp.float64) if isinstance(a, (int, float)) else a, tree)
@@ -163,7 +163,7 @@ def simulate(
     Never raises on a failed or diverging solve: check `Trajectory.success` (the CLI does).
     """
     ts = save_grid(t1, save_dt)
-    return _simulate(_as_arrays(loop), jnp.asarray(x0, dtype=jnp.float64), ts, solver)
+    return _simulate(as_traced(loop), jnp.asarray(x0, dtype=jnp.float64), ts, solver)
 
 
 @eqx.filter_jit
@@ -175,7 +175,7 @@ def _simulate(loop: ClosedLoop, x0, ts: np.ndarray, solver: SolverConfig) -> Tra
         t0=0.0,
         t1=ts[-1],
         dt0=solver.dt,
-        y0=initial_state(x0),
+        y0=loop.initial_state(x0),
         args=loop,
         saveat=diffrax.SaveAt(ts=ts, fn=_save_signals),
         stepsize_controller=solver.stepsize_controller(),

@@ -161,6 +161,34 @@ def nsftsmc_law(t, x, params=NSFTSMC_PARAMS, saturation=True):
     return dict(v=tau, z1=e, z2=S, theta_hat_dot=0.0, eta_dot=np.zeros(2))
 
 
+def computed_torque(q, qd, acc):
+    """M0(q) acc + C0(q, qd) qd + G0(q): the nominal inverse dynamics."""
+    return mass_matrix(q, NOMINAL_MASSES) @ acc + coriolis(q, qd, NOMINAL_MASSES) @ qd + gravity(q, NOMINAL_MASSES)
+
+
+def ct_pd_law(t, q, qd, kp, kd):
+    """Computed-torque PD: v = M0 (qdd_d - kp e - kd ed) + C0 qd + G0."""
+    q_d, qd_d, qdd_d = reference(t)
+    return computed_torque(q, qd, qdd_d - kp * (q - q_d) - kd * (qd - qd_d))
+
+
+def ct_pid_law(t, q, qd, s, kp, kd, ki, kaw, saturation=True):
+    """Computed-torque PID with back-calculation: (v, ds/dt), s the integral of e;
+    ds/dt = e - (kaw / ki) M0^-1 (sat(v) - v)."""
+    q_d, qd_d, qdd_d = reference(t)
+    e = q - q_d
+    v = computed_torque(q, qd, qdd_d - kp * e - kd * (qd - qd_d) - ki * s)
+    if not saturation:
+        return v, e
+    return v, e - (kaw / ki) * inv2(mass_matrix(q, NOMINAL_MASSES)) @ (sat(v, U_MAX) - v)
+
+
+def pd_gravity_law(t, q, qd, kp, kd):
+    """PD + gravity compensation: v = -kp e - kd ed + G0(q)."""
+    q_d, qd_d, _ = reference(t)
+    return -kp * (q - q_d) - kd * (qd - qd_d) + gravity(q, NOMINAL_MASSES)
+
+
 LAWS = {"sfftac": sfftac_law, "nsftsmc": nsftsmc_law}
 
 

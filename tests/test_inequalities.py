@@ -55,15 +55,15 @@ def gains_of(values):
 
 @jax.jit
 def virtual_control(gains, z1):
-    return SFFTAC(gains=gains, nominal=paper_nominal_arm()).virtual_control(z1)
+    return SFFTAC(params=gains, nominal=paper_nominal_arm()).virtual_control(z1)
 
 
 @jax.jit
 def control(gains, t, x):
     """The package's SFFTAC at (t, x): (z2, rho) with rho recovered from v = -M0 rho (eq. 35)."""
     nominal = paper_nominal_arm()
-    q, qd, theta_hat, eta = x[:2], x[2:4], x[4], x[5:]
-    out = SFFTAC(gains=gains, nominal=nominal)(t, q, qd, theta_hat, eta, PaperReference()(t), True)
+    q, qd = x[:2], x[2:4]
+    out = SFFTAC(params=gains, nominal=nominal)(t, q, qd, x[4:], PaperReference()(t), True)  # s = [theta_hat, eta]
     return out.z2, -nominal.solve_mass(nominal.mass_matrix(q), out.v)
 
 

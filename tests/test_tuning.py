@@ -20,6 +20,7 @@ from hypothesis import strategies as st
 
 from sfftac_jax import PAPER_CASES
 from sfftac_jax.bounds import t_max
+from sfftac_jax.closed_loop import paper_closed_loop
 from sfftac_jax.gains import ADMISSIBLE, SFFTACGains, check_admissible, load_gains
 from sfftac_jax.plant import paper_true_arm
 from sfftac_jax.simulate import SolverConfig
@@ -131,11 +132,12 @@ def test_tuner_gradient_matches_fine_finite_differences():
     panel = np.vstack([HARD_STATES, [PAPER_CASES[1]]])
     plants = sample_plants(jax.random.PRNGKey(3), len(panel), PlantSpread(0.2, (0.0, 0.5)))
     weights = CostWeights()
-    bg = batch_gradient(theta, rp, (panel, plants), HORIZON, weights)
+    loop = paper_closed_loop("sfftac", rp.base)
+    bg = batch_gradient(theta, rp, (panel, plants), HORIZON, weights, loop)
     assert bg.n_dropped == 0
 
     def cost(th, i):
-        return rollout_cost(rp.to_gains(th), panel[i], plant_row(plants, i), HORIZON, weights, FINE)[0]
+        return rollout_cost(rp.apply(th, loop), panel[i], plant_row(plants, i), HORIZON, weights, FINE)[0]
 
     fine_cost = jax.jit(lambda th: jnp.mean(jnp.stack([cost(th, i) for i in range(len(panel))])))
     rng = np.random.default_rng(0)

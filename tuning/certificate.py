@@ -135,3 +135,23 @@ class Certificate(NamedTuple):
             a = jac[held]
             step = step - a.T @ np.linalg.lstsq(a @ a.T, a @ step, rcond=None)[0]
         return self.restore(reparam, theta + step, theta)
+
+
+class NoCertificate(NamedTuple):
+    """The certificate of a controller that has none: every point is feasible and no T_max is recorded."""
+
+    @property
+    def active(self) -> bool:
+        return False
+
+    def t_max(self, reparam: Reparam, theta) -> None:
+        return None
+
+    def feasible(self, reparam: Reparam, theta) -> bool:
+        return True
+
+    def restore(self, reparam: Reparam, theta, anchor) -> np.ndarray:
+        return np.asarray(theta, np.float64)
+
+    def project_step(self, reparam: Reparam, theta, theta_new) -> np.ndarray:
+        return np.asarray(theta_new, np.float64)

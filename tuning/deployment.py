@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sfftac_jax.digital import DigitalLoop
-from sfftac_jax.gains import SFFTACGains, as_arrays
+from sfftac_jax.simulate import as_traced
 from sfftac_jax.uncertainty import PlantSpread, batch_of, box_size, scaled_plant
 
 from . import heldout
@@ -40,17 +40,15 @@ TV_RATIO_1KHZ = 1.5
 """Torque variation of the tuned gains over the starting gains', at most, at 1 kHz with the large noise."""
 
 
-def evaluate_conditions(
-    gains: SFFTACGains, sets: dict, t1: float, weights: CostWeights, robot: str, noise_seed: int,
-    controller: str = "sfftac", u_max=30.0,
-) -> dict:
-    """{condition: {set: heldout.statistics}} for sets = {name: (x0s, plants)}; row i's noise keyed by
-    fold_in(PRNGKey(noise_seed), i), the same rows and noise for every gain."""
+def evaluate_conditions(loop, sets: dict, t1: float, weights: CostWeights, noise_seed: int, u_max=30.0) -> dict:
+    """{condition: {set: heldout.statistics}} of `loop` (a controller with its parameters) for sets =
+    {name: (x0s, plants)}; row i's noise keyed by fold_in(PRNGKey(noise_seed), i), the same rows and noise
+    for every controller."""
     out = {}
     for cond, digital in CONDITIONS.items():
         out[cond] = {}
         for name, batch in sets.items():
-            metrics = heldout.evaluate(gains, batch, t1, controller, robot, digital, noise_seed)
+            metrics = heldout.evaluate(loop, batch, t1, digital, noise_seed)
             out[cond][name] = heldout.statistics(metrics, weights, t1, u_max)
     return out
 
@@ -83,12 +81,11 @@ class BoxCost(NamedTuple):
 
     t1: float
     weights: CostWeights
-    robot: str
 
-    def __call__(self, gains, nominal, x0, p, noise_id):
+    def __call__(self, loop, nominal, x0, p, noise_id):
         def f(p):
             plant = scaled_plant(nominal, p[:-1], p[-1])
-            J, ok = rollout_cost(gains, x0, plant, self.t1, self.weights, robot=self.robot, noise_id=noise_id)
+            J, ok = rollout_cost(loop, x0, plant, self.t1, self.weights, noise_id=noise_id)
             return J, (J, ok)
 
         grad, (J, ok) = jax.jacfwd(f, has_aux=True)(p)
@@ -96,13 +93,13 @@ class BoxCost(NamedTuple):
 
 
 @eqx.filter_jit
-def _box_cost(fn: BoxCost, gains, nominal, x0, p, noise_id):
-    return fn(gains, nominal, x0, p, noise_id)
+def _box_cost(fn: BoxCost, loop, nominal, x0, p, noise_id):
+    return fn(loop, nominal, x0, p, noise_id)
 
 
 def worst_plants(
-    gains: SFFTACGains, x0s: np.ndarray, costs: np.ndarray, nominal, spread: PlantSpread, t1: float,
-    weights: CostWeights, robot: str, n_states: int = 3, steps: int = 6, step_size: float = 0.25,
+    loop, x0s: np.ndarray, costs: np.ndarray, nominal, spread: PlantSpread, t1: float,
+    weights: CostWeights, n_states: int = 3, steps: int = 6, step_size: float = 0.25,
 ) -> list[dict]:
     """For the n_states rows of highest cost, the worst plant of the box that projected sign-gradient ascent
     of J finds (steps of step_size times the box's width, from the centre and from the heavy corner).
@@ -115,8 +112,8 @@ def worst_plants(
     low = np.r_[np.full(m, 1.0 - s), lo]
     high = np.r_[np.full(m, 1.0 + s), hi]
     width = high - low
-    fn = BoxCost(float(t1), weights, robot)
-    g = as_arrays(gains)
+    fn = BoxCost(float(t1), weights)
+    g = as_traced(loop)
     order = np.argsort(-np.where(np.isfinite(costs), costs, np.inf), kind="stable")[:n_states]
     results = []
     for row in order:
@@ -144,13 +141,12 @@ def worst_plants(
     return results
 
 
-def settle_on(gains: SFFTACGains, case: dict, nominal, t1: float, robot: str, digital, noise_seed: int,
-              controller: str = "sfftac") -> dict:
-    """Settling time, ISE and success of one worst_plants entry with `gains` (the held-out evaluation's loop)."""
+def settle_on(loop, case: dict, nominal, t1: float, digital, noise_seed: int, lanes=None) -> dict:
+    """Settling time, ISE and success of one worst_plants entry under `loop` (the held-out evaluation's)."""
     plant = scaled_plant(nominal, np.asarray(case["worst_factors"]), case["worst_payload"])
     plants = batch_of(jax.tree.map(np.asarray, plant), 1)
-    m = heldout.evaluate(gains, (np.asarray([case["x0"]]), plants), t1, controller, robot, digital, noise_seed,
-                         noise_ids=[case["row"]])
+    m = heldout.evaluate(loop, (np.asarray([case["x0"]]), plants), t1, digital, noise_seed,
+                         noise_ids=[case["row"]], lanes=lanes)
     settle = float(m["settle_time"][0])
     return {"settle_time": settle if math.isfinite(settle) else None, "ise": float(m["ise"][0]),
             "success": bool(m["success"][0])}

@@ -13,12 +13,12 @@ import jax
 import numpy as np
 
 from sfftac_jax.batch import rollout_metrics
+from sfftac_jax.closed_loop import ClosedLoop
 from sfftac_jax.digital import DigitalLoop, digital_rollout_metrics, row_key
-from sfftac_jax.gains import SFFTACGains, as_arrays
 from sfftac_jax.metrics import TOL
 from sfftac_jax.montecarlo import percentile_inf
 from sfftac_jax.robots import get_robot
-from sfftac_jax.simulate import ACCURATE
+from sfftac_jax.simulate import ACCURATE, as_traced
 
 from .objective import CostWeights, band_integrand, tail_mean
 from .sharding import map_states
@@ -32,19 +32,17 @@ HELDOUT_T1 = 10.0
 
 
 class HeldOutRollout(NamedTuple):
-    """`rollout_metrics` of one (state, plant, noise id) row for `controller` ("sfftac" | "nsftsmc"), on the
+    """`rollout_metrics` of one (state, plant, noise id) row of the loop given as data (args), on the
     continuous loop (ACCURATE) or on `digital` with the noise of fold_in(PRNGKey(noise_seed), noise id);
     hashable for the cache."""
 
-    controller: str
     t1: float
-    robot: str = "two-link"
     digital: DigitalLoop | None = None
     noise_seed: int = 0
 
-    def __call__(self, gains, row):
+    def __call__(self, loop, row):
         x0, plant, noise_id = row
-        loop = get_robot(self.robot).closed_loop(self.controller, gains).with_plant(plant)
+        loop = loop.with_plant(plant)
         if self.digital is None:
             return rollout_metrics(loop, x0, self.t1, solver=ACCURATE, tol=TOL)
         return digital_rollout_metrics(loop, x0, self.t1, self.digital, row_key(self.noise_seed, noise_id), TOL)
@@ -60,24 +58,29 @@ def heldout_states(seed: int, n: int, robot: str = "two-link") -> np.ndarray:
     return initial_states(jax.random.PRNGKey(seed), n, robot)
 
 
-def evaluate(
-    gains: SFFTACGains, batch: tuple, t1: float = HELDOUT_T1, controller: str = "sfftac", robot: str = "two-link",
-    digital: DigitalLoop | None = None, noise_seed: int = 0, noise_ids=None,
-) -> dict:
-    """Per-row metrics (see rollout_metrics) of every held-out (state, plant) row of batch = (x0s,
-    plants), host arrays with leading axis N; on `digital`, row i's noise is fold_in(PRNGKey(noise_seed), id_i),
-    id_i = noise_ids[i] (default i), and the metrics add torque_variation."""
+def robot_lanes(robot: str) -> int | None:
+    """Held-out rollouts of `robot` vmapped together per device on the continuous loop."""
     # An n-joint arm's vector field is library code of many small ops: one state at a time costs 5x per
-    # state what 8 vmapped states do (benchmarks/robots.py). The two-link arm keeps one at a time, except on
-    # the digital loop, whose fixed grid costs the same for every row (no lane waits for another).
-    lanes = None if get_robot(robot).is_paper_arm else ARM_LANES
+    # state what 8 vmapped states do (benchmarks/robots.py). The two-link arm keeps one at a time.
+    return None if get_robot(robot).is_paper_arm else ARM_LANES
+
+
+def evaluate(
+    loop: ClosedLoop, batch: tuple, t1: float = HELDOUT_T1, digital: DigitalLoop | None = None, noise_seed: int = 0,
+    noise_ids=None, lanes: int | None = None,
+) -> dict:
+    """Per-row metrics (see rollout_metrics) of `loop` (a robot's loop under a controller with its parameters)
+    on every held-out (state, plant) row of batch = (x0s, plants), host arrays with leading axis N; on
+    `digital`, row i's noise is fold_in(PRNGKey(noise_seed), id_i), id_i = noise_ids[i] (default i), and the
+    metrics add torque_variation. lanes: see `robot_lanes`; the digital loop's fixed grid costs the same for
+    every row (no lane waits for another), so it always vmaps DIGITAL_LANES."""
     if digital is not None:
         lanes = DIGITAL_LANES
     x0s, plants = batch
     ids = np.arange(len(x0s)) if noise_ids is None else noise_ids
     rows = (x0s, plants, np.asarray(ids, dtype=np.float64))
-    fn = HeldOutRollout(controller, float(t1), robot, digital, noise_seed)
-    return map_states(fn, as_arrays(gains), rows, lanes=lanes)
+    fn = HeldOutRollout(float(t1), digital, noise_seed)
+    return map_states(fn, as_traced(loop), rows, lanes=lanes)
 
 
 def row_costs(metrics: dict, weights: CostWeights, t1: float = HELDOUT_T1, u_max=None) -> np.ndarray:

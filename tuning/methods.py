@@ -83,8 +83,8 @@ class Adam(NamedTuple):
         self.optax_state(opt_state, theta)
 
     def step(self, theta, opt_state, reparam: Reparam, batch, t1: float, weights: CostWeights,
-             robot: str = "two-link") -> StepResult:
-        bg = batch_gradient(theta, reparam, batch, t1, weights, robot)
+             loop) -> StepResult:
+        bg = batch_gradient(theta, reparam, batch, t1, weights, loop)
         if np.isfinite(bg.cost):
             updates, new = self.optimizer().update(bg.grad, self.optax_state(opt_state, theta), theta)
             proposed = np.asarray(optax.apply_updates(np.asarray(theta), updates))
@@ -156,14 +156,14 @@ class CMAES(NamedTuple):
             np.random.set_state(outer)
 
     def step(self, theta, opt_state, reparam: Reparam, batch, t1: float, weights: CostWeights,
-             robot: str = "two-link") -> StepResult:
+             loop) -> StepResult:
         outer = np.random.get_state()
         try:
             es = self.strategy(opt_state)
             candidates = np.asarray(es.ask())
             restored = np.asarray([self.certificate.restore(reparam, c, theta) for c in candidates])
             # The current iterate is evaluated alongside, on the same batch, for the train-cost column.
-            costs = candidate_costs(np.vstack([restored, theta[None]]), reparam, batch, t1, weights, robot)
+            costs = candidate_costs(np.vstack([restored, theta[None]]), reparam, batch, t1, weights, loop)
             told = np.where(np.isfinite(costs[:-1]), costs[:-1], CMA_PENALTY)
             told = told * (1.0 + np.sum((candidates - restored) ** 2, axis=1))
             es.tell(list(candidates), told.tolist())
@@ -201,13 +201,13 @@ class RandomSearch(NamedTuple):
             raise ValueError(f"random search's generator state is not a PCG64 state ({e})") from None
 
     def step(self, theta, opt_state, reparam: Reparam, batch, t1: float, weights: CostWeights,
-             robot: str = "two-link") -> StepResult:
+             loop) -> StepResult:
         rng = np.random.default_rng()
         rng.bit_generator.state = opt_state["rng"]
         start = opt_state["start"]
         draws = start + self.sigma0 * rng.standard_normal((self.popsize, start.size))
         candidates = np.asarray([self.certificate.restore(reparam, c, start) for c in draws])
-        costs = candidate_costs(np.vstack([candidates, theta[None]]), reparam, batch, t1, weights, robot)
+        costs = candidate_costs(np.vstack([candidates, theta[None]]), reparam, batch, t1, weights, loop)
         best = int(np.argmin(costs[:-1]))
         if costs[best] < costs[-1]:
             theta = candidates[best]

@@ -38,12 +38,11 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from sfftac_jax.closed_loop import ClosedLoop
 from sfftac_jax.digital import DigitalLoop, row_key, simulate_digital
-from sfftac_jax.gains import SFFTACGains
 from sfftac_jax.metrics import TOL, ise, tracking_error
 from sfftac_jax.plant import AbstractManipulator
-from sfftac_jax.robots import get_robot
-from sfftac_jax.simulate import SolverConfig, save_grid, simulate
+from sfftac_jax.simulate import SolverConfig, as_traced, save_grid, simulate
 
 from .params import Reparam
 from .sharding import map_states
@@ -120,13 +119,13 @@ def tail_mean(values: np.ndarray, level: float) -> tuple[float, np.ndarray]:
 
 
 def rollout_cost(
-    gains: SFFTACGains, x0, plant: AbstractManipulator, t1: float, weights: CostWeights,
-    solver: SolverConfig = TRAIN_SOLVER, robot: str = "two-link", noise_id=0,
+    loop: ClosedLoop, x0, plant: AbstractManipulator, t1: float, weights: CostWeights,
+    solver: SolverConfig = TRAIN_SOLVER, noise_id=0,
 ):
-    """(J, success) of one SFFTAC rollout of `robot`'s loop (disturbance and saturation on) around
-    the true plant `plant` (the controller keeps the robot's nominal model); on the digital loop of
-    `weights.digital` with the noise of `noise_id` if it is set."""
-    loop = get_robot(robot).closed_loop("sfftac", gains).with_plant(plant)
+    """(J, success) of one rollout of `loop` (a robot's loop under the controller being tuned, disturbance and
+    saturation on) around the true plant `plant` (the controller keeps the robot's nominal model); on the
+    digital loop of `weights.digital` with the noise of `noise_id` if it is set."""
+    loop = loop.with_plant(plant)
     if weights.digital is None:
         traj, tv = simulate(loop, x0, t1, solver=solver), 0.0
     else:
@@ -136,21 +135,20 @@ def rollout_cost(
 
 
 class StateGradient(NamedTuple):
-    """J and dJ/dtheta of one (state, plant) row through the tuner's solve; hashable, so its compile is cached."""
+    """J and dJ/dtheta of one (state, plant) row through the tuner's solve; hashable, so its compile is cached.
+    Its args are (theta, reparam, loop): the loop is data (a pytree), so one compile serves every iterate."""
 
     t1: float
     weights: CostWeights
     solver: SolverConfig = TRAIN_SOLVER
-    robot: str = "two-link"
 
     def __call__(self, args, row):
-        theta, reparam = args
+        theta, reparam, loop = args
         x0, plant, *rest = row  # (x0, plant) or (x0, plant, noise id)
         noise_id = rest[0] if rest else 0
 
         def f(th):
-            J, ok = rollout_cost(reparam.to_gains(th), x0, plant, self.t1, self.weights, self.solver, self.robot,
-                                 noise_id)
+            J, ok = rollout_cost(reparam.apply(th, loop), x0, plant, self.t1, self.weights, self.solver, noise_id)
             return J, (J, ok)
 
         grad, (J, ok) = jax.jacfwd(f, has_aux=True)(theta)
@@ -167,13 +165,12 @@ class CandidateCost(NamedTuple):
     t1: float
     weights: CostWeights
     solver: SolverConfig = TRAIN_SOLVER
-    robot: str = "two-link"
 
-    def __call__(self, reparam, row):
+    def __call__(self, args, row):
+        reparam, loop = args
         theta, x0, plant, *rest = row
         noise_id = rest[0] if rest else 0
-        J, ok = rollout_cost(reparam.to_gains(theta), x0, plant, self.t1, self.weights, self.solver, self.robot,
-                             noise_id)
+        J, ok = rollout_cost(reparam.apply(theta, loop), x0, plant, self.t1, self.weights, self.solver, noise_id)
         return {"cost": J, "success": ok}
 
 
@@ -207,19 +204,17 @@ def robust_mean(
     return BatchGradient(total, total_grad, int((~keep).sum()), cost)
 
 
-def batch_gradient(
-    theta, reparam: Reparam, batch: tuple, t1: float, weights: CostWeights, robot: str = "two-link"
-) -> BatchGradient:
+def batch_gradient(theta, reparam: Reparam, batch: tuple, t1: float, weights: CostWeights, loop: ClosedLoop
+                   ) -> BatchGradient:
     """Per-row forward-mode gradients over batch = (x0s (B, 2n), plants with leading axis B, noise ids (B,)),
     sharded over every device, robustly averaged (with the tail term of `weights`)."""
     save_grid(t1)
-    out = map_states(StateGradient(t1, weights, robot=robot), (jnp.asarray(theta), reparam), batch)
+    out = map_states(StateGradient(t1, weights), (jnp.asarray(theta), reparam, as_traced(loop)), batch)
     return robust_mean(out["cost"], out["grad"], out["success"], weights.tail, weights.tail_level)
 
 
-def candidate_costs(
-    thetas, reparam: Reparam, batch: tuple, t1: float, weights: CostWeights, robot: str = "two-link"
-) -> np.ndarray:
+def candidate_costs(thetas, reparam: Reparam, batch: tuple, t1: float, weights: CostWeights, loop: ClosedLoop
+                    ) -> np.ndarray:
     """mean(J) + tail * CVaR(J) over the batch's (state, plant, noise id) rows for each candidate theta (K, P)
     -> (K,); inf where any rollout failed."""
     save_grid(t1)
@@ -230,7 +225,7 @@ def candidate_costs(
         return np.tile(np.asarray(a, np.float64), (k,) + (1,) * (np.ndim(a) - 1))
 
     rows = (np.repeat(thetas, b, axis=0), *jax.tree.map(tile, tuple(batch)))
-    out = map_states(CandidateCost(t1, weights, robot=robot), reparam, rows)
+    out = map_states(CandidateCost(t1, weights), (reparam, as_traced(loop)), rows)
     cost = np.where(out["success"], out["cost"], np.inf).reshape(k, b)
     total = np.mean(cost, axis=1)
     if weights.tail > 0:

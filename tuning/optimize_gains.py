@@ -32,6 +32,7 @@ from tqdm import tqdm  # noqa: E402
 from sfftac_jax.bounds import DEFAULT_ZETA, bounds_summary, gains_with_certificate, t_max  # noqa: E402
 from sfftac_jax.cli import (  # noqa: E402
     UsageError,
+    add_controller_argument,
     add_digital_arguments,
     add_plant_arguments,
     add_robot_argument,
@@ -43,15 +44,17 @@ from sfftac_jax.cli import (  # noqa: E402
     seed_int,
     zeta_type,
 )
-from sfftac_jax.gains import SFFTACGains, gains_from_dict, gains_to_dict, load_gains  # noqa: E402
+from sfftac_jax.controllers import get_controller, load_params  # noqa: E402
+from sfftac_jax.gains import SFFTACGains  # noqa: E402
 from sfftac_jax.io import prepare_out_dir, save_figure, write_json, write_text  # noqa: E402
 from sfftac_jax.metrics import TOL  # noqa: E402
+from sfftac_jax.parameters import to_dict  # noqa: E402
 from sfftac_jax.robots import get_robot  # noqa: E402
 from sfftac_jax.simulate import ACCURATE, SAVE_DT, save_grid  # noqa: E402
 from sfftac_jax.uncertainty import PlantSpread, batch_of, sample_plants  # noqa: E402
 
 from . import checkpoint, deployment, figures, gap, heldout  # noqa: E402
-from .certificate import Certificate  # noqa: E402
+from .certificate import Certificate, NoCertificate  # noqa: E402
 from .methods import METHODS, make_method  # noqa: E402
 from .objective import CostWeights  # noqa: E402
 from .params import VARPI2_FLOOR, Reparam, parse_freeze  # noqa: E402
@@ -145,6 +148,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--out", metavar="DIR", help="output folder (created if missing; with --resume: that one)")
     add_robot_argument(p)
+    add_controller_argument(p, required=False, default="sfftac")
     p.add_argument("--iters", type=positive_int, default=80, help="iterations in total (default 80)")
     p.add_argument("--batch", type=positive_int, default=12,
                    help="random states per iteration, plus the 2 paper cases (default 12)")
@@ -153,10 +157,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sigma0", type=positive_float, default=0.3,
                    help="CMA-ES initial step / random search's spread in theta, a log scale (default 0.3)")
     p.add_argument("--seed", type=seed_int, default=0, help="seed of the training batches (default 0)")
-    p.add_argument("--init", metavar="FILE.json", help="starting gains, docs/metrics.md format (default: the paper's)")
-    p.add_argument("--freeze", metavar="KEYS", help="comma-separated gains held at their start value, e.g. k1,lambda1")
+    p.add_argument("--init", metavar="FILE.json",
+                   help="starting gains of --controller, docs/metrics.md format (default: its defaults; SFFTAC: the "
+                        "paper's)")
+    p.add_argument("--freeze", metavar="KEYS",
+                   help="comma-separated gains held at their start value, e.g. k1,lambda1 (default: tune every key of "
+                        "the controller's `tunable`, docs/controllers.md)")
     p.add_argument("--resume", metavar="DIR", help="continue the checkpoint in DIR (same options; --iters may grow)")
-    c = p.add_argument_group("certificate (eq. 54; docs/tuning.md)")
+    c = p.add_argument_group("certificate (SFFTAC's T_max, eq. 54; docs/tuning.md; a controller without one has none)")
     c.add_argument("--max-t-max", type=t_max_bound, default=None, metavar="SECONDS",
                    help="every iterate keeps T_max(zeta) <= SECONDS; default: the starting gains' own T_max "
                         "(17.57 s for the paper's gains); inf: no certificate")
@@ -198,9 +206,11 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def configuration(args: argparse.Namespace, init: SFFTACGains, free: tuple[str, ...], max_t_max: float) -> dict:
-    """Every option that changes the result (what --resume must match); --iters may change."""
+def configuration(args: argparse.Namespace, init, free: tuple[str, ...], max_t_max: float) -> dict:
+    """Every option that changes the result (what --resume must match); --iters may change. (The controller
+    is named only when it is not SFFTAC, so that SFFTAC runs keep the configuration of earlier versions.)"""
     config = {
+        **({"controller": args.controller} if args.controller != "sfftac" else {}),
         "robot": args.robot,
         "max_t_max": max_t_max if math.isfinite(max_t_max) else None,
         "zeta": args.zeta,
@@ -210,7 +220,7 @@ def configuration(args: argparse.Namespace, init: SFFTACGains, free: tuple[str, 
         "method": args.method,
         "batch": args.batch,
         "seed": args.seed,
-        "init": gains_to_dict(init),
+        "init": to_dict(init),
         "free": list(free),
         "horizon": args.horizon,
         "w_time": args.w_time,
@@ -263,7 +273,7 @@ class Evaluator:
     same held-out states on the held-out plants. The selection cost is the mean of the sets' costs."""
 
     def __init__(self, x_heldout: np.ndarray, plants_heldout, t1: float, weights: CostWeights, robot: str = "two-link",
-                 noise_seed: int = 0, u_max=30.0):
+                 noise_seed: int = 0, u_max=30.0, controller: str = "sfftac"):
         x_nominal = heldout.with_paper_cases(x_heldout, robot)
         true_arm = get_robot(robot).true_arm
         self.sets = {"nominal": (x_nominal, batch_of(true_arm, len(x_nominal)))}
@@ -280,17 +290,24 @@ class Evaluator:
                 self.digital["digital_uncertain"] = weights.digital
         self.n_heldout = len(x_heldout)
         self.t1, self.weights, self.noise_seed, self.u_max = t1, weights, noise_seed, u_max
+        self.controller = controller
+        self.lanes = heldout.robot_lanes(robot)
         self.t = save_grid(t1, SAVE_DT)
+
+    def loop(self, params, controller: str | None = None):
+        """The robot's loop under `controller` (default: the one tuned) with `params` (another controller's
+        parameters lend it only their u_max)."""
+        return get_robot(self.robot).closed_loop(controller or self.controller, params)
 
     def heldout_rows(self, name: str) -> tuple:
         """(x0s, plants) of a set without the paper cases (the rows of its statistics)."""
         return jax.tree.map(lambda a: np.asarray(a)[: self.n_heldout], self.sets[name])
 
-    def __call__(self, gains: SFFTACGains, controller: str = "sfftac") -> dict:
+    def __call__(self, params, controller: str | None = None) -> dict:
         stats, settle, ise, traces = {}, {}, {}, None
+        loop = self.loop(params, controller)
         for name, batch in self.sets.items():
-            metrics = heldout.evaluate(gains, batch, self.t1, controller, self.robot, self.digital[name],
-                                       self.noise_seed)
+            metrics = heldout.evaluate(loop, batch, self.t1, self.digital[name], self.noise_seed, lanes=self.lanes)
             if name == "nominal":
                 metrics, traces = heldout.split_paper_cases(metrics, self.robot)
             stats[name] = heldout.statistics(metrics, self.weights, self.t1, self.u_max)
@@ -305,12 +322,15 @@ TARGET_P95_UNCERTAIN = 4.5
 """p95 settling time on held-out plants, at most [s]."""
 
 
-def targets(before: dict, after: dict, nsftsmc: dict, after_t_max: float, u_max, n: int = 2) -> dict:
+def targets(before: dict, after: dict, nsftsmc: dict, after_t_max: float | None, u_max, n: int = 2) -> dict:
     """The targets on the held-out sets, each with its numbers and whether it is met. before, after,
     nsftsmc: {set name: heldout.statistics}; ratios are against the starting (--init) gains; u_max a
-    scalar or per-joint limits; n the number of joints (the paper's T_max is that of n joints)."""
+    scalar or per-joint limits; n the number of joints (the paper's T_max is that of n joints); after_t_max
+    None for a controller without a certificate (no T_max target)."""
     paper = paper_t_max(n)
-    out = {"t_max_within_paper": {"t_max": after_t_max, "paper_t_max": paper, "met": bool(after_t_max <= paper)}}
+    out = {}
+    if after_t_max is not None:
+        out["t_max_within_paper"] = {"t_max": after_t_max, "paper_t_max": paper, "met": bool(after_t_max <= paper)}
     u_max = np.broadcast_to(np.asarray(u_max, np.float64), (n,))
     for name, b in before.items():
         if name not in TARGET_ISE_RATIO:  # the digital sets: their targets are the deployment section's
@@ -347,28 +367,34 @@ def check_inputs(args: argparse.Namespace):
     """Everything that can be wrong with the command line, before anything is written."""
     if args.rate is None and (args.noise_q, args.noise_qd) == TRAIN_NOISE:
         args.noise_q, args.noise_qd = 0.0, 0.0  # the continuous loop has exact measurements
-    init = SFFTACGains() if args.init is None else load_gains(args.init)
+    cls = get_controller(args.controller)
+    init = cls.params_class() if args.init is None else load_params(args.init, args.controller)[1]
     robot = resolve_robot(args)
-    free = parse_freeze(args.freeze)
+    free = parse_freeze(args.freeze, cls)
     for flag, t1 in (("--horizon", args.horizon), ("--heldout-t1", args.heldout_t1)):
         try:
             save_grid(t1, SAVE_DT)
         except ValueError as e:
             raise UsageError(f"{flag}: {e}") from None
-    start_t_max = t_max(init, args.zeta, robot.n)
-    max_t_max = start_t_max if args.max_t_max is None else args.max_t_max
-    if start_t_max > max_t_max:
-        raise UsageError(
-            f"the starting gains' T_max = {start_t_max:.4g} s (zeta = {args.zeta:g}) already exceeds "
-            f"--max-t-max {max_t_max:g} s; start from certified gains (--init) or allow a larger bound"
-        )
-    certificate = Certificate(max_t_max, args.zeta, robot.n)
+    if cls.certified:
+        start_t_max = t_max(init, args.zeta, robot.n)
+        max_t_max = start_t_max if args.max_t_max is None else args.max_t_max
+        if start_t_max > max_t_max:
+            raise UsageError(
+                f"the starting gains' T_max = {start_t_max:.4g} s (zeta = {args.zeta:g}) already exceeds "
+                f"--max-t-max {max_t_max:g} s; start from certified gains (--init) or allow a larger bound"
+            )
+        certificate = Certificate(max_t_max, args.zeta, robot.n)
+    elif args.max_t_max is not None:
+        raise UsageError(f"--max-t-max: {cls.label} has no fixed-time certificate to keep")
+    else:
+        max_t_max, certificate = math.inf, NoCertificate()
     if args.bound is not None and not robot.is_paper_arm:
         raise UsageError("--bound: the optimality-gap bounds exist for the two-link arm only (docs/bound.md)")
     default_bounds = [p for p in gap.DEFAULT_BOUND_FILES if p.is_file()] if robot.is_paper_arm else []
     paths = args.bound if args.bound is not None else default_bounds
     bounds = [gap.load_bound(p) for p in paths]
-    reparam = Reparam(init, free, args.varpi2_floor)
+    reparam = Reparam(init, free, args.varpi2_floor, cls)
     method = make_method(args.method, args.lr, args.sigma0, certificate)
     config = configuration(args, init, free, max_t_max)
     state = None
@@ -386,9 +412,15 @@ def check_inputs(args: argparse.Namespace):
     return init, robot, reparam, certificate, bounds, method, config, state, out_arg
 
 
-def write_gains(out: Path, gains: dict, zeta: float, n: int = 2) -> None:
-    """DIR/gains.json: the gains and their certificate (T_max, T* at zeta and as zeta -> 1, for n joints)."""
-    write_json(out / "gains.json", gains_with_certificate(gains_from_dict(gains), zeta, n))
+def write_gains(out: Path, gains: dict, zeta: float, n: int = 2, controller: str = "sfftac") -> None:
+    """DIR/gains.json: the gains and, for SFFTAC, their certificate (T_max, T* at zeta and as zeta -> 1, for n
+    joints); another controller's file names it ("controller"), so that every command reads it back as its."""
+    cls = get_controller(controller)
+    params = cls.params_from_dict(gains)
+    if cls.certified:
+        write_json(out / "gains.json", gains_with_certificate(params, zeta, n))
+    else:
+        write_json(out / "gains.json", {"controller": controller, **to_dict(params)})
 
 
 def run(args: argparse.Namespace) -> int:
@@ -398,7 +430,8 @@ def run(args: argparse.Namespace) -> int:
     digital = digital_loop(args)
     weights = CostWeights(args.w_time, args.w_band, args.w_effort, args.w_chatter, args.w_tv, args.w_tail,
                           args.tail_level, digital, args.seed)
-    u_max = np.asarray(robot.actuator_limit(init), np.float64)
+    cls = get_controller(args.controller)
+    u_max = np.asarray(robot.closed_loop(args.controller, init).controller.u_max, np.float64)
     spread = PlantSpread(args.plant_spread, args.payload)
     x_heldout = heldout.heldout_states(args.heldout_seed, args.heldout, args.robot)
     plants_heldout = (
@@ -406,21 +439,23 @@ def run(args: argparse.Namespace) -> int:
         else sample_plants(jax.random.PRNGKey(args.heldout_plant_seed), args.heldout, spread, robot.true_arm)
     )
     evaluate = Evaluator(x_heldout, plants_heldout, args.heldout_t1, weights, args.robot, args.heldout_noise_seed,
-                         u_max)
+                         u_max, args.controller)
+    train_loop = robot.closed_loop(args.controller, reparam.base)  # the rollouts' loop; theta sets its free keys
+    name = args.controller
     say = tqdm.write
 
     if state is None:
-        write_gains(out, gains_to_dict(init), args.zeta, robot.n)  # valid best-so-far from the start
+        write_gains(out, to_dict(init), args.zeta, robot.n, name)  # valid best-so-far from the start
         sets = " and on held-out plants" if plants_heldout is not None else ""
         say(f"evaluating the starting gains on {args.heldout} held-out states{sets} "
             f"(ACCURATE, {args.heldout_t1:g} s) ...")  # fmt: skip
         before = evaluate(init)
         theta = reparam.start()
         start = evaluate(reparam.to_gains(theta))
-        best = {"iteration": None, "gains": gains_to_dict(init), **before}
+        best = {"iteration": None, "gains": to_dict(init), **before}
         if start["cost"] < before["cost"]:
-            best = {"iteration": 0, "gains": gains_to_dict(reparam.to_gains(theta)), **start}
-            write_gains(out, best["gains"], args.zeta, robot.n)
+            best = {"iteration": 0, "gains": to_dict(reparam.to_gains(theta)), **start}
+            write_gains(out, best["gains"], args.zeta, robot.n, name)
         state = {
             "config": config,
             "iteration": 0,
@@ -443,14 +478,14 @@ def run(args: argparse.Namespace) -> int:
     try:
         for k in range(state["iteration"] + 1, args.iters + 1):
             batch = training_batch(args.seed, k, args.batch, spread, args.robot)
-            step = method.step(state["theta"], state["opt_state"], reparam, batch, args.horizon, weights, args.robot)
+            step = method.step(state["theta"], state["opt_state"], reparam, batch, args.horizon, weights, train_loop)
             best, held = state["best"], None
             if k % args.eval_every == 0 or k == args.iters:
                 ev = evaluate(reparam.to_gains(step.theta))
                 held = ev["cost"]
                 if held < best["cost"]:
-                    best = {"iteration": k, "gains": gains_to_dict(reparam.to_gains(step.theta)), **ev}
-                    write_gains(out, best["gains"], args.zeta, robot.n)
+                    best = {"iteration": k, "gains": to_dict(reparam.to_gains(step.theta)), **ev}
+                    write_gains(out, best["gains"], args.zeta, robot.n, name)
             rollouts = state["rollouts"] + step.rollouts
             wall = wall0 + time.perf_counter() - t_start
             row = _row(k, step.train_cost, held, best["cost"], step.grad_norm, step.n_dropped, rollouts, wall,
@@ -484,7 +519,7 @@ def run(args: argparse.Namespace) -> int:
     wall = wall0 + time.perf_counter() - t_start
     write_outputs(out, args, robot, state, nsftsmc, gaps, evaluate.t, wall, gap_notes, checks)
     checkpoint.save(out, dict(state, wall_s=wall))
-    _print_summary(out, state, nsftsmc, gaps, args.zeta, robot.n)
+    _print_summary(out, state, nsftsmc, gaps, args.zeta, robot.n, cls)
     if checks:
         goals = checks["deployment"]["targets"]
         missed = [k for k, v in goals.items() if not v["met"]]
@@ -496,13 +531,14 @@ def run(args: argparse.Namespace) -> int:
 def robustness_checks(args, robot, state: dict, evaluate: Evaluator, spread: PlantSpread, say) -> dict:
     """The report's deployment section (tuning.deployment.CONDITIONS on the held-out states, for the starting
     gains, the tuned gains and NSFTSMC, with its targets) and the worst plants of the adversarial search."""
-    init, after = gains_from_dict(state["config"]["init"]), gains_from_dict(state["best"]["gains"])
+    cls = get_controller(evaluate.controller)
+    init, after = cls.params_from_dict(state["config"]["init"]), cls.params_from_dict(state["best"]["gains"])
     sets = {name: evaluate.heldout_rows(name) for name in ("nominal", "uncertain") if name in evaluate.sets}
     t1, weights, seed = evaluate.t1, evaluate.weights, evaluate.noise_seed
     say(f"deployment check: {', '.join(deployment.CONDITIONS)} on {len(sets)} held-out set(s) ...")
-    stats = {label: deployment.evaluate_conditions(g, sets, t1, weights, args.robot, seed, controller, evaluate.u_max)
-             for label, g, controller in (("before", init, "sfftac"), ("after", after, "sfftac"),
-                                          ("nsftsmc", init, "nsftsmc"))}
+    loops = {"before": evaluate.loop(init), "after": evaluate.loop(after), "nsftsmc": evaluate.loop(init, "nsftsmc")}
+    stats = {label: deployment.evaluate_conditions(loop, sets, t1, weights, seed, evaluate.u_max)
+             for label, loop in loops.items()}
     out = {"deployment": {"conditions": {k: d.describe() for k, d in deployment.CONDITIONS.items()},
                           "noise_seed": seed, **stats,
                           "targets": deployment.deployment_targets(stats["before"], stats["after"])},
@@ -510,14 +546,15 @@ def robustness_checks(args, robot, state: dict, evaluate: Evaluator, spread: Pla
     if args.adversary > 0 and "uncertain" in sets:
         say(f"worst-plant search for the {args.adversary} hardest held-out states ...")
         x0s, plants = sets["uncertain"]
-        m = heldout.evaluate(after, (x0s, plants), t1, "sfftac", args.robot, weights.digital, seed)
+        m = heldout.evaluate(loops["after"], (x0s, plants), t1, weights.digital, seed, lanes=evaluate.lanes)
         costs = heldout.row_costs(m, weights, t1, evaluate.u_max)
         nominal = robot.true_arm
-        cases = deployment.worst_plants(after, x0s, costs, nominal, spread, t1, weights._replace(noise_seed=seed),
-                                        args.robot, n_states=args.adversary)
+        cases = deployment.worst_plants(loops["after"], x0s, costs, nominal, spread, t1,
+                                        weights._replace(noise_seed=seed), n_states=args.adversary)
         for case in cases:
-            case["after"] = deployment.settle_on(after, case, nominal, t1, args.robot, weights.digital, seed)
-            case["before"] = deployment.settle_on(init, case, nominal, t1, args.robot, weights.digital, seed)
+            for label in ("after", "before"):
+                case[label] = deployment.settle_on(loops[label], case, nominal, t1, weights.digital, seed,
+                                                   evaluate.lanes)
         out["worst_plants"] = {"loop": "continuous" if weights.digital is None else weights.digital.describe(),
                                "box": spread.describe(nominal), "cases": cases}
     return out
@@ -536,7 +573,7 @@ def optimality_gaps(evaluate: Evaluator, bounds: list[dict], state: dict, nsftsm
     """({set: tuning.gap.optimality_gap, or None if no usable bound holds its rows} for before, after and
     NSFTSMC, [notes]): a bound that holds a set's rows is used only if its settings are those of the
     held-out rollouts (horizon, torque limit, disturbance); each note says why one was not."""
-    u_max = float(gains_from_dict(state["config"]["init"]).u_max)
+    u_max = float(get_controller(evaluate.controller).params_from_dict(state["config"]["init"]).u_max)
     gaps, notes = {}, []
     for name in evaluate.sets:
         x0s, plants = evaluate.heldout_rows(name)
@@ -564,13 +601,18 @@ def write_outputs(
     """report.json and the figures (gains.json and history.csv are kept current by the loop)."""
     before, best = state["before"], state["best"]
     n = robot.n
-    u_max = np.asarray(robot.actuator_limit(gains_from_dict(state["config"]["init"])), np.float64)
+    cls = get_controller(args.controller)
+    init, after = cls.params_from_dict(state["config"]["init"]), cls.params_from_dict(best["gains"])
+    u_max = np.asarray(robot.closed_loop(args.controller, init).controller.u_max, np.float64)
     if robot.is_paper_arm:
         distribution = "q(0) uniform in [-pi, pi]^2, qd(0) uniform in [-1, 1]^2"
     else:
         distribution = f"q(0) uniform in each joint's range, qd(0) uniform in [-1, 1]^{n} (robot {robot.name})"
-    init, after = gains_from_dict(state["config"]["init"]), gains_from_dict(best["gains"])
     spread = PlantSpread(args.plant_spread, tuple(args.payload))
+    certified = {"before": {}, "after": {}}  # the bounds of eq. (52)-(54), for a controller that has them
+    if cls.certified:
+        certified = {"before": {"bounds": bounds_summary(init, args.zeta, n)},
+                     "after": {"bounds": bounds_summary(after, args.zeta, n)}}
     report = {
         "robot": robot.describe(),
         "method": args.method,
@@ -589,15 +631,17 @@ def write_outputs(
             "plants": (None if spread.is_nominal
                        else {**spread.describe(robot.true_arm), "seed": args.heldout_plant_seed}),
         },
-        "certificate": {"max_t_max": state["config"]["max_t_max"], "zeta": args.zeta, "n_joints": n,
-                        "paper_t_max": paper_t_max(n)},
-        "before": {"gains": dict(state["config"]["init"]), "bounds": bounds_summary(init, args.zeta, n),
+        "certificate": ({"max_t_max": state["config"]["max_t_max"], "zeta": args.zeta, "n_joints": n,
+                         "paper_t_max": paper_t_max(n)} if cls.certified
+                        else f"none: {cls.label} has no fixed-time certificate"),
+        "before": {"gains": dict(state["config"]["init"]), **certified["before"],
                    "heldout_cost": before["cost"], **before["stats"]},
         "after": {"gains": best["gains"], "best_iteration": best["iteration"],
-                  "bounds": bounds_summary(after, args.zeta, n), "heldout_cost": best["cost"], **best["stats"]},
+                  **certified["after"], "heldout_cost": best["cost"], **best["stats"]},
         "nsftsmc": {"parameters": "the paper's (eq. 58-59), same u_max", **nsftsmc["stats"]},
         # The T_max target is the paper's bound at zeta = 0.5, whatever --zeta the certificate used.
-        "targets": targets(before["stats"], best["stats"], nsftsmc["stats"], t_max(after, DEFAULT_ZETA, n), u_max, n),
+        "targets": targets(before["stats"], best["stats"], nsftsmc["stats"],
+                           t_max(after, DEFAULT_ZETA, n) if cls.certified else None, u_max, n),
         "optimality_gap": gaps,
         "optimality_gap_notes": list(gap_notes),  # why a bound file that holds a set's rows was not used
         **(checks or {}),
@@ -622,14 +666,16 @@ SET_LABELS = {"nominal": "nominal plant", "uncertain": "held-out plants",
               "digital_nominal": "digital loop, nominal plant", "digital_uncertain": "digital loop, held-out plants"}
 
 
-def _print_summary(out: Path, state: dict, nsftsmc: dict, gaps: dict, zeta: float, n: int = 2) -> None:
+def _print_summary(out: Path, state: dict, nsftsmc: dict, gaps: dict, zeta: float, n: int = 2, cls=None) -> None:
+    cls = get_controller("sfftac") if cls is None else cls
     it = state["best"]["iteration"]
     where = f"iteration {it}" if it is not None else "the --init gains (no iterate beat them)"
-    print(f"best held-out cost {state['best']['cost']:.4g}: {where}")
-    t_before = t_max(gains_from_dict(state["config"]["init"]), zeta, n)
-    t_after = t_max(gains_from_dict(state["best"]["gains"]), zeta, n)
-    print(f"certified T_max (zeta = {zeta:g}, n = {n}) {t_before:.4g} -> {t_after:.4g} s "
-          f"(paper gains {paper_t_max(n):.4g} s at zeta = 0.5)")
+    print(f"{cls.label}: best held-out cost {state['best']['cost']:.4g}: {where}")
+    if cls.certified:
+        t_before = t_max(cls.params_from_dict(state["config"]["init"]), zeta, n)
+        t_after = t_max(cls.params_from_dict(state["best"]["gains"]), zeta, n)
+        print(f"certified T_max (zeta = {zeta:g}, n = {n}) {t_before:.4g} -> {t_after:.4g} s "
+              f"(paper gains {paper_t_max(n):.4g} s at zeta = 0.5)")
     for name in state["before"]["stats"]:
         b, a, n = state["before"]["stats"][name], state["best"]["stats"][name], nsftsmc["stats"][name]
         label = SET_LABELS.get(name, name)

@@ -1,7 +1,7 @@
-"""The one reparametrisation: an unconstrained vector theta (P,) <-> admissible SFFTAC gains.
+"""The one reparametrisation: an unconstrained vector theta (P,) <-> a controller's admissible parameters.
 
-Every key is mapped by the kind of its admissible range in `sfftac_jax.gains.ADMISSIBLE`, so an
-iterate of any optimiser is admissible by construction:
+Every key is mapped by the kind of its admissible range (the controller's `admissible` table; SFFTAC's is
+`sfftac_jax.gains.ADMISSIBLE`), so an iterate of any optimiser is admissible by construction; for SFFTAC:
 
     (0, inf)       g = exp(theta)                     k2 k3 lambda2 lambda3 c1..c4 varpi2 (above its floor)
     [lo, inf)      g = lo * exp(|theta|)              k1, lambda1 (lo = 1); varpi2 (lo = the floor)
@@ -23,24 +23,12 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from sfftac_jax.gains import ADMISSIBLE, GAIN_KEYS, GAMMA2_MAX, SFFTACGains, as_arrays
+from sfftac_jax.controllers import SFFTAC, AbstractController
+from sfftac_jax.gains import GAMMA2_MAX
+from sfftac_jax.parameters import POSITIVE, as_arrays, keys
 
-TUNABLE: tuple[str, ...] = (
-    "k1",
-    "k2",
-    "k3",
-    "lambda1",
-    "lambda2",
-    "lambda3",
-    "gamma1",
-    "gamma2",
-    "c1",
-    "c2",
-    "c3",
-    "c4",
-    "varpi2",
-)
-"""Gains the tuner may change (all of them by default; `--freeze` holds some at their start value).
+TUNABLE: tuple[str, ...] = SFFTAC.tunable
+"""SFFTAC gains the tuner may change (all of them by default; `--freeze` holds some at their start value).
 
 varpi1 is held: it sets the steady-state error directly (at the paper gains with varpi2 = 0.03,
 varpi1 0.001 -> 0.01 raised it from 4.3e-3 to 1.2e-2 rad), while varpi2 costs little accuracy
@@ -61,11 +49,11 @@ ABOVE_ONE_THETA_MAX = math.log(GAMMA2_MAX - 2.0)
 """|theta| bound: sigmoid(30) = 1 - 9e-14 < 1 and 1 + exp(-30) > 1 in float64."""
 
 
-def _kind(key: str, varpi2_floor: float) -> tuple[str, float]:
+def _kind(key: str, varpi2_floor: float, admissible: dict) -> tuple[str, float]:
     """('positive' | 'floor' | 'unit' | 'above_one', lower bound) from the admissible range of key."""
     if key == "varpi2":
         return "floor", varpi2_floor
-    lo, lo_in, hi, _ = ADMISSIBLE[key]
+    lo, lo_in, hi, _ = admissible.get(key, POSITIVE)
     if lo_in:
         return "floor", lo
     if lo == 0.0 and hi == 1.0:
@@ -78,36 +66,43 @@ def _kind(key: str, varpi2_floor: float) -> tuple[str, float]:
 
 
 class Reparam(eqx.Module):
-    """theta (P,) over the free keys <-> gains; frozen and untuned keys keep `base`'s values.
+    """theta (P,) over the free keys <-> parameters; frozen and untuned keys keep `base`'s values.
 
-    base: the starting gains as float64 arrays, with varpi2 raised to the floor if below it.
+    base: the starting parameters as float64 arrays (SFFTAC: with varpi2 raised to the floor if below it);
+    controller: the controller class whose `admissible` ranges and `tunable` keys apply (default SFFTAC).
     """
 
     free: tuple[str, ...] = eqx.field(static=True)
     varpi2_floor: float = eqx.field(static=True)
-    base: SFFTACGains
+    controller: type = eqx.field(static=True)
+    base: eqx.Module
 
-    def __init__(self, start: SFFTACGains, free: tuple[str, ...] = TUNABLE, varpi2_floor: float = VARPI2_FLOOR):
-        unknown = [k for k in free if k not in TUNABLE]
+    def __init__(self, start: eqx.Module, free: tuple[str, ...] | None = None, varpi2_floor: float = VARPI2_FLOOR,
+                 controller: type[AbstractController] = SFFTAC):
+        tunable = controller.tunable
+        free = tunable if free is None else free
+        unknown = [k for k in free if k not in tunable]
         if unknown:
-            raise ValueError(f"not tunable: {', '.join(unknown)}; tunable keys: {' '.join(TUNABLE)}")
-        self.free = tuple(k for k in TUNABLE if k in free)
+            raise ValueError(f"not tunable: {', '.join(unknown)}; tunable keys: {' '.join(tunable)}")
+        self.controller = controller
+        self.free = tuple(k for k in tunable if k in free)
         self.varpi2_floor = float(varpi2_floor)
         if not 0.0 < self.varpi2_floor <= VARPI2_FLOOR_MAX:
             raise ValueError(f"--varpi2-floor must lie in (0, {VARPI2_FLOOR_MAX:g}], got {self.varpi2_floor:g}")
-        start = eqx.tree_at(lambda g: g.varpi2, start, max(float(start.varpi2), self.varpi2_floor))
+        if "varpi2" in keys(type(start)):
+            start = eqx.tree_at(lambda g: g.varpi2, start, max(float(start.varpi2), self.varpi2_floor))
         self.base = as_arrays(start)
 
     @property
     def size(self) -> int:
         return len(self.free)
 
-    def to_gains(self, theta: Float[Array, " P"]) -> SFFTACGains:
-        """Admissible gains for any finite theta (jit-, grad- and vmap-able)."""
+    def values(self, theta: Float[Array, " P"]) -> list:
+        """The free keys' values for any finite theta, each inside its admissible range."""
         theta = jnp.clip(jnp.asarray(theta, dtype=jnp.float64), -THETA_MAX, THETA_MAX)
         values = []
         for i, key in enumerate(self.free):
-            kind, lo = _kind(key, self.varpi2_floor)
+            kind, lo = _kind(key, self.varpi2_floor, self.controller.admissible)
             th = theta[i]
             if kind == "positive":
                 values.append(jnp.exp(th))
@@ -118,14 +113,24 @@ class Reparam(eqx.Module):
                 values.append(jax.nn.sigmoid(th))
             else:  # capped so that gamma2 stays within GAMMA2_MAX (beyond it the certificate overflows)
                 values.append(1.0 + jnp.exp(jnp.minimum(th, ABOVE_ONE_THETA_MAX)))
-        return eqx.tree_at(lambda g: [getattr(g, k) for k in self.free], self.base, values)
+        return values
 
-    def from_gains(self, gains: SFFTACGains) -> np.ndarray:
+    def to_gains(self, theta: Float[Array, " P"]) -> eqx.Module:
+        """Admissible parameters for any finite theta (jit-, grad- and vmap-able)."""
+        return eqx.tree_at(lambda g: [getattr(g, k) for k in self.free], self.base, self.values(theta))
+
+    to_params = to_gains
+
+    def apply(self, theta: Float[Array, " P"], loop):
+        """`loop` with its controller's free keys set from theta (its other parameters, u_max included, kept)."""
+        return eqx.tree_at(lambda lp: [getattr(lp.controller.params, k) for k in self.free], loop, self.values(theta))
+
+    def from_gains(self, gains: eqx.Module) -> np.ndarray:
         """theta (P,) with to_gains(theta) == gains on the free keys (a value below a floor maps to
         the floor; the reflection's branch theta >= 0 is taken)."""
         theta = []
         for key in self.free:
-            kind, lo = _kind(key, self.varpi2_floor)
+            kind, lo = _kind(key, self.varpi2_floor, self.controller.admissible)
             g = float(getattr(gains, key))
             if kind == "positive":
                 th = math.log(g)
@@ -143,9 +148,11 @@ class Reparam(eqx.Module):
         return self.from_gains(self.base)
 
 
-def parse_freeze(text: str | None) -> tuple[str, ...]:
-    """'k1,lambda1' -> the free keys (TUNABLE minus those); ValueError naming any unknown key. None (no --freeze)
-    frees every key; a list without a key (',' or '') is an error, not "nothing frozen"."""
+def parse_freeze(text: str | None, controller: type[AbstractController] = SFFTAC) -> tuple[str, ...]:
+    """'k1,lambda1' -> the free keys (the controller's tunable ones minus those); ValueError naming any unknown
+    key. None (no --freeze) frees every key; a list without a key (',' or '') is an error, not "nothing frozen"."""
+    TUNABLE = controller.tunable  # noqa: N806 (the name of the messages below)
+    all_keys = keys(controller.params_class)
     if text is None:
         return TUNABLE
     frozen = [k.strip() for k in text.split(",") if k.strip()]
@@ -153,7 +160,7 @@ def parse_freeze(text: str | None) -> tuple[str, ...]:
         raise ValueError(f"--freeze {text!r} names no gain; list keys (e.g. k1,lambda1) or leave it out")
     unknown = [k for k in frozen if k not in TUNABLE]
     if unknown:
-        hint = " (a gain of the JSON, but not tuned)" if all(k in GAIN_KEYS for k in unknown) else ""
+        hint = " (a gain of the JSON, but not tuned)" if all(k in all_keys for k in unknown) else ""
         raise ValueError(f"--freeze: unknown key(s) {', '.join(unknown)}{hint}; tunable keys: {' '.join(TUNABLE)}")
     free = tuple(k for k in TUNABLE if k not in frozen)
     if not free:

@@ -23,13 +23,15 @@ from ..cli import (
     resolve_robot,
     seed_int,
 )
+from ..controllers import get_controller, load_params
 from ..digital import MAX_RATE, DigitalLoop
-from ..gains import SFFTACGains, gains_to_dict
+from ..gains import SFFTACGains
 from ..io import prepare_out_dir, save_figure, write_json, write_text
 from ..metrics import TOL
 from ..montecarlo import percentile_inf, run_rollouts
+from ..parameters import to_dict
 from ..uncertainty import PlantSpread, batch_of, sample_plants
-from .simulate import check_horizon, load_gains_arg
+from .simulate import check_horizon
 
 RATES = (None, 2000, 1000, 500, 200, 100)
 """Sample rates of the grid [Hz]; None is the continuous loop."""
@@ -115,7 +117,8 @@ def cell_statistics(m: dict) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
-    gains = load_gains_arg(args.gains)
+    name, gains = ("sfftac", SFFTACGains()) if args.gains is None else load_params(args.gains)
+    u_max = gains.u_max if isinstance(gains, SFFTACGains) else SFFTACGains().u_max  # one limit for all three
     check_horizon(args.t1)
     rates = parse_rates(args.rates)
     noises = parse_noise_levels(args.noise_levels)
@@ -125,7 +128,8 @@ def run(args: argparse.Namespace) -> int:
     spread = PlantSpread(args.plant_spread, args.payload)
     plant_sets = {"nominal": batch_of(robot.true_arm, args.n),
                   "uncertain": sample_plants(jax.random.PRNGKey(args.plant_seed), args.n, spread, robot.true_arm)}
-    controllers = {"gains": ("sfftac", gains), "paper": ("sfftac", SFFTACGains()), "nsftsmc": ("nsftsmc", gains)}
+    shared = SFFTACGains(u_max=u_max)  # the paper's gains and NSFTSMC run at the file's torque limit
+    controllers = {"gains": (name, gains), "paper": ("sfftac", shared), "nsftsmc": ("nsftsmc", shared)}
     if args.gains is None:
         del controllers["gains"]
     cells = [(c, r, noise, plants) for c in controllers for r in rates for noise in noises
@@ -144,8 +148,8 @@ def run(args: argparse.Namespace) -> int:
     report = {
         "robot": robot.describe(),
         "gains_file": args.gains,
-        "gains": gains_to_dict(gains),
-        "controllers": {"gains": f"SFFTAC, {args.gains}", "paper": "SFFTAC, the paper's gains",
+        "gains": to_dict(gains),
+        "controllers": {"gains": f"{get_controller(name).label}, {args.gains}", "paper": "SFFTAC, the paper's gains",
                         "nsftsmc": "NSFTSMC, the paper's parameters"},
         "n": args.n, "seed": args.seed, "t1": args.t1, "tol": TOL,
         "plants": {**spread.describe(robot.true_arm), "seed": args.plant_seed},

@@ -15,14 +15,17 @@ from ..cli import (
     add_digital_arguments,
     add_plant_arguments,
     add_robot_argument,
+    controller_list,
     digital_loop,
     finite_float,
+    gains_for,
     positive_float,
     positive_int,
     resolve_robot,
     seed_int,
     zeta_type,
 )
+from ..controllers import controller_names, get_controller
 from ..gains import gains_to_dict
 from ..initial_states import QD_RANGE, STATE_MAX, sample_initial_states
 from ..io import prepare_out_dir, save_figure, write_json, write_npz
@@ -38,11 +41,11 @@ from ..montecarlo import (
     initial_error_norm,
     run_rollouts,
 )
+from ..parameters import to_dict
 from ..simulate import SAVE_DT, save_grid
 from ..uncertainty import PlantSpread, plants_to_arrays, sample_plants
-from .simulate import SOLVERS, check_horizon, load_gains_arg
+from .simulate import SOLVERS, check_horizon
 
-CONTROLLERS = {"sfftac": ("sfftac",), "nsftsmc": ("nsftsmc",), "both": ("sfftac", "nsftsmc")}
 NPZ_FIELDS = ("settle_time", "ise", "final_error", "max_abs_u", "steady_state_error", "success", "t_reached")
 """Per-rollout metrics stored in montecarlo.npz, each as `<controller>_<field>`."""
 PLANT_KEY = 1
@@ -70,8 +73,12 @@ def add_parser(sub) -> None:
     src.add_argument("--ics", metavar="FILE.npy",
                      help="initial states: an (N, 2n) array of rows [q_1..q_n, qd_1..qd_n]")
     add_robot_argument(p)
-    p.add_argument("--controller", choices=sorted(CONTROLLERS), default="both", help="default: both")
-    p.add_argument("--gains", metavar="FILE.json", help="SFFTAC gains JSON (docs/metrics.md); default: the paper's")
+    p.add_argument("--controller", type=controller_list, default=("sfftac", "nsftsmc"), metavar="NAME[,NAME...]",
+                   help=f"controllers to run: {', '.join(controller_names())}, a comma-separated list, 'all', or "
+                        "'both' (sfftac,nsftsmc; the default)")
+    p.add_argument("--gains", metavar="FILE.json",
+                   help="gains JSON (docs/metrics.md): SFFTAC's (their u_max is every controller's), or one naming "
+                        "its controller; default: every controller's defaults (SFFTAC, NSFTSMC: the paper's)")
     p.add_argument("--seed", type=seed_int, default=0, help="PRNG seed of the sampled initial states (default 0)")
     p.add_argument("--t1", type=positive_float, default=10.0, help="horizon [s], a multiple of 0.01 (default 10)")
     p.add_argument("--tol", type=positive_float, default=TOL, help="settling band on max_i |z1_i| [rad] (default 0.01)")
@@ -197,7 +204,7 @@ def start_distributed(args) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    gains = load_gains_arg(args.gains)
+    gains, params = gains_for(args.gains, args.controller)
     check_horizon(args.t1)
     robot = resolve_robot(args)
     if args.q_range is not None:
@@ -230,7 +237,7 @@ def run(args: argparse.Namespace) -> int:
         source = {"source": "file", "file": args.ics, "q_range": None, "qd_range": None}
     q_d0 = np.asarray(robot.reference(0.0)[0])
     norm = initial_error_norm(x0s, q_d0)
-    controllers = CONTROLLERS[args.controller]
+    controllers = args.controller
     spread = PlantSpread(args.plant_spread, args.payload)
     # The plants' key is folded off the states' seed, so that --ics runs and sampled runs draw alike.
     plants = sample_plants(
@@ -240,15 +247,17 @@ def run(args: argparse.Namespace) -> int:
 
     arrays = {"x0": x0s, "t": save_grid(args.t1, SAVE_DT), "z1_0_norm": norm,
               "envelope_percentiles": np.array(ENVELOPE_PERCENTILES), **plants_to_arrays(plants)}
-    per_controller, devices = {}, None
+    per_controller, devices, parameters = {}, None, {}
     for name in controllers:
-        loop = robot.closed_loop(name, gains, disturbance=not args.no_disturbance, saturation=not args.no_saturation)
+        loop = robot.closed_loop(name, params[name], disturbance=not args.no_disturbance,
+                                 saturation=not args.no_saturation)
         mc = run_rollouts(
             loop, x0s, args.t1, plants=plants, solver=SOLVERS[args.solver], tol=args.tol, chunk=args.chunk,
             lanes=args.lanes, engine=args.engine, progress=not args.no_progress, desc=name, digital=digital,
             noise_seed=args.noise_seed,
         )
         m = mc.metrics
+        parameters[name] = to_dict(loop.controller.params)
         devices = {"devices": mc.devices, "n_devices": len(mc.devices), "process_count": jax.process_count(),
                    "engine": mc.engine, "chunk": mc.chunk, "lanes": mc.lanes}
         for key in NPZ_FIELDS + (("torque_variation",) if digital is not None else ()):
@@ -286,6 +295,7 @@ def run(args: argparse.Namespace) -> int:
         "plants": {**spread.describe(robot.true_arm), "seed": args.seed, "key": f"fold_in(PRNGKey(seed), {PLANT_KEY})"},
         "gains": gains_to_dict(gains),
         "bounds": bounds_summary(gains, args.zeta, robot.n),
+        "parameters": parameters,
         "execution": devices,
         **per_controller,
     }
@@ -299,8 +309,13 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-LABELS = {"sfftac": "SFFTAC", "nsftsmc": "NSFTSMC"}
-COLORS = {"sfftac": "tab:blue", "nsftsmc": "tab:orange"}
+def label(name: str) -> str:
+    return get_controller(name).label
+
+
+def color(name: str) -> str:
+    """One colour per registered controller (SFFTAC C0 blue, NSFTSMC C1 orange, ...)."""
+    return f"C{controller_names().index(name) % 10}"
 
 
 def write_figures(out, arrays: dict, summary: dict, u_max: np.ndarray) -> None:
@@ -321,7 +336,7 @@ def write_figures(out, arrays: dict, summary: dict, u_max: np.ndarray) -> None:
         ok = np.isfinite(st)
         failed = ~arrays[f"{name}_success"]
         unsettled = ~ok & ~failed
-        ax.scatter(norm[ok], st[ok], s=4, alpha=0.4, color=COLORS[name], label="settled")
+        ax.scatter(norm[ok], st[ok], s=4, alpha=0.4, color=color(name), label="settled")
         if unsettled.any():
             ax.scatter(norm[unsettled], np.full(unsettled.sum(), t1), s=12, marker="x", color="red",
                        label=f"not settled by t1 ({unsettled.sum()})")
@@ -334,7 +349,7 @@ def write_figures(out, arrays: dict, summary: dict, u_max: np.ndarray) -> None:
         ax.axhline(b["T_star_zeta_to_1"], color="k", lw=1, ls="--",
                    label=f"least bound T* as zeta -> 1: {b['T_star_zeta_to_1']:.2f} s")
         ax.set_xlabel("||z1(0)|| [rad]")
-        ax.set_title(f"{LABELS[name]}, tol {summary['tol']:g} rad")
+        ax.set_title(f"{label(name)}, tol {summary['tol']:g} rad")
         ax.legend(fontsize=7, loc="upper left")
     axes[0, 0].set_ylabel("settling time [s]")
     fig.suptitle(f"Settling time against initial error ({tag})", fontsize=10)
@@ -346,8 +361,8 @@ def write_figures(out, arrays: dict, summary: dict, u_max: np.ndarray) -> None:
     values = np.concatenate(finite)
     bins = np.arange(math.floor(values.min() * 10) / 10, values.max() + 0.2, 0.05) if values.size else 10
     for name, st in zip(controllers, finite, strict=True):
-        ax.hist(st, bins=bins, alpha=0.6, color=COLORS[name],
-                label=f"{LABELS[name]} ({summary['n'] - st.size} not settled)")
+        ax.hist(st, bins=bins, alpha=0.6, color=color(name),
+                label=f"{label(name)} ({summary['n'] - st.size} not settled)")
     ax.axvline(b["T_max"], color="k", lw=1, label=f"T_max (zeta = {b['zeta']:g})")
     ax.set_xlabel("settling time [s]")
     ax.set_ylabel("initial states")
@@ -361,9 +376,9 @@ def write_figures(out, arrays: dict, summary: dict, u_max: np.ndarray) -> None:
     floor = 1e-12  # err can be exactly 0 at t = 0 for a state on the reference; keep the log axis finite
     for name in controllers:
         p5, p50, p95, p100 = np.maximum(arrays[f"{name}_err_envelope"], floor)
-        ax.fill_between(t, p5, p95, color=COLORS[name], alpha=0.25, label=f"{LABELS[name]} 5-95 %")
-        ax.plot(t, p50, color=COLORS[name], lw=1.2, label=f"{LABELS[name]} median")
-        ax.plot(t, p100, color=COLORS[name], lw=0.8, ls=":", label=f"{LABELS[name]} max")
+        ax.fill_between(t, p5, p95, color=color(name), alpha=0.25, label=f"{label(name)} 5-95 %")
+        ax.plot(t, p50, color=color(name), lw=1.2, label=f"{label(name)} median")
+        ax.plot(t, p100, color=color(name), lw=0.8, ls=":", label=f"{label(name)} max")
     ax.axhline(summary["tol"], color="k", lw=0.8, ls="--", label=f"tol {summary['tol']:g} rad")
     ax.set_yscale("log")
     ax.set_xlabel("t [s]")
@@ -398,9 +413,9 @@ def write_joint_figure(out, arrays: dict, summary: dict, u_max: np.ndarray) -> N
                 parts = ax.boxplot([data[:, i] for i in range(n)], positions=pos, widths=width * 0.9,
                                    patch_artist=True, showfliers=True, flierprops={"markersize": 2})
                 for box in parts["boxes"]:
-                    box.set_facecolor(COLORS[name])
+                    box.set_facecolor(color(name))
                     box.set_alpha(0.5)
-        axes[0].plot([], [], color=COLORS[name], lw=6, alpha=0.5, label=LABELS[name])
+        axes[0].plot([], [], color=color(name), lw=6, alpha=0.5, label=label(name))
     axes[0].axhline(summary["tol"], color="k", lw=0.8, ls="--", label=f"tol {summary['tol']:g} rad")
     axes[0].set_yscale("log")
     axes[0].set_ylabel("|z1_i(t1)| [rad]")

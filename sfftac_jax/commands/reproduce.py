@@ -19,11 +19,12 @@ from .. import PAPER_CASES
 from ..bounds import DEFAULT_ZETA, bounds_summary, certificate_line
 from ..cli import add_digital_arguments, digital_loop, positive_float
 from ..closed_loop import paper_closed_loop
+from ..controllers import get_controller
 from ..digital import DigitalLoop, row_key, simulate_digital
 from ..gains import SFFTACGains, gains_to_dict
 from ..io import jsonable, prepare_out_dir, save_figure, write_json, write_text
 from ..metrics import STEADY_WINDOW, TOL, summarize
-from ..plots import CONTROLLER_NAMES, PAPER_FIGURES, paper_figures
+from ..plots import PAPER_FIGURES, paper_figures
 from ..simulate import SAVE_DT, SIGNAL_KEYS, Trajectory, save_grid, simulate
 from . import simulate as simulate_cmd
 from .simulate import check_horizon, check_success, load_gains_arg
@@ -268,7 +269,8 @@ def comparison_markdown(report: dict) -> str:
     ]
     for r in report["results"]:
         settle = "never" if r["settling_time"] is None else f"{r['settling_time']:.2f}"
-        cells = [CONTROLLER_NAMES[r["controller"]], str(r["case"]), settle, _g(r["ise"]), _g(r["steady_state_error"])]
+        label = get_controller(r["controller"]).label
+        cells = [label, str(r["case"]), settle, _g(r["ise"]), _g(r["steady_state_error"])]
         cells += [" / ".join(map(_g, r[k])) for k in ("peak_abs_u", "total_variation_u", "max_abs_du_dt")]
         lines.append(f"| {' | '.join(cells)} |")
     lines += ["", "## The paper's claims", ""]

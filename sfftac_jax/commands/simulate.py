@@ -2,6 +2,7 @@
 
 import argparse
 
+import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
@@ -10,17 +11,21 @@ from ..bounds import DEFAULT_ZETA, bounds_summary
 from ..cli import (
     RolloutError,
     UsageError,
+    add_controller_argument,
     add_digital_arguments,
     add_robot_argument,
+    controller_gains,
     digital_loop,
     positive_float,
     resolve_robot,
 )
+from ..controllers import get_controller
 from ..digital import row_key, simulate_digital
-from ..gains import SFFTACGains, gains_to_dict, load_gains
+from ..gains import SFFTACGains, load_gains
 from ..io import prepare_out_dir, save_figure, write_json, write_npz
 from ..metrics import TOL, summarize
-from ..plots import CONTROLLER_NAMES, plot_rollout
+from ..parameters import to_dict
+from ..plots import plot_rollout
 from ..simulate import ACCURATE, FAST, SAVE_DT, STIFF, Trajectory, save_grid, simulate
 
 SOLVERS = {"accurate": ACCURATE, "fast": FAST, "stiff": STIFF}
@@ -41,8 +46,10 @@ def add_parser(sub) -> None:
                    help="initial state: the paper's case 1 or 2 (two-link); 0.5 rad off the reference's start, "
                         "alternating in sign (other robots)")
     add_robot_argument(p)
-    p.add_argument("--controller", choices=("sfftac", "nsftsmc"), required=True)
-    p.add_argument("--gains", metavar="FILE.json", help="gains JSON (docs/metrics.md format); default: the paper's")
+    add_controller_argument(p)
+    p.add_argument("--gains", metavar="FILE.json",
+                   help="the controller's gains JSON (docs/metrics.md format); default: its defaults (SFFTAC, "
+                        "NSFTSMC: the paper's); SFFTAC gains given to another controller set only its u_max")
     p.add_argument("--t1", type=positive_float, default=10.0, help="horizon [s], a multiple of 0.01 (default 10)")
     p.add_argument("--no-disturbance", action="store_true", help="switch the paper's d(t) off")
     p.add_argument("--solver", choices=sorted(SOLVERS), default="accurate",
@@ -76,7 +83,11 @@ def check_success(traj: Trajectory, what: str) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    gains = load_gains_arg(args.gains)
+    cls = get_controller(args.controller)
+    gains = controller_gains(args.gains, args.controller)
+    own = gains if isinstance(gains, cls.params_class) else cls.params_class()
+    if isinstance(gains, SFFTACGains) and cls.params_class is not SFFTACGains:  # lent: its u_max only
+        own = eqx.tree_at(lambda p: p.u_max, own, gains.u_max)
     check_horizon(args.t1)
     robot = resolve_robot(args)
     digital = digital_loop(args)
@@ -101,12 +112,12 @@ def run(args: argparse.Namespace) -> int:
         "num_steps": int(traj.num_steps),
         **summarize(traj, TOL),
         **extra,
-        "gains": gains_to_dict(gains),
-        "bounds": bounds_summary(gains, DEFAULT_ZETA, robot.n),
+        "gains": to_dict(own),
+        **({"bounds": bounds_summary(own, DEFAULT_ZETA, robot.n)} if cls.certified else {}),
     }
     write_npz(out / "trajectory.npz", **{k: np.asarray(v) for k, v in traj.arrays().items()})
     write_json(out / "summary.json", summary)
-    title = f"{robot.name}, case {args.case}, {CONTROLLER_NAMES[args.controller]}"
-    save_figure(plot_rollout(traj, robot.actuator_limit(gains), title), out / "trajectory.png")
+    title = f"{robot.name}, case {args.case}, {cls.label}"
+    save_figure(plot_rollout(traj, loop.controller.u_max, title), out / "trajectory.png")
     print(f"wrote {out / 'trajectory.npz'}, {out / 'summary.json'} and {out / 'trajectory.png'}")
     return 0

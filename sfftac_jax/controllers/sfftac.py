@@ -5,9 +5,11 @@ alpha's numerator is abar^2 z1 (eq. 22), F carries -C0 qd (eq. 32), and rho has 
 minus (eq. 36), so that -z2^T rho <= -z2^T vbar + n varpi2 (Lemma 2) as eq. (40) needs.
 """
 
+import math
+
 import jax.numpy as jnp
 
-from ..gains import SFFTACGains
+from ..gains import ADMISSIBLE, SFFTACGains, check_admissible
 from ..plant import AbstractManipulator
 from ..sig import sig
 from .base import AbstractController, ControlOutput
@@ -27,14 +29,43 @@ def basis(gains: SFFTACGains, Z):
 
 
 class SFFTAC(AbstractController):
-    """The paper's controller with its adaptive law theta_hat and auxiliary system eta."""
+    """The paper's controller; its own state is s = [theta_hat (1), eta (n)], the adaptive law's estimate
+    (eq. 38) and the auxiliary system (eq. 39)."""
 
-    gains: SFFTACGains
+    params: SFFTACGains
     nominal: AbstractManipulator
 
+    name = "sfftac"
+    label = "SFFTAC"
+    params_class = SFFTACGains
+    admissible = ADMISSIBLE
+    # varpi1 is held: it sets the steady-state error directly (tuning/params.py).
+    tunable = ("k1", "k2", "k3", "lambda1", "lambda2", "lambda3", "gamma1", "gamma2", "c1", "c2", "c3", "c4",
+               "varpi2")
+    certified = True
+
     @property
-    def u_max(self):
-        return self.gains.u_max
+    def gains(self) -> SFFTACGains:
+        return self.params
+
+    def state_size(self, n):
+        return n + 1
+
+    @classmethod
+    def check(cls, params):
+        return check_admissible(params)  # the ranges and the float64 conditions of the certificate
+
+    def adaptive_signals(self, s, n):
+        return s[0], s[1:]
+
+    def sampled_update(self, s, state_dot, ts, exact):
+        if not exact:
+            return s + ts * state_dot
+        # eta' = -eta + b (eq. 39) exactly over the sample, b = eta_dot + eta held; theta_hat by Euler on its drive.
+        decay = math.exp(-ts)
+        theta_hat = s[0] + ts * state_dot[0]
+        eta = decay * s[1:] + (1.0 - decay) * (state_dot[1:] + s[1:])
+        return jnp.concatenate([theta_hat[None], eta])
 
     def virtual_control(self, z1):
         """alpha of eq. (22)-(23), (n,)."""
@@ -42,8 +73,9 @@ class SFFTAC(AbstractController):
         abar = g.k1 * z1 + g.k2 * sig(z1, g.gamma1) + g.k3 * sig(z1, g.gamma2)  # eq. (23)
         return -quadratic_fraction(z1, abar, g.varpi1)
 
-    def __call__(self, t, q, qd, theta_hat, eta, ref, saturation):
+    def __call__(self, t, q, qd, s, ref, saturation):
         g = self.gains
+        theta_hat, eta = s[0], s[1:]
         q_d, qd_d, qdd_d = ref
         z1 = q - q_d
         alpha = self.virtual_control(z1)
@@ -72,4 +104,4 @@ class SFFTAC(AbstractController):
         theta_hat_dot = (  # eq. (38); sig keeps the power finite if a step leaves theta_hat < 0
             g.c2 * jnp.sum(z2**2) * PhiPhi / (2 * g.c1**2) - g.c3 * theta_hat - g.c4 * sig(theta_hat, g.gamma2)
         )
-        return ControlOutput(v=v, theta_hat_dot=theta_hat_dot, eta_dot=eta_dot, z2=z2)
+        return ControlOutput(v=v, state_dot=jnp.concatenate([theta_hat_dot[None], eta_dot]), z2=z2)

@@ -24,9 +24,9 @@ import numpy as np
 
 from .. import PAPER_CASES
 from ..closed_loop import ClosedLoop, paper_closed_loop
-from ..controllers import NSFTSMC, SFFTAC
+from ..controllers import build_controller, get_controller
 from ..disturbance import JointDisturbance, PaperDisturbance
-from ..gains import NSFTSMCParams, SFFTACGains
+from ..gains import SFFTACGains
 from ..initial_states import Q_RANGE, QD_RANGE, sample_initial_states
 from ..plant import AbstractManipulator, TwoLinkArm, paper_nominal_arm, paper_true_arm
 from ..reference import ExponentialReference, PaperReference
@@ -66,20 +66,17 @@ class Robot:
         return gains.u_max if self.u_max is None else jnp.asarray(self.u_max)
 
     def closed_loop(
-        self, controller: str = "sfftac", gains: SFFTACGains | None = None, *, disturbance: bool = True,
-        saturation: bool = True,
+        self, controller: str = "sfftac", gains=None, *, disturbance: bool = True, saturation: bool = True,
     ) -> ClosedLoop:
-        """The robot under SFFTAC or NSFTSMC; both share the robot's actuator limit."""
-        gains = SFFTACGains() if gains is None else gains
+        """The robot under any registered controller (sfftac_jax.controllers), with `gains` its parameters
+        (default: its defaults); another controller's parameters lend it only their u_max. Every
+        controller gets the robot's actuator limit (the two-link arm: that of the gains, 30 N m by default)."""
         if self.is_paper_arm:
             return paper_closed_loop(controller, gains, disturbance=disturbance, saturation=saturation)
-        gains = eqx.tree_at(lambda g: g.u_max, gains, self.actuator_limit(gains))
-        if controller == "sfftac":
-            ctrl = SFFTAC(gains=gains, nominal=self.nominal_arm)
-        elif controller == "nsftsmc":
-            ctrl = NSFTSMC(params=NSFTSMCParams(u_max=gains.u_max), nominal=self.nominal_arm)
-        else:
-            raise ValueError(f"unknown controller {controller!r}; choose 'sfftac' or 'nsftsmc'")
+        u_max = jnp.asarray(self.u_max)
+        if gains is not None and not isinstance(gains, get_controller(controller).params_class):
+            gains = None  # another controller's parameters: the robot's u_max is all they would lend
+        ctrl = build_controller(controller, self.nominal_arm, gains, u_max=u_max)
         return ClosedLoop(
             plant=self.true_arm,
             controller=ctrl,
