@@ -49,19 +49,23 @@ ABOVE_ONE_THETA_MAX = math.log(GAMMA2_MAX - 2.0)
 """|theta| bound: sigmoid(30) = 1 - 9e-14 < 1 and 1 + exp(-30) > 1 in float64."""
 
 
-def _kind(key: str, varpi2_floor: float, admissible: dict) -> tuple[str, float]:
-    """('positive' | 'floor' | 'unit' | 'above_one', lower bound) from the admissible range of key."""
+def _kind(key: str, varpi2_floor: float, admissible: dict) -> tuple[str, float, float]:
+    """('positive' | 'floor' | 'unit' | 'interval' | 'above_one', lower bound, upper bound) from the admissible
+    range of key. [0, inf) is tuned as (0, inf): a tuned gain of exactly 0 is a term switched off, which a log
+    scale reaches only in the limit; (lo, hi) other than (0, 1) is lo + (hi - lo) sigmoid(theta)."""
     if key == "varpi2":
-        return "floor", varpi2_floor
+        return "floor", varpi2_floor, math.inf
     lo, lo_in, hi, _ = admissible.get(key, POSITIVE)
-    if lo_in:
-        return "floor", lo
-    if lo == 0.0 and hi == 1.0:
-        return "unit", 0.0
-    if lo == 1.0 and math.isinf(hi):
-        return "above_one", 1.0
     if lo == 0.0 and math.isinf(hi):
-        return "positive", 0.0
+        return "positive", 0.0, hi
+    if lo_in and lo > 0.0:
+        return "floor", lo, hi
+    if lo == 0.0 and hi == 1.0:
+        return "unit", 0.0, 1.0
+    if lo == 1.0 and math.isinf(hi):
+        return "above_one", 1.0, hi
+    if math.isfinite(lo) and math.isfinite(hi):
+        return "interval", lo, hi
     raise ValueError(f"no reparametrisation for the admissible range of {key!r}")
 
 
@@ -102,7 +106,7 @@ class Reparam(eqx.Module):
         theta = jnp.clip(jnp.asarray(theta, dtype=jnp.float64), -THETA_MAX, THETA_MAX)
         values = []
         for i, key in enumerate(self.free):
-            kind, lo = _kind(key, self.varpi2_floor, self.controller.admissible)
+            kind, lo, hi = _kind(key, self.varpi2_floor, self.controller.admissible)
             th = theta[i]
             if kind == "positive":
                 values.append(jnp.exp(th))
@@ -111,6 +115,8 @@ class Reparam(eqx.Module):
                 values.append(lo * jnp.exp(jnp.where(th >= 0, th, -th)))
             elif kind == "unit":
                 values.append(jax.nn.sigmoid(th))
+            elif kind == "interval":
+                values.append(lo + (hi - lo) * jax.nn.sigmoid(th))
             else:  # capped so that gamma2 stays within GAMMA2_MAX (beyond it the certificate overflows)
                 values.append(1.0 + jnp.exp(jnp.minimum(th, ABOVE_ONE_THETA_MAX)))
         return values
@@ -130,7 +136,7 @@ class Reparam(eqx.Module):
         the floor; the reflection's branch theta >= 0 is taken)."""
         theta = []
         for key in self.free:
-            kind, lo = _kind(key, self.varpi2_floor, self.controller.admissible)
+            kind, lo, hi = _kind(key, self.varpi2_floor, self.controller.admissible)
             g = float(getattr(gains, key))
             if kind == "positive":
                 th = math.log(g)
@@ -138,6 +144,9 @@ class Reparam(eqx.Module):
                 th = math.log(max(g, lo) / lo)
             elif kind == "unit":
                 th = math.log(g) - math.log1p(-g)
+            elif kind == "interval":
+                x = (g - lo) / (hi - lo)
+                th = math.log(x) - math.log1p(-x)
             else:
                 th = min(math.log(g - 1.0), ABOVE_ONE_THETA_MAX)
             theta.append(min(max(th, -THETA_MAX), THETA_MAX))
