@@ -23,7 +23,7 @@ import numpy as np  # noqa: E402
 
 from sfftac_jax.closed_loop import initial_state  # noqa: E402
 from sfftac_jax.montecarlo import run_rollouts  # noqa: E402
-from sfftac_jax.robots import URDFArm, get_robot  # noqa: E402
+from sfftac_jax.robots import get_robot  # noqa: E402
 from sfftac_jax.simulate import ACCURATE, simulate  # noqa: E402
 
 from .common import add_common_args, check_out, int_list, save, table  # noqa: I001  (sets the cores first)
@@ -51,27 +51,13 @@ def per_state_us(fn, xs, repeats: int) -> float:
     return best / CHAIN / xs.shape[0] * 1e6
 
 
-class AdamURDFArm(URDFArm):
-    """The same arm with M and C qd + G by adam's JAX backend: the baseline of robots/casadi_jax.py."""
-
-    def mass_matrix(self, q):
-        return self.model.adam_mass_matrix(q, self.link_scale, self.payload) + jnp.diag(self.armature)
-
-    def bias(self, q, qd):
-        return self.model.adam_bias(q, qd, self.link_scale, self.payload)
-
-
-def to_adam(arm: URDFArm) -> AdamURDFArm:
-    return AdamURDFArm(model=arm.model, link_scale=arm.link_scale, payload=arm.payload, armature=arm.armature)
-
-
 def loops(robot, controller: str) -> dict:
-    """{dynamics: closed loop}: the robot's own and, for an arm from a URDF, the adam.jax baseline."""
+    """{dynamics: closed loop}: the robot's own and, where the arm has one (a URDF's), the adam.jax baseline."""
     loop = robot.closed_loop(controller)
     out = {"": loop}
-    if isinstance(robot.true_arm, URDFArm):
-        base = eqx.tree_at(lambda lp: lp.plant, loop, to_adam(loop.plant))
-        out[", adam.jax"] = eqx.tree_at(lambda lp: lp.controller.nominal, base, to_adam(loop.controller.nominal))
+    if robot.true_arm.baseline_twin() is not None:
+        base = eqx.tree_at(lambda lp: lp.plant, loop, loop.plant.baseline_twin())
+        out[", adam.jax"] = eqx.tree_at(lambda lp: lp.controller.nominal, base, loop.controller.nominal.baseline_twin())
     return out
 
 
@@ -93,8 +79,8 @@ def vector_field_rows(name: str, batches: list[int], repeats: int) -> list[dict]
         "M solve": lambda t, xx: jnp.zeros_like(xx).at[:n].set(arm.solve_mass(arm.mass_matrix(xx[:n]), xx[n: 2 * n])),
         "lambda_min(M)": lambda t, xx: jnp.zeros_like(xx).at[0].set(arm.min_mass_eigenvalue(arm.mass_matrix(xx[:n]))),
     }
-    if isinstance(arm, URDFArm):  # the same M and C qd + G by adam's JAX backend, the baseline
-        adam = to_adam(arm)
+    adam = arm.baseline_twin()  # the same M and C qd + G by adam's JAX backend, the baseline (a URDF's arm)
+    if adam is not None:
         parts["M(q), adam.jax"] = lambda t, xx: jnp.zeros_like(xx).at[:n].set(jnp.sum(adam.mass_matrix(xx[:n]), axis=1))
         parts["C qd + G, adam.jax"] = lambda t, xx: jnp.zeros_like(xx).at[:n].set(adam.bias(xx[:n], xx[n: 2 * n]))
     for part, fn in parts.items():

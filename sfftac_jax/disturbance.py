@@ -1,7 +1,14 @@
-"""The external disturbance d(t) of Section IV."""
+"""The external disturbance d(t) of Section IV.
+
+Each disturbance also writes d(t) as a casadi expression (`casadi`: the optimal-control bound's NLP, which keeps
+the terms its `disturbance=` names, optimal_control.DISTURBANCES); casadi is passed in, never imported here.
+"""
+
+import math
 
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 
@@ -16,6 +23,12 @@ class PaperDisturbance(eqx.Module):
     def __call__(self, t: Float[Array, ""]) -> Float[Array, " 2"]:
         hf = 0.5 * jnp.sin(200.0 * jnp.pi * t)
         return self.scale * jnp.array([hf + 2.0 * jnp.sin(t), hf + jnp.cos(2.0 * t)])
+
+    def casadi(self, ca, t, slow: bool, fast: bool):
+        """d(t) as a (2,) casadi expression of the symbol t: 2 sin t, cos 2t if slow, plus the 100 Hz
+        0.5 sin(200 pi t) if fast (`scale` is not applied: the bound names the terms it keeps)."""
+        d = ca.vertcat(2.0 * ca.sin(t), ca.cos(2.0 * t)) if slow else ca.DM.zeros(2)
+        return d + 0.5 * ca.sin(200.0 * math.pi * t) if fast else d
 
 
 class JointDisturbance(eqx.Module):
@@ -32,3 +45,15 @@ class JointDisturbance(eqx.Module):
 
     def __call__(self, t: Float[Array, ""]) -> Float[Array, " n"]:
         return self.scale * (self.hf * jnp.sin(200.0 * jnp.pi * t) + self.lf * jnp.sin(self.omega * t + self.phase))
+
+    def casadi(self, ca, t, slow: bool, fast: bool):
+        """d(t) as an (n,) casadi expression of the symbol t: the lf terms if slow, the hf terms if fast
+        (`scale` is not applied: the bound names the terms it keeps)."""
+        n = np.shape(self.hf)[0]
+        out = ca.DM.zeros(n)
+        if slow:
+            out = out + ca.DM(np.asarray(self.lf, np.float64)) * ca.sin(ca.DM(np.asarray(self.omega, np.float64)) * t
+                                                                        + ca.DM(np.asarray(self.phase, np.float64)))
+        if fast:
+            out = out + ca.DM(np.asarray(self.hf, np.float64)) * ca.sin(200.0 * math.pi * t)
+        return out

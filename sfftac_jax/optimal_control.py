@@ -11,7 +11,9 @@ by a defect constraint. K doubles until ISE* moves by less than `rel_tol` betwee
 
 The plant is the two-link arm (closed form, eq. 55-57) or an arm from a robot description
 (robots.URDFArm: M and C qd + G from the same URDF through adam-robotics' CasADi backend), with the
-robot's reference and disturbance; `u_max` is a scalar or one limit per joint.
+robot's reference and disturbance (without a robot: the paper's); `u_max` is a scalar or one limit per
+joint. Each arm, reference and disturbance writes its own casadi expressions (`casadi_forward_dynamics`,
+`casadi`), so nothing here asks which arm it has.
 
 IPOPT finds a local optimum: ISE* is the least ISE found, an upper estimate of the true infimum,
 and it is open-loop with perfect knowledge, so no causal controller of the same plant and torque
@@ -26,9 +28,14 @@ import tempfile
 import time
 from typing import NamedTuple
 
+import jax
 import numpy as np
 
+from .disturbance import PaperDisturbance
 from .plant import AbstractManipulator, TwoLinkArm
+from .plant import casadi_bias as casadi_bias  # the two-link arm's closed form, kept here for its readers
+from .plant import casadi_mass_matrix as casadi_mass_matrix
+from .reference import PaperReference
 
 DISTURBANCES = {
     "full": (True, True),
@@ -95,110 +102,62 @@ class BoundResult(NamedTuple):
 
 
 def plant_parameters(plant: AbstractManipulator) -> dict:
-    """The plant's parameters as plain numbers (JSON-ready): TwoLinkArm's seven, or a URDFArm's link
-    scales, payload and armature."""
-    if isinstance(plant, TwoLinkArm):
-        return {k: float(getattr(plant, k)) for k in ("l1", "l2", "m1", "m2", "J1", "J2", "g")}
-    if hasattr(plant, "link_scale"):
-        return {"link_scale": [float(x) for x in np.asarray(plant.link_scale)], "payload": float(plant.payload),
-                "armature": [float(x) for x in np.asarray(plant.armature)]}
-    raise TypeError(f"the bound is written for TwoLinkArm and URDFArm, got {type(plant).__name__}")
+    """The plant's parameters as plain numbers (JSON-ready, `parameters()`): TwoLinkArm's seven, or a
+    URDFArm's link scales, payload and armature."""
+    if not getattr(plant, "parameter_fields", ()):
+        raise TypeError(f"the bound needs an arm that names its parameters, got {type(plant).__name__}")
+    return plant.parameters()
 
 
 class CasadiModel(NamedTuple):
     """What the NLP needs of one plant with its robot's reference and disturbance, hashable (the NLP
-    caches key on it): `key` identifies the numbers; `robot` is None for the paper's two-link arm."""
+    caches key on it): `key` identifies the arm and its numbers; `robot` is the robots.Robot whose
+    reference and disturbance the NLP has (hashable by identity), None for the paper's."""
 
     key: tuple
     n: int
     robot: object = None
 
 
-_MODELS: dict[tuple, tuple] = {}
+_MODELS: dict[CasadiModel, tuple] = {}
+"""CasadiModel -> (arm, reference, disturbance) of the NLP."""
 
 
 def casadi_model(plant: AbstractManipulator, robot=None) -> CasadiModel:
-    """The CasadiModel of `plant` (of `robot`, a robots.Robot, for an arm from a description)."""
-    if isinstance(plant, TwoLinkArm):
-        key = ("two-link", *sorted(plant_parameters(plant).items()))
-        _MODELS[key] = (plant, None)
-        return CasadiModel(key, 2)
-    if robot is None:
-        raise TypeError("an arm from a robot description needs its robot (reference, disturbance)")
-    p = plant_parameters(plant)
-    key = (str(plant.model.path), tuple(p["link_scale"]), p["payload"], tuple(p["armature"]))
-    _MODELS[key] = (plant, robot)
-    return CasadiModel(key, robot.n, robot.name)
-
-
-def casadi_mass_matrix(ca, p: dict[str, float], q):
-    """M(q) of TwoLinkArm (eq. 55) as a 2x2 casadi expression."""
-    c2 = ca.cos(q[1])
-    m12 = p["m2"] * p["l2"] ** 2 + p["m2"] * p["l1"] * p["l2"] * c2
-    m11 = (p["m1"] + p["m2"]) * p["l1"] ** 2 + p["m2"] * p["l2"] ** 2 + 2 * p["m2"] * p["l1"] * p["l2"] * c2 + p["J1"]
-    m22 = p["m2"] * p["l2"] ** 2 + p["J2"]
-    return ca.vertcat(ca.horzcat(m11, m12), ca.horzcat(m12, m22))
-
-
-def casadi_bias(ca, p: dict[str, float], q, qd):
-    """C(q, qd) qd + G(q) of TwoLinkArm (eq. 56-57) as a (2,) casadi expression."""
-    h = p["m2"] * p["l1"] * p["l2"] * ca.sin(q[1])
-    g2 = p["m2"] * p["l2"] * p["g"] * ca.cos(q[0] + q[1])
-    g1 = (p["m1"] + p["m2"]) * p["l1"] * p["g"] * ca.cos(q[0]) + g2
-    return ca.vertcat(-h * qd[1] * qd[0] - h * (qd[0] + qd[1]) * qd[1] + g1, h * qd[0] * qd[0] + g2)
+    """The CasadiModel of `plant` with the reference and disturbance of `robot` (a robots.Robot), or without a
+    robot the paper's (PaperReference, PaperDisturbance), which only a two-joint arm can track and face."""
+    n = plant.n_joints
+    if robot is None and n != 2:
+        raise TypeError(f"a {n}-joint arm needs its robot (reference, disturbance); the paper's are for two joints")
+    # The arm's kind and static parts (the tree structure: for a URDFArm its parsed model) and its numbers.
+    leaves, treedef = jax.tree.flatten(plant)
+    key = (treedef, *(tuple(np.asarray(leaf, np.float64).ravel().tolist()) for leaf in leaves))
+    model = CasadiModel(key, n, robot)
+    task = (PaperReference(), PaperDisturbance()) if robot is None else (robot.reference, robot.disturbance_terms)
+    _MODELS[model] = (plant, *task)
+    return model
 
 
 def casadi_reference(ca, t):
     """q_d(t) of PaperReference as a (2,) casadi expression."""
-    e1, e4 = ca.exp(-t), ca.exp(-4.0 * t)
-    return ca.vertcat(1.25 - 1.4 * e1 + 0.35 * e4, 1.25 + e1 - 0.25 * e4)
+    return PaperReference().casadi(ca, t)
 
 
 def casadi_disturbance(ca, t, disturbance: str):
     """d(t) of PaperDisturbance with the terms `disturbance` keeps, (2,)."""
-    slow, fast = DISTURBANCES[disturbance]
-    d = ca.vertcat(2.0 * ca.sin(t), ca.cos(2.0 * t)) if slow else ca.DM.zeros(2)
-    return d + 0.5 * ca.sin(200.0 * math.pi * t) if fast else d
-
-
-def casadi_joint_reference(ca, reference, t):
-    """q_d(t) of a reference.ExponentialReference as an (n,) casadi expression."""
-    q0, qf = np.asarray(reference.q_start, np.float64), np.asarray(reference.q_final, np.float64)
-    return ca.DM(qf) + ca.DM(q0 - qf) * (4.0 / 3.0 * ca.exp(-t) - 1.0 / 3.0 * ca.exp(-4.0 * t))
-
-
-def casadi_joint_disturbance(ca, d, t, disturbance: str):
-    """d(t) of a disturbance.JointDisturbance with the terms `disturbance` keeps, (n,)."""
-    slow, fast = DISTURBANCES[disturbance]
-    n = np.shape(d.hf)[0]
-    out = ca.DM.zeros(n)
-    if slow:
-        out = out + ca.DM(np.asarray(d.lf, np.float64)) * ca.sin(ca.DM(np.asarray(d.omega, np.float64)) * t
-                                                                 + ca.DM(np.asarray(d.phase, np.float64)))
-    if fast:
-        out = out + ca.DM(np.asarray(d.hf, np.float64)) * ca.sin(200.0 * math.pi * t)
-    return out
+    return PaperDisturbance().casadi(ca, t, *DISTURBANCES[disturbance])
 
 
 def casadi_vector_field(ca, plant, disturbance: str = "full"):
-    """f(t, x, u) -> (xdot (2n,), ||q - q_d(t)||^2) as a casadi Function; plant a TwoLinkArm or a CasadiModel."""
+    """f(t, x, u) -> (xdot (2n,), ||q - q_d(t)||^2) as a casadi Function; plant an arm (with the paper's
+    reference and disturbance) or a CasadiModel."""
     model = plant if isinstance(plant, CasadiModel) else casadi_model(plant)
     n = model.n
     t, x, u = ca.SX.sym("t"), ca.SX.sym("x", 2 * n), ca.SX.sym("u", n)
     q, qd = x[:n], x[n:]
-    arm, robot = _MODELS[model.key]
-    if robot is None:  # the paper's arm in closed form (eq. 55-57), its 2x2 solve by Cramer's rule
-        p = plant_parameters(arm)
-        M = casadi_mass_matrix(ca, p, q)
-        b = u + casadi_disturbance(ca, t, disturbance) - casadi_bias(ca, p, q, qd)
-        det = M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]
-        qdd = ca.vertcat(M[1, 1] * b[0] - M[0, 1] * b[1], M[0, 0] * b[1] - M[1, 0] * b[0]) / det
-        e = q - casadi_reference(ca, t)
-    else:
-        M_fun, bias_fun = arm.model.casadi_functions(arm.link_scale, arm.payload, arm.armature)
-        b = u + casadi_joint_disturbance(ca, robot.disturbance_terms, t, disturbance) - bias_fun(q, qd)
-        qdd = ca.solve(M_fun(q), b)
-        e = q - casadi_joint_reference(ca, robot.reference, t)
+    arm, reference, disturbance_terms = _MODELS[model]
+    qdd = arm.casadi_forward_dynamics(ca, q, qd, u + disturbance_terms.casadi(ca, t, *DISTURBANCES[disturbance]))
+    e = q - reference.casadi(ca, t)
     return ca.Function("f", [t, x, u], [ca.vertcat(qd, qdd), ca.sumsqr(e)], ["t", "x", "u"], ["xdot", "l"])
 
 
@@ -240,7 +199,7 @@ def rollout(
 ) -> tuple[np.ndarray, float]:
     """Integrate a piecewise-constant torque u (K, n) on K equal intervals of [0, t1] with the
     NLP's own integrator (`substeps` RK4 steps per interval; default: steps of at most H_MAX);
-    plant a TwoLinkArm or a CasadiModel.
+    plant an arm (with the paper's reference and disturbance) or a CasadiModel.
 
     Returns the states at the K + 1 nodes (K+1, 2n) and the ISE [rad^2 s].
     """

@@ -1,10 +1,25 @@
-"""Manipulator dynamics M(q) qdd + C(q, qd) qd + G(q) = tau (paper eq. 1, 55-57)."""
+"""Manipulator dynamics M(q) qdd + C(q, qd) qd + G(q) = tau (paper eq. 1, 55-57).
+
+Besides its dynamics an arm says what differs between arms elsewhere, so that no caller branches on its
+type: the parameters a plant spread scales and how (`box_size`, `scaled`, `scaled_names`: uncertainty.py),
+its parameters written out (`parameter_fields`, `parameters`, `parameter_arrays`), its dynamics as CasADi
+expressions (`casadi_forward_dynamics`: the optimal-control bound) and an independent implementation of it
+(`baseline_twin`: benchmarks). The two-link arm's are here, an arm from a URDF's in robots/urdf_arm.py.
+"""
 
 import abc
+from typing import ClassVar
 
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
+
+PLANT_FIELDS = ("l1", "l2", "m1", "m2", "J1", "J2", "g")
+"""The fields of TwoLinkArm, each a leaf with a leading batch axis in a batch of plants."""
+
+SCALED = ("m1", "m2", "J1", "J2")
+"""The fields of TwoLinkArm a plant spread scales."""
 
 
 class AbstractManipulator(eqx.Module):
@@ -45,12 +60,76 @@ class AbstractManipulator(eqx.Module):
         """qdd = M(q)^-1 (tau - C(q, qd) qd - G(q)), (n,) [rad/s^2]."""
         return self.solve_mass(self.mass_matrix(q), tau - self.bias(q, qd))
 
+    # What differs between arms outside M, C and G (see the module docstring). Not abstract, so that an arm
+    # used only for simulation need not provide them; the two arms here provide them all.
+
+    parameter_fields: ClassVar[tuple[str, ...]] = ()
+    """The array leaves that make one arm of its kind differ from another (a plant spread perturbs them)."""
+
+    @property
+    def n_joints(self) -> int:
+        """n, the length of q."""
+        raise NotImplementedError(f"{type(self).__name__} does not say its number of joints")
+
+    @property
+    def box_size(self) -> int:
+        """How many factors `scaled` takes: the parameters a plant spread scales, one factor each."""
+        raise NotImplementedError(f"{type(self).__name__} has no plant spread")
+
+    def scaled(self, factors, payload) -> "AbstractManipulator":
+        """This arm with its spread parameters times `factors` (box_size,) and a payload [kg] added; on a
+        batch (leading axis N on every leaf, factors (N, box_size), payload (N,)) plant by plant."""
+        raise NotImplementedError(f"{type(self).__name__} has no plant spread")
+
+    def scaled_names(self) -> list[str]:
+        """What `scaled`'s factors scale, in order (written to summaries)."""
+        raise NotImplementedError(f"{type(self).__name__} has no plant spread")
+
+    def parameters(self) -> dict:
+        """The parameter_fields as plain numbers (JSON-ready): a float, or a list of floats for an array."""
+        return {f: np.asarray(getattr(self, f), np.float64).tolist() for f in self.parameter_fields}
+
+    def parameter_arrays(self, prefix: str = "plant_") -> dict[str, np.ndarray]:
+        """The parameter_fields as float64 arrays named prefix + field (of a batch: leading axis N)."""
+        return {f"{prefix}{f}": np.asarray(getattr(self, f), np.float64) for f in self.parameter_fields}
+
+    def casadi_forward_dynamics(self, ca, q, qd, tau):
+        """qdd = M(q)^-1 (tau - C(q, qd) qd - G(q)) as casadi expressions of the symbols q, qd and tau (the
+        optimal-control bound's NLP), with this arm's numbers in."""
+        raise NotImplementedError(f"{type(self).__name__} has no CasADi dynamics")
+
+    def baseline_twin(self) -> "AbstractManipulator | None":
+        """The same arm computed by an independent implementation (the check and the benchmark baseline of
+        a faster one), or None where the arm has none."""
+        return None
+
+
+def casadi_mass_matrix(ca, p: dict[str, float], q):
+    """M(q) of TwoLinkArm (eq. 55) as a 2x2 casadi expression, p its `parameters()`."""
+    c2 = ca.cos(q[1])
+    m12 = p["m2"] * p["l2"] ** 2 + p["m2"] * p["l1"] * p["l2"] * c2
+    m11 = (p["m1"] + p["m2"]) * p["l1"] ** 2 + p["m2"] * p["l2"] ** 2 + 2 * p["m2"] * p["l1"] * p["l2"] * c2 + p["J1"]
+    m22 = p["m2"] * p["l2"] ** 2 + p["J2"]
+    return ca.vertcat(ca.horzcat(m11, m12), ca.horzcat(m12, m22))
+
+
+def casadi_bias(ca, p: dict[str, float], q, qd):
+    """C(q, qd) qd + G(q) of TwoLinkArm (eq. 56-57) as a (2,) casadi expression, p its `parameters()`."""
+    h = p["m2"] * p["l1"] * p["l2"] * ca.sin(q[1])
+    g2 = p["m2"] * p["l2"] * p["g"] * ca.cos(q[0] + q[1])
+    g1 = (p["m1"] + p["m2"]) * p["l1"] * p["g"] * ca.cos(q[0]) + g2
+    return ca.vertcat(-h * qd[1] * qd[0] - h * (qd[0] + qd[1]) * qd[1] + g1, h * qd[0] * qd[0] + g2)
+
 
 class TwoLinkArm(AbstractManipulator):
     """The paper's planar two-link arm (eq. 55-57); defaults are the true parameters.
 
-    q is measured from the horizontal (gravity enters through cos q1, cos(q1 + q2)).
+    q is measured from the horizontal (gravity enters through cos q1, cos(q1 + q2)). A plant spread scales
+    m1, m2, J1, J2 and adds its payload to m2 (a point mass at the tip of link 2, so a payload there adds to m2
+    exactly); lengths and g are kept.
     """
+
+    parameter_fields: ClassVar[tuple[str, ...]] = PLANT_FIELDS
 
     l1: float = 1.0
     l2: float = 0.8
@@ -105,6 +184,32 @@ class TwoLinkArm(AbstractManipulator):
         return (self.m1 + self.m2) * self.l1 * self.g * jnp.sin(q[0]) + self.m2 * self.l2 * self.g * jnp.sin(
             q[0] + q[1]
         )
+
+    @property
+    def n_joints(self) -> int:
+        return 2
+
+    @property
+    def box_size(self) -> int:
+        return len(SCALED)
+
+    def scaled(self, factors, payload) -> "TwoLinkArm":
+        values = {f: getattr(self, f) for f in PLANT_FIELDS}
+        for j, f in enumerate(SCALED):
+            values[f] = values[f] * factors[..., j]
+        values["m2"] = values["m2"] + payload
+        return TwoLinkArm(**values)
+
+    def scaled_names(self) -> list[str]:
+        return list(SCALED)
+
+    def casadi_forward_dynamics(self, ca, q, qd, tau):
+        # The closed form of eq. 55-57, its 2x2 solve by Cramer's rule (as solve_mass).
+        p = self.parameters()
+        M = casadi_mass_matrix(ca, p, q)
+        b = tau - casadi_bias(ca, p, q, qd)
+        det = M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]
+        return ca.vertcat(M[1, 1] * b[0] - M[0, 1] * b[1], M[0, 0] * b[1] - M[1, 0] * b[0]) / det
 
 
 def paper_true_arm() -> TwoLinkArm:

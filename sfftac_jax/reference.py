@@ -1,7 +1,12 @@
-"""The reference trajectory q_d(t) and its first two derivatives (Section IV)."""
+"""The reference trajectory q_d(t) and its first two derivatives (Section IV).
+
+Each reference also writes q_d(t) as a casadi expression (`casadi`: the optimal-control bound's NLP); casadi is
+passed in, never imported here.
+"""
 
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 
@@ -15,6 +20,11 @@ class PaperReference(eqx.Module):
         qd = jnp.array([1.4 * e1 - 1.4 * e4, -e1 + e4])
         qdd = jnp.array([-1.4 * e1 + 5.6 * e4, e1 - 4.0 * e4])
         return q, qd, qdd
+
+    def casadi(self, ca, t):
+        """q_d(t) as a (2,) casadi expression of the symbol t."""
+        e1, e4 = ca.exp(-t), ca.exp(-4.0 * t)
+        return ca.vertcat(1.25 - 1.4 * e1 + 0.35 * e4, 1.25 + e1 - 0.25 * e4)
 
 
 class ExponentialReference(eqx.Module):
@@ -36,3 +46,8 @@ class ExponentialReference(eqx.Module):
             step * (-4.0 / 3.0 * e1 + 4.0 / 3.0 * e4),
             step * (4.0 / 3.0 * e1 - 16.0 / 3.0 * e4),
         )
+
+    def casadi(self, ca, t):
+        """q_d(t) as an (n,) casadi expression of the symbol t."""
+        q0, qf = np.asarray(self.q_start, np.float64), np.asarray(self.q_final, np.float64)
+        return ca.DM(qf) + ca.DM(q0 - qf) * (4.0 / 3.0 * ca.exp(-t) - 1.0 / 3.0 * ca.exp(-4.0 * t))

@@ -9,25 +9,23 @@ An arm from a robot description (robots.URDFArm): each link's whole spatial iner
 own factor from U[1 - spread, 1 + spread], and the payload is a point mass at the origin of the last
 link's frame. The controller sees the robot's nominal model (every link 0.8 of the true one).
 
-A batch of plants is one `TwoLinkArm` whose array leaves have a leading axis N, so one compiled
+A batch of plants is one arm (`TwoLinkArm`, `URDFArm`) whose array leaves have a leading axis N, so one compiled
 function maps over (initial state, plant) pairs (`plant_row`, `montecarlo.run_rollouts(plants=...)`).
+
+What a spread scales and how is the arm's own (`box_size`, `scaled`, `scaled_names`, `parameter_arrays`:
+plant.py, robots/urdf_arm.py); this module draws the factors and never asks which arm it has.
 """
 
 import math
 from typing import NamedTuple
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .plant import AbstractManipulator, TwoLinkArm, paper_true_arm
-
-PLANT_FIELDS = ("l1", "l2", "m1", "m2", "J1", "J2", "g")
-"""The fields of TwoLinkArm, each a leaf with a leading batch axis in a batch of plants."""
-
-SCALED = ("m1", "m2", "J1", "J2")
-"""The fields a plant spread scales."""
+from .plant import PLANT_FIELDS as PLANT_FIELDS  # the two-link arm's fields (plant.py), read here by tuning/gap.py
+from .plant import SCALED as SCALED  # and those of them a spread scales
+from .plant import AbstractManipulator, paper_true_arm
 
 
 class PlantSpread(NamedTuple):
@@ -46,10 +44,7 @@ class PlantSpread(NamedTuple):
     def describe(self, nominal: AbstractManipulator | None = None) -> dict:
         """The spread as written to summaries; `nominal` is the arm it perturbs (default the paper's), which
         decides what is scaled (`sample_plants`): m1, m2, J1, J2, or every link of an arm from a URDF."""
-        if nominal is None or isinstance(nominal, TwoLinkArm):
-            scaled = list(SCALED)
-        else:
-            scaled = [f"{link} (spatial inertia)" for link in nominal.model.link_names]
+        scaled = (paper_true_arm() if nominal is None else nominal).scaled_names()
         return {"plant_spread": self.spread, "payload": list(self.payload), "scaled": scaled}
 
 
@@ -96,7 +91,9 @@ def sample_plants(
 ) -> AbstractManipulator:
     """n true plants drawn around `nominal` (default: the paper's true arm), a batch with leading axis n.
 
-    With spread 0 and payload 0:0 every plant equals `nominal` exactly (no factor is applied).
+    With spread 0 and payload 0:0 every plant equals `nominal` exactly (no factor is applied). Plant i is
+    nominal.scaled(factors[i], payload[i]), factors (n, box_size) from U[1 - S, 1 + S] on one half of `key`
+    and payload (n,) from U[lo, hi] on the other (the two-link arm's draws of every earlier run).
     """
     nominal = paper_true_arm() if nominal is None else nominal
     plants = batch_of(nominal, n)
@@ -104,44 +101,24 @@ def sample_plants(
         return plants
     k_scale, k_payload = jax.random.split(key)
     s = spread.spread
-    if not isinstance(nominal, TwoLinkArm):  # an arm from a robot description: one factor per link
-        links = np.shape(nominal.link_scale)[0]
-        factors = np.asarray(jax.random.uniform(k_scale, (n, links), jnp.float64, 1.0 - s, 1.0 + s))
-        payload = np.asarray(jax.random.uniform(k_payload, (n,), jnp.float64, *spread.payload))
-        return eqx.tree_at(
-            lambda p: (p.link_scale, p.payload), plants, (plants.link_scale * factors, plants.payload + payload)
-        )
-    factors = np.asarray(jax.random.uniform(k_scale, (n, len(SCALED)), jnp.float64, 1.0 - s, 1.0 + s))
-    lo, hi = spread.payload
-    payload = np.asarray(jax.random.uniform(k_payload, (n,), jnp.float64, lo, hi))
-    values = {f: np.asarray(getattr(plants, f)) for f in PLANT_FIELDS}
-    for j, f in enumerate(SCALED):
-        values[f] = values[f] * factors[:, j]
-    values["m2"] = values["m2"] + payload
-    return TwoLinkArm(**values)
+    factors = np.asarray(jax.random.uniform(k_scale, (n, nominal.box_size), jnp.float64, 1.0 - s, 1.0 + s))
+    payload = np.asarray(jax.random.uniform(k_payload, (n,), jnp.float64, *spread.payload))
+    return plants.scaled(factors, payload)  # NumPy in, NumPy leaves out (host arrays, as batch_of's)
 
 
 def scaled_plant(nominal: AbstractManipulator, factors, payload) -> AbstractManipulator:
     """One true plant inside the uncertainty box, differentiably (jnp): `nominal` with the fields a spread
     scales times `factors` (two-link: m1, m2, J1, J2; an arm from a URDF: every link's inertia) and `payload`
     kg added as `sample_plants` adds it. `box_size(nominal)` factors."""
-    factors = jnp.asarray(factors)
-    if not isinstance(nominal, TwoLinkArm):
-        return eqx.tree_at(lambda p: (p.link_scale, p.payload), nominal,
-                           (nominal.link_scale * factors, nominal.payload + payload))
-    values = {f: getattr(nominal, f) for f in PLANT_FIELDS}
-    for j, f in enumerate(SCALED):
-        values[f] = values[f] * factors[j]
-    values["m2"] = values["m2"] + payload
-    return TwoLinkArm(**values)
+    return nominal.scaled(jnp.asarray(factors), payload)
 
 
 def box_size(nominal: AbstractManipulator) -> int:
     """How many factors `scaled_plant` takes for this arm."""
-    return len(SCALED) if isinstance(nominal, TwoLinkArm) else int(np.shape(nominal.link_scale)[0])
+    return nominal.box_size
 
 
-def plant_row(plants: TwoLinkArm, i) -> TwoLinkArm:
+def plant_row(plants: AbstractManipulator, i) -> AbstractManipulator:
     """Plant i of a batch (works on host arrays and inside jit with a traced i)."""
     return jax.tree.map(lambda a: a[i], plants)
 
@@ -150,6 +127,4 @@ def plants_to_arrays(plants: AbstractManipulator, prefix: str = "plant_") -> dic
     """The batch's parameters as named arrays with leading axis N (the plant_* fields of montecarlo.npz):
     two-link: l1, l2, m1, m2, J1, J2, g, each (N,); an arm from a description: link_scale (N, n),
     payload (N,), armature (N, n)."""
-    if isinstance(plants, TwoLinkArm):
-        return {f"{prefix}{f}": np.asarray(getattr(plants, f), np.float64) for f in PLANT_FIELDS}
-    return {f"{prefix}{f}": np.asarray(getattr(plants, f), np.float64) for f in ("link_scale", "payload", "armature")}
+    return plants.parameter_arrays(prefix)

@@ -10,12 +10,14 @@ import numpy as np
 import pytest
 
 from sfftac_jax.disturbance import JointDisturbance, PaperDisturbance
+from sfftac_jax.initial_states import Q_RANGE, QD_RANGE, sample_initial_states
+from sfftac_jax.optimal_control import casadi_model
 from sfftac_jax.plant import TwoLinkArm, paper_true_arm
 from sfftac_jax.reference import ExponentialReference, PaperReference
 from sfftac_jax.robots import NAMES, RobotDescriptionError, URDFArm, get_robot
 from sfftac_jax.robots import puma560 as puma_spec
 from sfftac_jax.robots.urdf_arm import load_urdf
-from sfftac_jax.uncertainty import PlantSpread, plant_row, sample_plants
+from sfftac_jax.uncertainty import PlantSpread, batch_of, plant_row, sample_plants
 
 pytest.importorskip("adam")
 
@@ -204,6 +206,45 @@ def test_plant_spread_describes_what_it_scales(puma):
     assert spread.describe(paper_true_arm())["scaled"] == ["m1", "m2", "J1", "J2"]
     scaled = spread.describe(puma.true_arm)["scaled"]
     assert scaled == [f"{name} (spatial inertia)" for name in puma.true_arm.model.link_names] and len(scaled) == 6
+
+
+@pytest.mark.parametrize("name", ["two-link", "puma560"])
+def test_an_arm_scales_a_batch_as_each_of_its_plants(name):
+    """What a spread does is the arm's own: `scaled` on a batch (factors (N, box_size)) is each plant scaled by its
+    own row, with one name per factor, and the parameters written out are its parameter_fields."""
+    robot = get_robot(name)
+    arm = robot.true_arm
+    assert arm.n_joints == robot.n and len(arm.scaled_names()) == arm.box_size
+    rng = np.random.default_rng(0)
+    factors, payload = rng.uniform(0.8, 1.2, (3, arm.box_size)), rng.uniform(0.0, 0.5, 3)
+    batch = batch_of(arm, 3).scaled(factors, payload)
+    for i in range(3):
+        for a, b in zip(jax.tree.leaves(plant_row(batch, i)), jax.tree.leaves(arm.scaled(factors[i], payload[i])),
+                        strict=True):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert list(batch.parameter_arrays("p_")) == [f"p_{f}" for f in arm.parameter_fields]
+    assert list(arm.parameters()) == list(arm.parameter_fields)
+
+
+def test_robot_facts_say_what_the_commands_need(puma):
+    """The facts the commands read instead of asking which arm a robot has (robots/__init__.py)."""
+    two = get_robot("two-link")
+    # The two-link draws are those of every earlier run: scalar ranges, as before robots existed.
+    assert two.sample_q_range == Q_RANGE
+    key = jax.random.PRNGKey(3)
+    np.testing.assert_array_equal(two.sample_states(key, 5), sample_initial_states(key, 5, 2, Q_RANGE, QD_RANGE))
+    assert two.optimality_gap and not two.vmapped_rollouts and two.u_max is None
+    assert (two.cases_name, two.true_arm_name) == ("paper cases", "paper_true_arm")
+    assert two.true_arm.baseline_twin() is None
+    np.testing.assert_array_equal(puma.sample_q_range, puma.q_range)  # per joint
+    assert not puma.optimality_gap and puma.vmapped_rollouts
+    assert (puma.cases_name, puma.true_arm_name) == ("puma560 cases", "puma560")
+    assert puma.state_distribution.endswith("[-1, 1]^6 (robot puma560)")
+    q = jnp.array([0.1, 0.7, -1.2, 0.3, 0.5, -0.4])
+    np.testing.assert_allclose(puma.true_arm.baseline_twin().mass_matrix(q), puma.true_arm.mass_matrix(q),
+                               rtol=0, atol=1e-12)
+    with pytest.raises(TypeError, match="needs its robot"):  # the paper's reference and disturbance are 2-joint
+        casadi_model(puma.true_arm)
 
 
 def test_nominal_model_is_0_8_of_every_link(puma):

@@ -26,7 +26,7 @@ from .sharding import map_states
 DIGITAL_LANES = 16
 """Held-out digital rollouts vmapped together per device (as montecarlo.DIGITAL_LANES)."""
 ARM_LANES = 8
-"""Held-out rollouts vmapped together per device for a robot other than the two-link arm."""
+"""Held-out rollouts vmapped together per device for a robot whose rollouts gain from it (Robot.vmapped_rollouts)."""
 HELDOUT_T1 = 10.0
 """Held-out horizon [s]: docs/metrics.md's, so that the steady-state error is the RMS over [8, 10] s."""
 
@@ -70,7 +70,7 @@ def evaluate(
     # An n-joint arm's vector field is library code of many small ops: one state at a time costs 5x per
     # state what 8 vmapped states do (benchmarks/robots.py). The two-link arm keeps one at a time, except on
     # the digital loop, whose fixed grid costs the same for every row (no lane waits for another).
-    lanes = None if get_robot(robot).is_paper_arm else ARM_LANES
+    lanes = ARM_LANES if get_robot(robot).vmapped_rollouts else None
     if digital is not None:
         lanes = DIGITAL_LANES
     x0s, plants = batch

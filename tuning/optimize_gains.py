@@ -363,9 +363,9 @@ def check_inputs(args: argparse.Namespace):
             f"--max-t-max {max_t_max:g} s; start from certified gains (--init) or allow a larger bound"
         )
     certificate = Certificate(max_t_max, args.zeta, robot.n)
-    if args.bound is not None and not robot.is_paper_arm:
+    if args.bound is not None and not robot.optimality_gap:
         raise UsageError("--bound: the optimality-gap bounds exist for the two-link arm only (docs/bound.md)")
-    default_bounds = [p for p in gap.DEFAULT_BOUND_FILES if p.is_file()] if robot.is_paper_arm else []
+    default_bounds = [p for p in gap.DEFAULT_BOUND_FILES if p.is_file()] if robot.optimality_gap else []
     paths = args.bound if args.bound is not None else default_bounds
     bounds = [gap.load_bound(p) for p in paths]
     reparam = Reparam(init, free, args.varpi2_floor)
@@ -565,10 +565,7 @@ def write_outputs(
     before, best = state["before"], state["best"]
     n = robot.n
     u_max = np.asarray(robot.actuator_limit(gains_from_dict(state["config"]["init"])), np.float64)
-    if robot.is_paper_arm:
-        distribution = "q(0) uniform in [-pi, pi]^2, qd(0) uniform in [-1, 1]^2"
-    else:
-        distribution = f"q(0) uniform in each joint's range, qd(0) uniform in [-1, 1]^{n} (robot {robot.name})"
+    distribution = robot.state_distribution
     init, after = gains_from_dict(state["config"]["init"]), gains_from_dict(best["gains"])
     spread = PlantSpread(args.plant_spread, tuple(args.payload))
     report = {

@@ -98,11 +98,9 @@ def initial_states(args, robot) -> tuple[np.ndarray, dict]:
         return load_ics(args.ics, robot.n), {"source": "file", "file": args.ics}
     if args.n is not None:
         x0s = robot.sample_states(jax.random.PRNGKey(args.seed), args.n)
-        ranges = ({"q_range": [-math.pi, math.pi]} if robot.is_paper_arm
-                  else {"q_range": [np.asarray(v).tolist() for v in robot.q_range]})
-        return x0s, {"source": "uniform", "seed": args.seed, **ranges, "qd_range": list(robot.qd_range)}
-    name = "paper cases" if robot.is_paper_arm else f"{robot.name} cases"
-    return robot.case_states(), {"source": name, "cases": sorted(robot.cases)}
+        q_range = [np.asarray(v).tolist() for v in robot.sample_q_range]  # two-link: [-pi, pi], else per joint
+        return x0s, {"source": "uniform", "seed": args.seed, "q_range": q_range, "qd_range": list(robot.qd_range)}
+    return robot.case_states(), {"source": robot.cases_name, "cases": sorted(robot.cases)}
 
 
 def check_args(args) -> None:
@@ -179,17 +177,18 @@ def mean_where_finite(x: np.ndarray) -> float | None:
 def run(args: argparse.Namespace) -> int:
     check_args(args)
     robot = resolve_robot(args)
-    if args.u_max is not None and not robot.is_paper_arm:
+    # The torque limit: the robot's own per joint, or for a robot without (u_max None: the two-link arm) the
+    # gains' u_max, --u-max or the paper's 30 N m.
+    if args.u_max is not None and robot.u_max is not None:
         limits = robot.describe()["u_max"]
         raise UsageError(f"--u-max: {robot.name}'s torque limits come from its description ({limits} N m)")
-    u_max = 30.0 if robot.is_paper_arm and args.u_max is None else args.u_max
-    limit = u_max if robot.is_paper_arm else np.asarray(robot.u_max)
-    arm_robot = None if robot.is_paper_arm else robot  # what the NLP needs of an arm from a description
+    u_max = None if robot.u_max is not None else 30.0 if args.u_max is None else args.u_max
+    limit = u_max if robot.u_max is None else np.asarray(robot.u_max)
     x0s, source = initial_states(args, robot)
     plant_batch, plants = true_plants(args, len(x0s), robot)
     for i, (x0, plant) in enumerate(zip(x0s, plants, strict=True)):
         try:
-            check_startable(x0, plant, args.t1, limit, disturbance=args.disturbance, robot=arm_robot)
+            check_startable(x0, plant, args.t1, limit, disturbance=args.disturbance, robot=robot)
         except ValueError as e:
             raise UsageError(f"state {i}: {e}") from None
     out = prepare_out_dir(args.out)
@@ -201,7 +200,7 @@ def run(args: argparse.Namespace) -> int:
         ws, names = warm_starts(rollouts, i)
         try:
             results.append(ise_lower_bound(
-                x0, plants[i], args.t1, limit, robot=arm_robot, disturbance=args.disturbance, warm_start=ws,
+                x0, plants[i], args.t1, limit, robot=robot, disturbance=args.disturbance, warm_start=ws,
                 rel_tol=args.rel_tol, max_refinements=args.max_refinements, jit=args.jit,
             ))
         except ValueError as e:
@@ -209,7 +208,7 @@ def run(args: argparse.Namespace) -> int:
         start_names.append({f"warm_start[{j}]": name for j, name in enumerate(names)} | {"zero": "zero torque"})
 
     K = max(r.u.shape[0] for r in results)
-    grids = [on_common_grid(r, K, x0, casadi_model(plant, arm_robot), args.t1, args.disturbance)
+    grids = [on_common_grid(r, K, x0, casadi_model(plant, robot), args.t1, args.disturbance)
              for r, x0, plant in zip(results, x0s, plants, strict=True)]
     n = robot.n
     ise_star = np.array([r.ise_star for r in results])
@@ -226,7 +225,7 @@ def run(args: argparse.Namespace) -> int:
         **plants_to_arrays(plant_batch),
         # The settings that change ISE*, so that a reader (the tuner's optimality gap) can check them.
         "t1": np.float64(args.t1),
-        "u_max": np.float64(u_max) if robot.is_paper_arm else np.asarray(robot.u_max, np.float64),
+        "u_max": np.float64(u_max) if robot.u_max is None else np.asarray(robot.u_max, np.float64),
         "disturbance": np.str_(args.disturbance),
     }
     for name in CONTROLLERS:
@@ -258,11 +257,10 @@ def run(args: argparse.Namespace) -> int:
         "initial_states": source,
         "settings": {
             "t1": args.t1,
-            "u_max": u_max if robot.is_paper_arm else [float(x) for x in robot.u_max],
+            "u_max": u_max if robot.u_max is None else [float(x) for x in robot.u_max],
             "disturbance": args.disturbance,
             "disturbance_terms": DISTURBANCE_TERMS[args.disturbance],
-            "plant": ({"name": "paper_true_arm", **plant_parameters(robot.true_arm)} if robot.is_paper_arm
-                      else {"name": robot.name, **plant_parameters(robot.true_arm)}),
+            "plant": {"name": robot.true_arm_name, **plant_parameters(robot.true_arm)},
             "plants": {**PlantSpread(args.plant_spread, args.payload).describe(robot.true_arm),
                        "seed": args.plant_seed},
             "solver": f"direct multiple shooting, CasADi {import_casadi().__version__} + IPOPT (MUMPS), exact Hessian",

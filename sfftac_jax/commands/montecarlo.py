@@ -202,10 +202,8 @@ def run(args: argparse.Namespace) -> int:
     robot = resolve_robot(args)
     if args.q_range is not None:
         q_range = check_range("--q-range", args.q_range)
-    elif robot.is_paper_arm:
-        q_range = tuple(float(v[0]) for v in robot.q_range)
     else:
-        q_range = robot.q_range  # (n,) lows and highs
+        q_range = robot.sample_q_range  # two-link: the scalars (-pi, pi); else (n,) lows and highs
     qd_range = check_range("--qd-range", args.qd_range)
     check_distributed(args)
     check_solver_covered(args)

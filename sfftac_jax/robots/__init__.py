@@ -11,6 +11,10 @@
 
 For an n-joint robot other than the two-link arm the controller's nominal model is the true arm with
 every link's inertia scaled by NOMINAL_SCALE (the paper's nominal masses are 0.8 of the true ones).
+
+What differs between robots is said by the Robot record (its fields, set by `make_two_link` and
+`urdf_robot`) and by its arms (plant.AbstractManipulator's spread and CasADi methods), so that the commands
+and the tuner read facts and never ask which kind of arm they have (tests/test_robots.py greps for that).
 """
 
 import dataclasses
@@ -51,6 +55,26 @@ class Robot:
     cases: dict = dataclasses.field(default_factory=dict)  # simulate --case K: x0 = [q(0), qd(0)]
     qd_range: tuple[float, float] = QD_RANGE
     source: str = ""
+    _: dataclasses.KW_ONLY
+    # The facts on which the commands and the tuner differ between robots, each set by its maker.
+    sample_q_range: tuple
+    """(low, high) of q(0) in the Monte-Carlo default distribution, as sample_initial_states takes them: the
+    two-link arm's the scalars (-pi, pi) (its draws and summaries stay those of every earlier run), an arm from a
+    description its (n,) joint ranges q_range."""
+    state_distribution: str
+    """The default distribution of (q(0), qd(0)) in words (the tuner's report)."""
+    cases_name: str
+    """The simulate cases in words (the bound's summary when it runs them)."""
+    true_arm_name: str
+    """The true arm's name in the bound's summary."""
+    optimality_gap: bool
+    """The tuner's optimality gap applies (tuning/gap.py reads bound files of the two-link arm, and ships those of
+    its default held-out sets): --bound is refused, and no default bound file is read, for a robot without."""
+    vmapped_rollouts: bool
+    """Continuous-loop rollouts cost less per state vmapped several at a time than one at a time: an arm from a
+    description's vector field is library code of many small ops (5x per state one at a time against 8 vmapped,
+    benchmarks/robots.py); the two-link arm's closed form is not, and its adaptive steps would make each lane
+    wait for the slowest (the tuner's held-out sets)."""
 
     @property
     def n(self) -> int:
@@ -58,7 +82,8 @@ class Robot:
 
     @property
     def is_paper_arm(self) -> bool:
-        """The paper's two-link arm in closed form (a URDF of any name is not)."""
+        """The paper's two-link arm in closed form (a URDF of any name is not). Only `closed_loop` asks this
+        (until the controller registry replaces it); everything else reads the facts above."""
         return isinstance(self.true_arm, TwoLinkArm)
 
     def actuator_limit(self, gains: SFFTACGains):
@@ -94,10 +119,9 @@ class Robot:
         return np.asarray([self.cases[c] for c in sorted(self.cases)], dtype=np.float64)
 
     def sample_states(self, key, n: int) -> np.ndarray:
-        """n rows [q, qd] of the Monte-Carlo default distribution: q(0) uniform in q_range, qd(0) in qd_range."""
-        if self.is_paper_arm:  # scalar ranges, so that the two-link draws stay those of every earlier run
-            return np.asarray(sample_initial_states(key, n, 2, Q_RANGE, self.qd_range))
-        return np.asarray(sample_initial_states(key, n, self.n, self.q_range, self.qd_range))
+        """n rows [q, qd] of the Monte-Carlo default distribution: q(0) uniform in sample_q_range (q_range),
+        qd(0) in qd_range."""
+        return np.asarray(sample_initial_states(key, n, self.n, self.sample_q_range, self.qd_range))
 
     def describe(self) -> dict:
         """The robot as written into every summary."""
@@ -122,6 +146,12 @@ def make_two_link() -> Robot:
         q_range=(np.full(2, Q_RANGE[0]), np.full(2, Q_RANGE[1])),
         cases={k: tuple(v) for k, v in PAPER_CASES.items()},
         source="the paper's Section IV, closed form (eq. 55-57)",
+        sample_q_range=Q_RANGE,  # scalars, so that the two-link draws stay those of every earlier run
+        state_distribution="q(0) uniform in [-pi, pi]^2, qd(0) uniform in [-1, 1]^2",
+        cases_name="paper cases",
+        true_arm_name="paper_true_arm",
+        optimality_gap=True,
+        vmapped_rollouts=False,
     )
 
 
@@ -181,6 +211,12 @@ def urdf_robot(
         q_range=(lower, upper),
         cases=cases,
         source=source or str(path),
+        sample_q_range=(lower, upper),
+        state_distribution=f"q(0) uniform in each joint's range, qd(0) uniform in [-1, 1]^{n} (robot {name})",
+        cases_name=f"{name} cases",
+        true_arm_name=name,
+        optimality_gap=False,
+        vmapped_rollouts=True,
     )
 
 

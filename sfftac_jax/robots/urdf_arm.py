@@ -23,6 +23,7 @@ which a URDF cannot express (the paper's J1, J2 enter the same way).
 import contextlib
 import functools
 import pathlib
+from typing import ClassVar
 
 import equinox as eqx
 import jax
@@ -281,12 +282,39 @@ def load_urdf(path: str, gravity: tuple[float, float, float]) -> RigidBodyModel:
 
 
 class URDFArm(AbstractManipulator):
-    """An n-joint arm from a URDF (see the module docstring for the parameters)."""
+    """An n-joint arm from a URDF (see the module docstring for the parameters). A plant spread scales each
+    link's spatial inertia by its own factor and adds its payload at the last link's frame origin."""
 
     model: RigidBodyModel = eqx.field(static=True)
     link_scale: Float[Array, " n"]
     payload: Float[Array, ""]
     armature: Float[Array, " n"]
+
+    parameter_fields: ClassVar[tuple[str, ...]] = ("link_scale", "payload", "armature")
+
+    @property
+    def n_joints(self) -> int:
+        return self.model.n
+
+    @property
+    def box_size(self) -> int:
+        return int(np.shape(self.link_scale)[-1])  # the last axis: one factor per link, also on a batch
+
+    def scaled(self, factors, payload) -> "URDFArm":
+        return eqx.tree_at(lambda p: (p.link_scale, p.payload), self,
+                           (self.link_scale * factors, self.payload + payload))
+
+    def scaled_names(self) -> list[str]:
+        return [f"{link} (spatial inertia)" for link in self.model.link_names]
+
+    def casadi_forward_dynamics(self, ca, q, qd, tau):
+        # The simulator's own expressions (adam's CRBA and RNEA through CasADi) with this plant's numbers in.
+        M_fun, bias_fun = self.model.casadi_functions(self.link_scale, self.payload, self.armature)
+        return ca.solve(M_fun(q), tau - bias_fun(q, qd))
+
+    def baseline_twin(self) -> "AdamURDFArm":
+        """The same arm with M and C qd + G by adam's JAX backend (the module docstring)."""
+        return AdamURDFArm(model=self.model, link_scale=self.link_scale, payload=self.payload, armature=self.armature)
 
     def mass_matrix(self, q):
         return self.model.mass_matrix(q, self.link_scale, self.payload) + jnp.diag(self.armature)
@@ -318,3 +346,14 @@ class URDFArm(AbstractManipulator):
         positions = positions.at[-1].add(self.payload * frames[-1, :3, 3])
         g = self.model.kindyn.g[:3]
         return -jnp.sum(positions @ g)
+
+
+class AdamURDFArm(URDFArm):
+    """URDFArm with M and C qd + G by adam's JAX backend: the independent check and the baseline of
+    robots/casadi_jax.py (benchmarks/robots.py)."""
+
+    def mass_matrix(self, q):
+        return self.model.adam_mass_matrix(q, self.link_scale, self.payload) + jnp.diag(self.armature)
+
+    def bias(self, q, qd):
+        return self.model.adam_bias(q, qd, self.link_scale, self.payload)

@@ -1,0 +1,56 @@
+"""The code's shape (issue 17): what differs between arms is said by the arms (plant.AbstractManipulator's
+spread, parameter and CasADi methods) and by the robots.Robot record's fields, so that no code outside
+sfftac_jax/robots/ and sfftac_jax/plant.py branches on the arm's type. Read from the source (ast), no import:
+this runs without the optional extras."""
+
+import ast
+import pathlib
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+SCANNED = ("sfftac_jax", "tuning", "benchmarks")
+"""The source trees (tests may test types)."""
+ARM_CLASSES = {"TwoLinkArm", "URDFArm", "AdamURDFArm"}
+OWN_TYPES = (ROOT / "sfftac_jax" / "robots", ROOT / "sfftac_jax" / "plant.py")
+"""Where the arms and the robots are defined: they may know their own types."""
+
+
+def names_in(node: ast.AST) -> set[str]:
+    return {n.id for n in ast.walk(node) if isinstance(n, ast.Name)} | {
+        n.attr for n in ast.walk(node) if isinstance(n, ast.Attribute)
+    }
+
+
+def type_branches(tree: ast.AST) -> list[tuple[int, str]]:
+    """(line, what) of every isinstance/issubclass on an arm class and every use of Robot.is_paper_arm."""
+    out = []
+    for node in ast.walk(tree):
+        if (isinstance(node, ast.Call) and isinstance(node.func, ast.Name)
+                and node.func.id in ("isinstance", "issubclass")
+                and len(node.args) == 2 and names_in(node.args[1]) & ARM_CLASSES):
+            out.append((node.lineno, f"{node.func.id}(..., {ast.unparse(node.args[1])})"))
+        elif isinstance(node, ast.Attribute) and node.attr == "is_paper_arm":
+            out.append((node.lineno, ast.unparse(node)))
+    return out
+
+
+def test_no_branch_on_the_arm_type_outside_robots():
+    found = []
+    for tree_name in SCANNED:
+        for path in sorted((ROOT / tree_name).rglob("*.py")):
+            if any(path == own or own in path.parents for own in OWN_TYPES):
+                continue
+            found += [f"{path.relative_to(ROOT)}:{line}: {what}"
+                      for line, what in type_branches(ast.parse(path.read_text(), str(path)))]
+    assert not found, "branches on the arm's type (say the fact on the arm or the Robot instead):\n" + "\n".join(found)
+
+
+def test_is_paper_arm_is_asked_only_by_closed_loop():
+    # Robot.closed_loop still asks it; the controller registry that replaces closed_loop removes that last use
+    # (and then the property: drop this allowance with it).
+    path = ROOT / "sfftac_jax" / "robots" / "__init__.py"
+    tree = ast.parse(path.read_text(), str(path))
+    robot = next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == "Robot")
+    closed_loop = next(n for n in robot.body if isinstance(n, ast.FunctionDef) and n.name == "closed_loop")
+    uses = [line for line, what in type_branches(tree) if what.endswith("is_paper_arm")]
+    stray = [line for line in uses if not closed_loop.lineno <= line <= closed_loop.end_lineno]
+    assert not stray, f"robots/__init__.py asks is_paper_arm outside Robot.closed_loop on lines {stray}"
