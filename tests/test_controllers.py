@@ -12,10 +12,10 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import numpy_reference as ref
 import pytest
 from jaxtyping import ArrayLike
 
-import numpy_reference as ref
 from sfftac_jax.cli import main
 from sfftac_jax.closed_loop import ClosedLoop, paper_closed_loop
 from sfftac_jax.controllers import (
@@ -29,7 +29,7 @@ from sfftac_jax.controllers import (
 from sfftac_jax.controllers.registry import unregister_controller
 from sfftac_jax.disturbance import PaperDisturbance
 from sfftac_jax.gains import SFFTACGains
-from sfftac_jax.parameters import GainsError, POSITIVE
+from sfftac_jax.parameters import POSITIVE, GainsError
 from sfftac_jax.plant import paper_nominal_arm
 from sfftac_jax.reference import PaperReference
 from sfftac_jax.simulate import simulate

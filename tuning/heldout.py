@@ -26,7 +26,7 @@ from .sharding import map_states
 DIGITAL_LANES = 16
 """Held-out digital rollouts vmapped together per device (as montecarlo.DIGITAL_LANES)."""
 ARM_LANES = 8
-"""Held-out rollouts vmapped together per device for a robot other than the two-link arm."""
+"""Held-out rollouts vmapped together per device for a robot whose rollouts gain from it (Robot.vmapped_rollouts)."""
 HELDOUT_T1 = 10.0
 """Held-out horizon [s]: docs/metrics.md's, so that the steady-state error is the RMS over [8, 10] s."""
 
@@ -62,7 +62,7 @@ def robot_lanes(robot: str) -> int | None:
     """Held-out rollouts of `robot` vmapped together per device on the continuous loop."""
     # An n-joint arm's vector field is library code of many small ops: one state at a time costs 5x per
     # state what 8 vmapped states do (benchmarks/robots.py). The two-link arm keeps one at a time.
-    return None if get_robot(robot).is_paper_arm else ARM_LANES
+    return ARM_LANES if get_robot(robot).vmapped_rollouts else None
 
 
 def evaluate(

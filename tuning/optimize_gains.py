@@ -389,9 +389,9 @@ def check_inputs(args: argparse.Namespace):
         raise UsageError(f"--max-t-max: {cls.label} has no fixed-time certificate to keep")
     else:
         max_t_max, certificate = math.inf, NoCertificate()
-    if args.bound is not None and not robot.is_paper_arm:
+    if args.bound is not None and not robot.optimality_gap:
         raise UsageError("--bound: the optimality-gap bounds exist for the two-link arm only (docs/bound.md)")
-    default_bounds = [p for p in gap.DEFAULT_BOUND_FILES if p.is_file()] if robot.is_paper_arm else []
+    default_bounds = [p for p in gap.DEFAULT_BOUND_FILES if p.is_file()] if robot.optimality_gap else []
     paths = args.bound if args.bound is not None else default_bounds
     bounds = [gap.load_bound(p) for p in paths]
     reparam = Reparam(init, free, args.varpi2_floor, cls)
@@ -604,10 +604,7 @@ def write_outputs(
     cls = get_controller(args.controller)
     init, after = cls.params_from_dict(state["config"]["init"]), cls.params_from_dict(best["gains"])
     u_max = np.asarray(robot.closed_loop(args.controller, init).controller.u_max, np.float64)
-    if robot.is_paper_arm:
-        distribution = "q(0) uniform in [-pi, pi]^2, qd(0) uniform in [-1, 1]^2"
-    else:
-        distribution = f"q(0) uniform in each joint's range, qd(0) uniform in [-1, 1]^{n} (robot {robot.name})"
+    distribution = robot.state_distribution
     spread = PlantSpread(args.plant_spread, tuple(args.payload))
     certified = {"before": {}, "after": {}}  # the bounds of eq. (52)-(54), for a controller that has them
     if cls.certified:
