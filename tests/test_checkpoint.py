@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from sfftac_jax.closed_loop import paper_closed_loop
 from sfftac_jax.gains import SFFTACGains, gains_to_dict
 from tuning import checkpoint, gap, methods, optimize_gains
 from tuning.certificate import Certificate
@@ -239,7 +240,7 @@ def test_resume_through_the_file_equals_an_uninterrupted_run(tmp_path, stand_in,
     def run(theta, opt_state, steps):
         costs = []
         for _ in range(steps):
-            r = method.step(theta, opt_state, rp, BATCH, 1.0, w)
+            r = method.step(theta, opt_state, rp, BATCH, 1.0, w, paper_closed_loop("sfftac", rp.base))
             theta, opt_state = r.theta, r.opt_state
             costs.append(r.train_cost)
         return theta, opt_state, costs
@@ -263,7 +264,8 @@ def test_resume_through_the_file_equals_an_uninterrupted_run(tmp_path, stand_in,
 def test_cmaes_state_that_does_not_replay_is_refused(tmp_path, stand_in):
     pytest.importorskip("cma")
     method, rp = make("cmaes"), Reparam(SFFTACGains())
-    r = method.step(rp.start(), method.init(rp.start(), 0), rp, BATCH, 1.0, CostWeights())
+    loop = paper_closed_loop("sfftac", rp.base)
+    r = method.step(rp.start(), method.init(rp.start(), 0), rp, BATCH, 1.0, CostWeights(), loop)
     bad = dict(r.opt_state, solutions=r.opt_state["solutions"] + 1e-9)
     checkpoint.save(tmp_path, dict(full_state("cmaes"), opt_state=bad))
     with pytest.raises(checkpoint.CheckpointError, match="CMA-ES generation 1 does not replay"):
