@@ -120,11 +120,13 @@ class _ReverseStateGradient(NamedTuple):
     t1: float
     weights: object
     solver: SolverConfig
+    static: object = None  # the loop's static half (tuning.sharding.split_loop)
 
     def __call__(self, args, row):
         from tuning.objective import rollout_cost
 
-        theta, reparam, loop = args
+        theta, reparam, dynamic = args
+        loop = eqx.combine(dynamic, self.static)
         x0, plant = row
         (J, ok), grad = jax.value_and_grad(
             lambda th: rollout_cost(reparam.apply(th, loop), x0, plant, self.t1, self.weights, self.solver),
@@ -183,6 +185,7 @@ def tuner_programs(t1: float, x0s, checkpoints: int | None = None) -> dict:
             robust_mean,
         )
         from tuning.params import Reparam
+        from tuning.sharding import split_loop
     except ImportError:
         return {}
     from sfftac_jax.gains import SFFTACGains
@@ -195,8 +198,9 @@ def tuner_programs(t1: float, x0s, checkpoints: int | None = None) -> dict:
     theta = reparam.start()
     weights = CostWeights()
     reverse_solver = dataclasses.replace(TRAIN_SOLVER, adjoint=diffrax.RecursiveCheckpointAdjoint(checkpoints))
-    reverse_fn = _ReverseStateGradient(t1, weights, reverse_solver)
-    grad_args = (jnp.asarray(theta), reparam, as_traced(loop))
+    dynamic, static = split_loop(loop)
+    reverse_fn = _ReverseStateGradient(t1, weights, reverse_solver, static)
+    grad_args = (jnp.asarray(theta), reparam, dynamic)
 
     def forward_mode():
         g = batch_gradient(theta, reparam, batch, t1, weights, loop)
@@ -210,8 +214,8 @@ def tuner_programs(t1: float, x0s, checkpoints: int | None = None) -> dict:
     triples = (np.repeat(theta[None], len(x0s), axis=0), *batch)
     return {
         "tuner_forward": (lambda: (candidate_costs(theta[None], reparam, batch, t1, weights, loop)[0], None),
-                          CandidateCost(t1, weights), (reparam, as_traced(loop)), triples),
-        "tuner": (forward_mode, StateGradient(t1, weights), grad_args, batch),
+                          CandidateCost(t1, weights, static=static), (reparam, dynamic), triples),
+        "tuner": (forward_mode, StateGradient(t1, weights, static=static), grad_args, batch),
         "tuner_reverse": (reverse_mode, reverse_fn, grad_args, batch),
     }
 

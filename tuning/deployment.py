@@ -20,11 +20,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from sfftac_jax.digital import DigitalLoop
-from sfftac_jax.simulate import as_traced
 from sfftac_jax.uncertainty import PlantSpread, batch_of, box_size, scaled_plant
 
 from . import heldout
 from .objective import CostWeights, rollout_cost
+from .sharding import split_loop
 
 CONDITIONS = {
     "1khz_noise_1e-3": DigitalLoop(rate=1000, noise_q=1e-3, noise_qd=0.1),
@@ -113,7 +113,7 @@ def worst_plants(
     high = np.r_[np.full(m, 1.0 + s), hi]
     width = high - low
     fn = BoxCost(float(t1), weights)
-    g = as_traced(loop)
+    g = eqx.combine(*split_loop(loop))  # filter_jit traces the arrays (the parameters) and bakes in the rest
     order = np.argsort(-np.where(np.isfinite(costs), costs, np.inf), kind="stable")[:n_states]
     results = []
     for row in order:

@@ -9,6 +9,7 @@ shows, but not u(t)).
 import math
 from typing import NamedTuple
 
+import equinox as eqx
 import jax
 import numpy as np
 
@@ -18,10 +19,10 @@ from sfftac_jax.digital import DigitalLoop, digital_rollout_metrics, row_key
 from sfftac_jax.metrics import TOL
 from sfftac_jax.montecarlo import percentile_inf
 from sfftac_jax.robots import get_robot
-from sfftac_jax.simulate import ACCURATE, as_traced
+from sfftac_jax.simulate import ACCURATE
 
 from .objective import CostWeights, band_integrand, tail_mean
-from .sharding import map_states
+from .sharding import map_states, split_loop
 
 DIGITAL_LANES = 16
 """Held-out digital rollouts vmapped together per device (as montecarlo.DIGITAL_LANES)."""
@@ -39,10 +40,11 @@ class HeldOutRollout(NamedTuple):
     t1: float
     digital: DigitalLoop | None = None
     noise_seed: int = 0
+    static: object = None  # the loop's static half (sharding.split_loop)
 
-    def __call__(self, loop, row):
+    def __call__(self, dynamic, row):
         x0, plant, noise_id = row
-        loop = loop.with_plant(plant)
+        loop = eqx.combine(dynamic, self.static).with_plant(plant)
         if self.digital is None:
             return rollout_metrics(loop, x0, self.t1, solver=ACCURATE, tol=TOL)
         return digital_rollout_metrics(loop, x0, self.t1, self.digital, row_key(self.noise_seed, noise_id), TOL)
@@ -79,8 +81,9 @@ def evaluate(
     x0s, plants = batch
     ids = np.arange(len(x0s)) if noise_ids is None else noise_ids
     rows = (x0s, plants, np.asarray(ids, dtype=np.float64))
-    fn = HeldOutRollout(float(t1), digital, noise_seed)
-    return map_states(fn, as_traced(loop), rows, lanes=lanes)
+    dynamic, static = split_loop(loop)
+    fn = HeldOutRollout(float(t1), digital, noise_seed, static)
+    return map_states(fn, dynamic, rows, lanes=lanes)
 
 
 def row_costs(metrics: dict, weights: CostWeights, t1: float = HELDOUT_T1, u_max=None) -> np.ndarray:

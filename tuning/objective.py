@@ -33,6 +33,7 @@ import math
 from typing import NamedTuple
 
 import diffrax
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -42,10 +43,10 @@ from sfftac_jax.closed_loop import ClosedLoop
 from sfftac_jax.digital import DigitalLoop, row_key, simulate_digital
 from sfftac_jax.metrics import TOL, ise, tracking_error
 from sfftac_jax.plant import AbstractManipulator
-from sfftac_jax.simulate import SolverConfig, as_traced, save_grid, simulate
+from sfftac_jax.simulate import SolverConfig, save_grid, simulate
 
 from .params import Reparam
-from .sharding import map_states
+from .sharding import map_states, split_loop
 
 TRAIN_SOLVER = SolverConfig(
     solver=diffrax.Tsit5(), rtol=1e-9, atol=1e-9, dt=1e-4, max_steps=200_000, adjoint=diffrax.ForwardMode()
@@ -136,14 +137,16 @@ def rollout_cost(
 
 class StateGradient(NamedTuple):
     """J and dJ/dtheta of one (state, plant) row through the tuner's solve; hashable, so its compile is cached.
-    Its args are (theta, reparam, loop): the loop is data (a pytree), so one compile serves every iterate."""
+    Its args are (theta, reparam, the loop's traced half): the loop is data, so one compile serves every iterate."""
 
     t1: float
     weights: CostWeights
     solver: SolverConfig = TRAIN_SOLVER
+    static: object = None  # the loop's static half (sharding.split_loop)
 
     def __call__(self, args, row):
-        theta, reparam, loop = args
+        theta, reparam, dynamic = args
+        loop = eqx.combine(dynamic, self.static)
         x0, plant, *rest = row  # (x0, plant) or (x0, plant, noise id)
         noise_id = rest[0] if rest else 0
 
@@ -165,9 +168,11 @@ class CandidateCost(NamedTuple):
     t1: float
     weights: CostWeights
     solver: SolverConfig = TRAIN_SOLVER
+    static: object = None
 
     def __call__(self, args, row):
-        reparam, loop = args
+        reparam, dynamic = args
+        loop = eqx.combine(dynamic, self.static)
         theta, x0, plant, *rest = row
         noise_id = rest[0] if rest else 0
         J, ok = rollout_cost(reparam.apply(theta, loop), x0, plant, self.t1, self.weights, self.solver, noise_id)
@@ -209,7 +214,8 @@ def batch_gradient(theta, reparam: Reparam, batch: tuple, t1: float, weights: Co
     """Per-row forward-mode gradients over batch = (x0s (B, 2n), plants with leading axis B, noise ids (B,)),
     sharded over every device, robustly averaged (with the tail term of `weights`)."""
     save_grid(t1)
-    out = map_states(StateGradient(t1, weights), (jnp.asarray(theta), reparam, as_traced(loop)), batch)
+    dynamic, static = split_loop(loop)
+    out = map_states(StateGradient(t1, weights, static=static), (jnp.asarray(theta), reparam, dynamic), batch)
     return robust_mean(out["cost"], out["grad"], out["success"], weights.tail, weights.tail_level)
 
 
@@ -225,7 +231,8 @@ def candidate_costs(thetas, reparam: Reparam, batch: tuple, t1: float, weights: 
         return np.tile(np.asarray(a, np.float64), (k,) + (1,) * (np.ndim(a) - 1))
 
     rows = (np.repeat(thetas, b, axis=0), *jax.tree.map(tile, tuple(batch)))
-    out = map_states(CandidateCost(t1, weights), (reparam, as_traced(loop)), rows)
+    dynamic, static = split_loop(loop)
+    out = map_states(CandidateCost(t1, weights, static=static), (reparam, dynamic), rows)
     cost = np.where(out["success"], out["cost"], np.inf).reshape(k, b)
     total = np.mean(cost, axis=1)
     if weights.tail > 0:

@@ -15,11 +15,13 @@ import functools
 import math
 from collections.abc import Callable, Hashable
 
+import equinox as eqx
 import jax
 import numpy as np
 from jax.sharding import Mesh
 
 from sfftac_jax.montecarlo import shard_over_states
+from sfftac_jax.parameters import as_arrays
 
 AXIS = "states"
 
@@ -51,3 +53,12 @@ def map_states(fn: Callable[..., dict] | Hashable, args, rows, lanes: int | None
     block = jax.tree.map(lambda a: np.concatenate([a, np.repeat(a[-1:], padded - n, axis=0)]), rows)
     out = _compiled(type(fn), fn, n_dev, lanes)(args, block)
     return {k: np.asarray(v)[:n] for k, v in out.items()}
+
+
+def split_loop(loop) -> tuple:
+    """(dynamic, static) halves of a closed loop for `map_states`: the controller's parameters (as float64
+    arrays) and every other array leaf are traced (`args`); Python scalars (the closed-form arm, reference
+    and disturbance) stay static, in the hashable function object, so they are compiled in as constants,
+    exactly as when the loop was built inside the traced function. eqx.combine(dynamic, static) is the loop."""
+    loop = eqx.tree_at(lambda lp: lp.controller.params, loop, as_arrays(loop.controller.params))
+    return eqx.partition(loop, eqx.is_array)
