@@ -116,6 +116,46 @@ def positive_int(text: str) -> int:
     return x
 
 
+def nonnegative_float(text: str) -> float:
+    try:
+        x = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (x >= 0 and math.isfinite(x)):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
+    return x
+
+
+def tail_level(text: str) -> float:
+    """A fraction in (0, 1] (the tuner's --tail-level)."""
+    x = nonnegative_float(text)
+    if not 0.0 < x <= 1.0:
+        raise argparse.ArgumentTypeError(f"must lie in (0, 1], got {text}")
+    return x
+
+
+def nonnegative_int(text: str) -> int:
+    """An integer in [0, 1000] (the tuner's --adversary)."""
+    try:
+        x = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if not 0 <= x <= 1000:
+        raise argparse.ArgumentTypeError(f"must be an integer in [0, 1000], got {text}")
+    return x
+
+
+def t_max_bound(text: str) -> float:
+    """--max-t-max: a number > 0, or inf (no certificate)."""
+    try:
+        x = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number (or inf)") from None
+    if not x > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0 seconds (or inf to turn the certificate off), got {text}")
+    return x
+
+
 def plant_spread(text: str) -> float:
     """--plant-spread: a number in [0, 1)."""
     try:

@@ -16,7 +16,7 @@ import pytest
 
 from sfftac_jax.closed_loop import paper_closed_loop
 from sfftac_jax.gains import SFFTACGains, gains_to_dict
-from tuning import checkpoint, gap, methods, optimize_gains
+from tuning import checkpoint, evaluation, gap, heldout, methods, optimize_gains, report
 from tuning.certificate import Certificate
 from tuning.objective import BatchGradient, CostWeights
 from tuning.params import Reparam
@@ -61,7 +61,7 @@ def point(n_sets: int = 2) -> dict:
 def full_state(method_name: str = "adam", config: dict | None = None) -> dict:
     rp = Reparam(SFFTACGains())
     theta = rp.start()
-    row = dict.fromkeys(optimize_gains.HISTORY_COLUMNS, None)
+    row = dict.fromkeys(report.HISTORY_COLUMNS, None)
     return {
         "config": {"robot": "two-link", "seed": 0, "method": method_name} if config is None else config,
         "iteration": 1,
@@ -108,7 +108,7 @@ def test_round_trip_is_exact_and_data_only(tmp_path):
         assert {"theta", "opt_state/[1][0].mu", "opt_state/[1][0].count", "best/traces/2"} <= set(z.files)
     assert doc["format"] == checkpoint.FORMAT and doc["version"] == checkpoint.VERSION
     loaded = checkpoint.load(tmp_path, state["config"], make("adam"), state["theta"] - 0.1,
-                             optimize_gains.HISTORY_COLUMNS)
+                             report.HISTORY_COLUMNS)
     expect = dict(state, before=dict(state["before"]), best=dict(state["best"]))
     for p in (expect["before"], expect["best"]):  # np.float64 comes back as the float it is
         p["stats"] = {k: dict(v, steady_state_error=float(v["steady_state_error"])) for k, v in p["stats"].items()}
@@ -155,7 +155,7 @@ def test_a_damaged_checkpoint_is_refused_in_one_line(tmp_path, change, message):
     checkpoint.save(tmp_path, state)
     with pytest.raises(checkpoint.CheckpointError) as e:
         checkpoint.load(tmp_path, state["config"], make("adam"), Reparam(SFFTACGains()).start(),
-                        optimize_gains.HISTORY_COLUMNS)
+                        report.HISTORY_COLUMNS)
     assert message in str(e.value) and "\n" not in str(e.value)
 
 
@@ -343,13 +343,13 @@ def gaps_at(t1: float, init: SFFTACGains | None = None):
 
     from sfftac_jax.uncertainty import PlantSpread, sample_plants
 
-    x0s = optimize_gains.heldout.heldout_states(1000, 2)
+    x0s = heldout.heldout_states(1000, 2)
     plants = sample_plants(jax.random.PRNGKey(2000), 2, PlantSpread(0.2, (0.0, 0.5)))
-    evaluate = optimize_gains.Evaluator(x0s, plants, t1, CostWeights())
+    evaluate = evaluation.Evaluator(x0s, plants, t1, CostWeights())
     ise = {"ise": {"nominal": np.ones(2), "uncertain": np.ones(2)}}
     state = {"config": {"init": gains_to_dict(init or SFFTACGains())}, "before": ise, "best": ise}
     bounds = [gap.load_bound(p) for p in gap.DEFAULT_BOUND_FILES]
-    return optimize_gains.optimality_gaps(evaluate, bounds, state, ise)
+    return evaluation.optimality_gaps(evaluate, bounds, state, ise)
 
 
 def test_shipped_10s_bounds_give_no_gap_at_another_horizon():

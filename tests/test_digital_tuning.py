@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from sfftac_jax.digital import DigitalLoop
-from tuning import optimize_gains
+from tuning import deployment, optimize_gains
 from tuning.objective import robust_mean, tail_mean
 
 
@@ -36,7 +36,7 @@ DIGITAL = ["--iters", "1", "--batch", "1", "--horizon", "0.3", "--heldout", "2",
 def test_a_digital_run_reports_its_sets_the_deployment_and_the_worst_plant(tmp_path, monkeypatch):
     # The deployment conditions cut to the one the run trains on: its held-out rollouts are compiled already.
     train = DigitalLoop(rate=500, noise_q=1e-3, noise_qd=0.1)
-    monkeypatch.setattr(optimize_gains.deployment, "CONDITIONS", {"1khz_noise_1e-3": train})
+    monkeypatch.setattr(deployment, "CONDITIONS", {"1khz_noise_1e-3": train})
     out = tmp_path / "tuned"
     assert optimize_gains.main([*DIGITAL, "--out", str(out)]) == 0
     report = json.loads((out / "report.json").read_text())

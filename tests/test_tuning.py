@@ -25,9 +25,10 @@ from sfftac_jax.gains import ADMISSIBLE, SFFTACGains, check_admissible, load_gai
 from sfftac_jax.plant import paper_true_arm
 from sfftac_jax.simulate import SolverConfig
 from sfftac_jax.uncertainty import PLANT_FIELDS, PlantSpread, batch_of, plant_row, sample_plants
-from tuning import compare, optimize_gains
+from tuning import compare, figures, gap, heldout, optimize_gains
 from tuning.objective import CostWeights, batch_gradient, robust_mean, rollout_cost
 from tuning.params import ABOVE_ONE_THETA_MAX, THETA_MAX, TUNABLE, Reparam, parse_freeze
+from tuning.report import HISTORY_COLUMNS
 
 HORIZON = 1.0
 # Small enough for a quick test, long enough that these states' gradients explode without the
@@ -179,7 +180,7 @@ def bound_file(tmp_path_factory):
     """A bound.npz holding the quick run's held-out rows (2 states; nominal plant and held-out plants),
     with made-up ISE*, among unrelated rows and in another order: the tuner must find its rows by
     state and plant."""
-    x0s = optimize_gains.heldout.heldout_states(1000, 2)
+    x0s = heldout.heldout_states(1000, 2)
     sets = {"nominal": batch_of(paper_true_arm(), 2),
             "uncertain": sample_plants(jax.random.PRNGKey(2000), 2, PlantSpread(0.2, (0.0, 0.5))),
             "unrelated": sample_plants(jax.random.PRNGKey(9), 2, PlantSpread(0.2, (0.0, 0.5)))}
@@ -200,16 +201,16 @@ def quick_run(tmp_path_factory, bound_file):
     out = tmp_path_factory.mktemp("tuned")
     # The shipped 10 s bounds hold the same rows (held-out seeds 1000, 2000) but at another horizon than
     # --heldout-t1 2: they must be passed over (with a note) for the fixture's bound of the right horizon.
-    shipped = [arg for p in optimize_gains.gap.DEFAULT_BOUND_FILES for arg in ("--bound", str(p))]
+    shipped = [arg for p in gap.DEFAULT_BOUND_FILES for arg in ("--bound", str(p))]
     assert optimize_gains.main(QUICK + shipped + ["--bound", str(bound_file), "--out", str(out)]) == 0
     return out
 
 
 def test_quick_run_writes_every_output(quick_run):
     out = quick_run
-    for name in ("gains.json", "history.csv", "report.json", "checkpoint.npz", *optimize_gains.figures.FILENAMES):
+    for name in ("gains.json", "history.csv", "report.json", "checkpoint.npz", *figures.FILENAMES):
         assert (out / name).is_file(), name
-    for name in optimize_gains.figures.FILENAMES:
+    for name in figures.FILENAMES:
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     gains = load_gains(out / "gains.json")  # the loader `simulate --gains` uses
     check_admissible(gains)
@@ -270,7 +271,7 @@ def test_resume_continues_exactly(quick_run, tmp_path):
     fresh = tmp_path / "fresh"
     assert optimize_gains.main(args3 + ["--out", str(fresh)]) == 0
     a, b = compare.load_history(resumed), compare.load_history(fresh)
-    for col in optimize_gains.HISTORY_COLUMNS:
+    for col in HISTORY_COLUMNS:
         if col != "wall_s":
             np.testing.assert_array_equal(a[col], b[col], err_msg=col)
     assert strict_json(resumed / "gains.json") == strict_json(fresh / "gains.json")

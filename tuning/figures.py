@@ -22,7 +22,7 @@ def _finite_points(rows: list[dict], key: str) -> tuple[np.ndarray, np.ndarray]:
 
 
 def cost_curves(history: list[dict], before_cost: float, horizon: float, heldout_t1: float) -> Figure:
-    """history rows (see optimize_gains.HISTORY_COLUMNS); before_cost: held-out cost of --init's gains."""
+    """history rows (see tuning.report.HISTORY_COLUMNS); before_cost: held-out cost of --init's gains."""
     fig = Figure(figsize=(7, 4), layout="constrained")
     ax = fig.add_subplot()
     it, c = _finite_points(history, "train_cost")

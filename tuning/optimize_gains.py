@@ -14,6 +14,10 @@ DIR/gains.json always holds the best gains so far on that held-out cost, with th
 Writes in DIR (atomically, through sfftac_jax.io): gains.json, history.csv, report.json,
 tuning_cost.png, tuning_tracking.png, tuning_settling.png and checkpoint.npz. docs/tuning.md
 describes the cost, the gradient hazard and how it is handled, and every file.
+
+This module holds the command line (the parser, its checks, the configuration that --resume must
+match), the training batches, gains.json and the loop; the held-out evaluation and its targets are
+`tuning.evaluation`'s, history.csv, report.json, the figures and the summary `tuning.report`'s.
 """
 
 from sfftac_jax.devices import use_all_cpu_cores
@@ -29,7 +33,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from sfftac_jax.bounds import DEFAULT_ZETA, bounds_summary, gains_with_certificate, t_max  # noqa: E402
+from sfftac_jax.bounds import DEFAULT_ZETA, gains_with_certificate, t_max  # noqa: E402
 from sfftac_jax.cli import (  # noqa: E402
     UsageError,
     add_controller_argument,
@@ -37,73 +41,31 @@ from sfftac_jax.cli import (  # noqa: E402
     add_plant_arguments,
     add_robot_argument,
     digital_loop,
+    nonnegative_float,
+    nonnegative_int,
     positive_float,
     positive_int,
     resolve_robot,
     run_reporting_errors,
     seed_int,
+    t_max_bound,
+    tail_level,
     zeta_type,
 )
 from sfftac_jax.controllers import get_controller, load_params  # noqa: E402
-from sfftac_jax.gains import SFFTACGains  # noqa: E402
-from sfftac_jax.io import prepare_out_dir, save_figure, write_json, write_text  # noqa: E402
-from sfftac_jax.metrics import TOL  # noqa: E402
+from sfftac_jax.io import prepare_out_dir, write_json, write_text  # noqa: E402
 from sfftac_jax.parameters import to_dict  # noqa: E402
 from sfftac_jax.robots import get_robot  # noqa: E402
-from sfftac_jax.simulate import ACCURATE, SAVE_DT, save_grid  # noqa: E402
-from sfftac_jax.uncertainty import PlantSpread, batch_of, sample_plants  # noqa: E402
+from sfftac_jax.simulate import SAVE_DT, save_grid  # noqa: E402
+from sfftac_jax.uncertainty import PlantSpread, sample_plants  # noqa: E402
 
-from . import checkpoint, deployment, figures, gap, heldout  # noqa: E402
+from . import checkpoint, gap, heldout  # noqa: E402
 from .certificate import Certificate, NoCertificate  # noqa: E402
+from .evaluation import Evaluator, optimality_gaps, robustness_checks  # noqa: E402
 from .methods import METHODS, make_method  # noqa: E402
 from .objective import CostWeights  # noqa: E402
 from .params import VARPI2_FLOOR, Reparam, parse_freeze  # noqa: E402
-
-HISTORY_COLUMNS = (
-    "iteration",
-    "train_cost",
-    "heldout_cost",
-    "best_heldout_cost",
-    "grad_norm",
-    "n_dropped",
-    "rollouts",
-    "wall_s",
-    "t_max",
-)
-"""history.csv: one row per iteration (row 0 = the starting point). train_cost: the batch cost of
-the iterate the iteration started from; heldout_cost: of the iterate it ended with (empty when
-not evaluated); grad_norm: empty for CMA-ES; n_dropped: states whose gradient was dropped (adam)
-or candidates penalised (cmaes); rollouts: training rollouts used so far (held-out ones not
-counted); wall_s: seconds since the run started, compiles and held-out evaluations included;
-t_max: the certified bound T_max(zeta) of the iteration's iterate [s]."""
-
-
-def nonnegative_float(text: str) -> float:
-    try:
-        x = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not (x >= 0 and math.isfinite(x)):
-        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
-    return x
-
-
-def tail_level(text: str) -> float:
-    x = nonnegative_float(text)
-    if not 0.0 < x <= 1.0:
-        raise argparse.ArgumentTypeError(f"must lie in (0, 1], got {text}")
-    return x
-
-
-def nonnegative_int(text: str) -> int:
-    try:
-        x = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if not 0 <= x <= 1000:
-        raise argparse.ArgumentTypeError(f"must be an integer in [0, 1000], got {text}")
-    return x
-
+from .report import HISTORY_COLUMNS, history_csv, history_row, print_summary, write_outputs  # noqa: E402
 
 TRAIN_RATE = 1000
 TRAIN_NOISE = (1e-3, 0.1)
@@ -113,25 +75,6 @@ TRAIN_NOISE = (1e-3, 0.1)
 
 PLANT_KEY = 1
 """Training plants of iteration k use key fold_in(fold_in(PRNGKey(seed), k), PLANT_KEY)."""
-
-PAPER_T_MAX = t_max(SFFTACGains(), DEFAULT_ZETA)
-"""The paper gains' certified bound at zeta = 0.5, 17.57 s: the target the tuned gains must keep."""
-
-
-def paper_t_max(n: int) -> float:
-    """The paper gains' T_max at zeta = 0.5 for an n-joint arm (17.57 s for n = 2): the T_max target."""
-    return t_max(SFFTACGains(), DEFAULT_ZETA, n)
-
-
-def t_max_bound(text: str) -> float:
-    """--max-t-max: a number > 0, or inf (no certificate)."""
-    try:
-        x = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number (or inf)") from None
-    if not x > 0:
-        raise argparse.ArgumentTypeError(f"must be > 0 seconds (or inf to turn the certificate off), got {text}")
-    return x
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -253,116 +196,6 @@ def training_batch(seed: int, iteration: int, n: int, spread: PlantSpread, robot
     return x0s, plants, iteration * len(x0s) + np.arange(len(x0s), dtype=np.float64)
 
 
-def history_csv(rows: list[dict]) -> str:
-    """The rows as CSV; None is an empty field, floats keep 10 significant digits ('inf' if infinite)."""
-
-    def field(v):
-        if v is None:
-            return ""
-        if isinstance(v, float):
-            return f"{v:.10g}"
-        return str(v)
-
-    lines = [",".join(HISTORY_COLUMNS)] + [",".join(field(r[c]) for c in HISTORY_COLUMNS) for r in rows]
-    return "\n".join(lines) + "\n"
-
-
-class Evaluator:
-    """Held-out evaluation of a gains point with the ACCURATE solve: the held-out states (+ the paper
-    cases, for the tracking figure) on the nominal true plant, and, when the plant is uncertain, the
-    same held-out states on the held-out plants. The selection cost is the mean of the sets' costs."""
-
-    def __init__(self, x_heldout: np.ndarray, plants_heldout, t1: float, weights: CostWeights, robot: str = "two-link",
-                 noise_seed: int = 0, u_max=30.0, controller: str = "sfftac"):
-        x_nominal = heldout.with_paper_cases(x_heldout, robot)
-        true_arm = get_robot(robot).true_arm
-        self.sets = {"nominal": (x_nominal, batch_of(true_arm, len(x_nominal)))}
-        self.robot = robot
-        if plants_heldout is not None:
-            self.sets["uncertain"] = (x_heldout, plants_heldout)
-        # Training on the digital loop: its held-out sets too (same states and plants, noise of its own seed).
-        self.digital = {name: None for name in self.sets}
-        if weights.digital is not None:
-            self.sets["digital_nominal"] = (x_heldout, batch_of(true_arm, len(x_heldout)))
-            self.digital["digital_nominal"] = weights.digital
-            if plants_heldout is not None:
-                self.sets["digital_uncertain"] = (x_heldout, plants_heldout)
-                self.digital["digital_uncertain"] = weights.digital
-        self.n_heldout = len(x_heldout)
-        self.t1, self.weights, self.noise_seed, self.u_max = t1, weights, noise_seed, u_max
-        self.controller = controller
-        self.lanes = heldout.robot_lanes(robot)
-        self.t = save_grid(t1, SAVE_DT)
-
-    def loop(self, params, controller: str | None = None):
-        """The robot's loop under `controller` (default: the one tuned) with `params` (another controller's
-        parameters lend it only their u_max)."""
-        return get_robot(self.robot).closed_loop(controller or self.controller, params)
-
-    def heldout_rows(self, name: str) -> tuple:
-        """(x0s, plants) of a set without the paper cases (the rows of its statistics)."""
-        return jax.tree.map(lambda a: np.asarray(a)[: self.n_heldout], self.sets[name])
-
-    def __call__(self, params, controller: str | None = None) -> dict:
-        stats, settle, ise, traces = {}, {}, {}, None
-        loop = self.loop(params, controller)
-        for name, batch in self.sets.items():
-            metrics = heldout.evaluate(loop, batch, self.t1, self.digital[name], self.noise_seed, lanes=self.lanes)
-            if name == "nominal":
-                metrics, traces = heldout.split_paper_cases(metrics, self.robot)
-            stats[name] = heldout.statistics(metrics, self.weights, self.t1, self.u_max)
-            settle[name], ise[name] = metrics["settle_time"], metrics["ise"]
-        cost = float(np.mean([s["heldout_cost"] for s in stats.values()]))
-        return {"cost": cost, "stats": stats, "settle": settle, "ise": ise, "traces": traces}
-
-
-TARGET_ISE_RATIO = {"nominal": 0.82, "uncertain": 0.84}
-"""Mean held-out ISE of the tuned gains over that of the starting gains, at most (issue targets)."""
-TARGET_P95_UNCERTAIN = 4.5
-"""p95 settling time on held-out plants, at most [s]."""
-
-
-def targets(before: dict, after: dict, nsftsmc: dict, after_t_max: float | None, u_max, n: int = 2) -> dict:
-    """The targets on the held-out sets, each with its numbers and whether it is met. before, after,
-    nsftsmc: {set name: heldout.statistics}; ratios are against the starting (--init) gains; u_max a
-    scalar or per-joint limits; n the number of joints (the paper's T_max is that of n joints); after_t_max
-    None for a controller without a certificate (no T_max target)."""
-    paper = paper_t_max(n)
-    out = {}
-    if after_t_max is not None:
-        out["t_max_within_paper"] = {"t_max": after_t_max, "paper_t_max": paper, "met": bool(after_t_max <= paper)}
-    u_max = np.broadcast_to(np.asarray(u_max, np.float64), (n,))
-    for name, b in before.items():
-        if name not in TARGET_ISE_RATIO:  # the digital sets: their targets are the deployment section's
-            continue
-        a, ns = after[name], nsftsmc[name]
-        ratio = a["mean_ise"] / b["mean_ise"]
-        out[f"{name}_mean_ise_ratio"] = {"ratio": ratio, "at_most": TARGET_ISE_RATIO[name],
-                                         "met": bool(ratio <= TARGET_ISE_RATIO[name])}
-        out[f"{name}_steady_state_error_lower"] = {
-            "before": b["steady_state_error"], "after": a["steady_state_error"],
-            "met": bool(a["steady_state_error"] < b["steady_state_error"]),
-        }
-        peak = np.asarray(a["peak_abs_u"], np.float64)
-        limit = float(u_max[0]) if np.all(u_max == u_max[0]) else [float(x) for x in u_max]
-        out[f"{name}_peak_abs_u_within_u_max"] = {"peak_abs_u": float(peak.max()) if np.ndim(limit) == 0
-                                                  else [float(x) for x in peak], "u_max": limit,
-                                                  "met": bool(np.all(peak <= u_max))}
-        if name == "nominal":
-            out["nominal_settle_time_p95_no_worse_than_nsftsmc"] = {
-                "after": a["settle_time_p95"], "nsftsmc": ns["settle_time_p95"],
-                "met": bool(a["settle_time_p95"] <= ns["settle_time_p95"]),
-            }
-        else:
-            out[f"{name}_all_settled"] = {"n_not_settled": a["n_not_settled"], "n": a["n"],
-                                          "met": bool(a["n_not_settled"] == 0)}
-            out[f"{name}_settle_time_p95_at_most_4.5s"] = {
-                "after": a["settle_time_p95"], "at_most": TARGET_P95_UNCERTAIN,
-                "met": bool(a["settle_time_p95"] <= TARGET_P95_UNCERTAIN),
-            }
-    return out
-
-
 def check_inputs(args: argparse.Namespace):
     """Everything that can be wrong with the command line, before anything is written."""
     if args.rate is None and (args.noise_q, args.noise_qd) == TRAIN_NOISE:
@@ -463,8 +296,8 @@ def run(args: argparse.Namespace) -> int:
             "opt_state": method.init(theta, args.seed),
             "before": before,
             "best": best,
-            "history": [_row(0, None, start["cost"], best["cost"], None, None, 0, time.perf_counter() - t_start,
-                             certificate.t_max(reparam, theta))],
+            "history": [history_row(0, None, start["cost"], best["cost"], None, None, 0,
+                                    time.perf_counter() - t_start, certificate.t_max(reparam, theta))],
             "rollouts": 0,
             "wall_s": 0.0,
         }
@@ -488,8 +321,8 @@ def run(args: argparse.Namespace) -> int:
                     write_gains(out, best["gains"], args.zeta, robot.n, name)
             rollouts = state["rollouts"] + step.rollouts
             wall = wall0 + time.perf_counter() - t_start
-            row = _row(k, step.train_cost, held, best["cost"], step.grad_norm, step.n_dropped, rollouts, wall,
-                       certificate.t_max(reparam, step.theta))
+            row = history_row(k, step.train_cost, held, best["cost"], step.grad_norm, step.n_dropped, rollouts, wall,
+                              certificate.t_max(reparam, step.theta))
             # Commit the iteration in one assignment, so an interrupt leaves a consistent state.
             state = dict(
                 state, iteration=k, theta=step.theta, opt_state=step.opt_state, best=best,
@@ -519,7 +352,7 @@ def run(args: argparse.Namespace) -> int:
     wall = wall0 + time.perf_counter() - t_start
     write_outputs(out, args, robot, state, nsftsmc, gaps, evaluate.t, wall, gap_notes, checks)
     checkpoint.save(out, dict(state, wall_s=wall))
-    _print_summary(out, state, nsftsmc, gaps, args.zeta, robot.n, cls)
+    print_summary(out, state, nsftsmc, gaps, args.zeta, robot.n, cls)
     if checks:
         goals = checks["deployment"]["targets"]
         missed = [k for k, v in goals.items() if not v["met"]]
@@ -528,166 +361,8 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def robustness_checks(args, robot, state: dict, evaluate: Evaluator, spread: PlantSpread, say) -> dict:
-    """The report's deployment section (tuning.deployment.CONDITIONS on the held-out states, for the starting
-    gains, the tuned gains and NSFTSMC, with its targets) and the worst plants of the adversarial search."""
-    cls = get_controller(evaluate.controller)
-    init, after = cls.params_from_dict(state["config"]["init"]), cls.params_from_dict(state["best"]["gains"])
-    sets = {name: evaluate.heldout_rows(name) for name in ("nominal", "uncertain") if name in evaluate.sets}
-    t1, weights, seed = evaluate.t1, evaluate.weights, evaluate.noise_seed
-    say(f"deployment check: {', '.join(deployment.CONDITIONS)} on {len(sets)} held-out set(s) ...")
-    loops = {"before": evaluate.loop(init), "after": evaluate.loop(after), "nsftsmc": evaluate.loop(init, "nsftsmc")}
-    stats = {label: deployment.evaluate_conditions(loop, sets, t1, weights, seed, evaluate.u_max)
-             for label, loop in loops.items()}
-    out = {"deployment": {"conditions": {k: d.describe() for k, d in deployment.CONDITIONS.items()},
-                          "noise_seed": seed, **stats,
-                          "targets": deployment.deployment_targets(stats["before"], stats["after"])},
-           "worst_plants": None}
-    if args.adversary > 0 and "uncertain" in sets:
-        say(f"worst-plant search for the {args.adversary} hardest held-out states ...")
-        x0s, plants = sets["uncertain"]
-        m = heldout.evaluate(loops["after"], (x0s, plants), t1, weights.digital, seed, lanes=evaluate.lanes)
-        costs = heldout.row_costs(m, weights, t1, evaluate.u_max)
-        nominal = robot.true_arm
-        cases = deployment.worst_plants(loops["after"], x0s, costs, nominal, spread, t1,
-                                        weights._replace(noise_seed=seed), n_states=args.adversary)
-        for case in cases:
-            for label in ("after", "before"):
-                case[label] = deployment.settle_on(loops[label], case, nominal, t1, weights.digital, seed,
-                                                   evaluate.lanes)
-        out["worst_plants"] = {"loop": "continuous" if weights.digital is None else weights.digital.describe(),
-                               "box": spread.describe(nominal), "cases": cases}
-    return out
-
-
-def _row(k, train, held, best, grad_norm, n_dropped, rollouts, wall, t_max_now) -> dict:
-    values = (k, train, held, best, grad_norm, n_dropped, rollouts, wall, t_max_now)
-    return dict(zip(HISTORY_COLUMNS, values, strict=True))
-
-
 def _with_wall(state: dict, t_start: float) -> dict:
     return dict(state, wall_s=state["wall_s"] + time.perf_counter() - t_start)
-
-
-def optimality_gaps(evaluate: Evaluator, bounds: list[dict], state: dict, nsftsmc: dict) -> tuple[dict, list]:
-    """({set: tuning.gap.optimality_gap, or None if no usable bound holds its rows} for before, after and
-    NSFTSMC, [notes]): a bound that holds a set's rows is used only if its settings are those of the
-    held-out rollouts (horizon, torque limit, disturbance); each note says why one was not."""
-    u_max = float(get_controller(evaluate.controller).params_from_dict(state["config"]["init"]).u_max)
-    gaps, notes = {}, []
-    for name in evaluate.sets:
-        x0s, plants = evaluate.heldout_rows(name)
-        ise = {"before": state["before"]["ise"][name], "after": state["best"]["ise"][name],
-               "nsftsmc": nsftsmc["ise"][name]}
-        gaps[name], why = None, []
-        for b in bounds:
-            idx = gap.matching_rows(b, x0s, plants)
-            if idx is None:
-                continue
-            mismatch = gap.settings_mismatch(b, evaluate.t1, u_max)
-            if mismatch is None:
-                gaps[name] = gap.optimality_gap(x0s, ise, b, idx)
-                break
-            why.append(mismatch)
-        if gaps[name] is None and why:
-            notes.append(f"no optimality gap on the {name} held-out set: {'; '.join(why)}")
-    return gaps, notes
-
-
-def write_outputs(
-    out: Path, args, robot, state: dict, nsftsmc: dict, gaps: dict, t: np.ndarray, wall: float, gap_notes=(),
-    checks: dict | None = None,
-) -> None:
-    """report.json and the figures (gains.json and history.csv are kept current by the loop)."""
-    before, best = state["before"], state["best"]
-    n = robot.n
-    cls = get_controller(args.controller)
-    init, after = cls.params_from_dict(state["config"]["init"]), cls.params_from_dict(best["gains"])
-    u_max = np.asarray(robot.closed_loop(args.controller, init).controller.u_max, np.float64)
-    distribution = robot.state_distribution
-    spread = PlantSpread(args.plant_spread, tuple(args.payload))
-    certified = {"before": {}, "after": {}}  # the bounds of eq. (52)-(54), for a controller that has them
-    if cls.certified:
-        certified = {"before": {"bounds": bounds_summary(init, args.zeta, n)},
-                     "after": {"bounds": bounds_summary(after, args.zeta, n)}}
-    report = {
-        "robot": robot.describe(),
-        "method": args.method,
-        "iterations": state["iteration"],
-        "rollouts": state["rollouts"],
-        "wall_s": wall,
-        "config": state["config"],
-        "heldout": {
-            "n": args.heldout,
-            "seed": args.heldout_seed,
-            "t1": args.heldout_t1,
-            "tol": TOL,
-            "solver": f"ACCURATE ({type(ACCURATE.solver).__name__}, rtol {ACCURATE.rtol:g}, atol {ACCURATE.atol:g})",
-            "distribution": distribution,
-            "sets": list(before["stats"]),
-            "plants": (None if spread.is_nominal
-                       else {**spread.describe(robot.true_arm), "seed": args.heldout_plant_seed}),
-        },
-        "certificate": ({"max_t_max": state["config"]["max_t_max"], "zeta": args.zeta, "n_joints": n,
-                         "paper_t_max": paper_t_max(n)} if cls.certified
-                        else f"none: {cls.label} has no fixed-time certificate"),
-        "before": {"gains": dict(state["config"]["init"]), **certified["before"],
-                   "heldout_cost": before["cost"], **before["stats"]},
-        "after": {"gains": best["gains"], "best_iteration": best["iteration"],
-                  **certified["after"], "heldout_cost": best["cost"], **best["stats"]},
-        "nsftsmc": {"parameters": "the paper's (eq. 58-59), same u_max", **nsftsmc["stats"]},
-        # The T_max target is the paper's bound at zeta = 0.5, whatever --zeta the certificate used.
-        "targets": targets(before["stats"], best["stats"], nsftsmc["stats"],
-                           t_max(after, DEFAULT_ZETA, n) if cls.certified else None, u_max, n),
-        "optimality_gap": gaps,
-        "optimality_gap_notes": list(gap_notes),  # why a bound file that holds a set's rows was not used
-        **(checks or {}),
-    }
-    write_json(out / "report.json", report)
-    history = state["history"]
-    fig = figures.cost_curves(history, before["cost"], args.horizon, args.heldout_t1)
-    save_figure(fig, out / figures.FILENAMES[0])
-    traces = {"before": before["traces"], "after": best["traces"], "nsftsmc": nsftsmc["traces"]}
-    save_figure(figures.tracking(t, traces, TOL), out / figures.FILENAMES[1])
-    panels = {
-        name: {"before": before["settle"][name], "after": best["settle"][name], "nsftsmc": nsftsmc["settle"][name]}
-        for name in before["settle"]
-    }
-    save_figure(figures.settling(panels, args.heldout_t1, TOL), out / figures.FILENAMES[2])
-    found = {name: g for name, g in gaps.items() if g is not None}
-    if found:
-        save_figure(gap.figure(found), out / gap.FIGURE)
-
-
-SET_LABELS = {"nominal": "nominal plant", "uncertain": "held-out plants",
-              "digital_nominal": "digital loop, nominal plant", "digital_uncertain": "digital loop, held-out plants"}
-
-
-def _print_summary(out: Path, state: dict, nsftsmc: dict, gaps: dict, zeta: float, n: int = 2, cls=None) -> None:
-    cls = get_controller("sfftac") if cls is None else cls
-    it = state["best"]["iteration"]
-    where = f"iteration {it}" if it is not None else "the --init gains (no iterate beat them)"
-    print(f"{cls.label}: best held-out cost {state['best']['cost']:.4g}: {where}")
-    if cls.certified:
-        t_before = t_max(cls.params_from_dict(state["config"]["init"]), zeta, n)
-        t_after = t_max(cls.params_from_dict(state["best"]["gains"]), zeta, n)
-        print(f"certified T_max (zeta = {zeta:g}, n = {n}) {t_before:.4g} -> {t_after:.4g} s "
-              f"(paper gains {paper_t_max(n):.4g} s at zeta = 0.5)")
-    for name in state["before"]["stats"]:
-        b, a, n = state["before"]["stats"][name], state["best"]["stats"][name], nsftsmc["stats"][name]
-        label = SET_LABELS.get(name, name)
-        print(f"{label}: mean ISE {b['mean_ise']:.4g} -> {a['mean_ise']:.4g} (x{a['mean_ise'] / b['mean_ise']:.3f}); "
-              f"settling p95 {b['settle_time_p95']:.3g} -> {a['settle_time_p95']:.3g} s (NSFTSMC "
-              f"{n['settle_time_p95']:.3g} s); steady-state error {b['steady_state_error']:.3g} -> "
-              f"{a['steady_state_error']:.3g} rad; not settled {b['n_not_settled']} -> {a['n_not_settled']} "
-              f"of {a['n']}")  # fmt: skip
-        g = gaps.get(name)
-        if g is not None:
-            r = g["mean_ratio"]
-            print(f"  optimality gap, mean ISE / ISE* over {g['n_bound_converged']} states: paper gains "
-                  f"{r['before']:.3f}, tuned {r['after']:.3f}, NSFTSMC {r['nsftsmc']:.3f}")  # fmt: skip
-    names = [*figures.FILENAMES, *([gap.FIGURE] if any(g is not None for g in gaps.values()) else [])]
-    print(f"wrote {out}: gains.json, history.csv, report.json, {', '.join(names)}")
 
 
 def main(argv: list[str] | None = None) -> int:
