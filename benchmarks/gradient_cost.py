@@ -120,7 +120,7 @@ class _ReverseStateGradient(NamedTuple):
     t1: float
     weights: object
     solver: SolverConfig
-    static: object = None  # the loop's static half (tuning.sharding.split_loop)
+    static: object = None  # the loop's static half (sfftac_jax.montecarlo.split_loop)
 
     def __call__(self, args, row):
         from tuning.objective import rollout_cost
@@ -146,7 +146,7 @@ def _mapped_cached(kind: type, fn):
 
 
 def map_states_per_device(fn, args, rows) -> dict:
-    """Like tuning.sharding.map_states (one state at a time on each device), but with one jitted call per
+    """Like sfftac_jax.montecarlo.map_states (one state at a time on each device), but with one jitted call per
     device, each from its own thread, instead of shard_map: diffrax's reverse mode (equinox's
     closure_convert in the checkpointed loop) fails inside shard_map with check_vma=False. Threads, because
     calls dispatched from one thread ran one after the other on the CPU devices (measured: 13.7x forward
@@ -185,10 +185,10 @@ def tuner_programs(t1: float, x0s, checkpoints: int | None = None) -> dict:
             robust_mean,
         )
         from tuning.params import Reparam
-        from tuning.sharding import split_loop
     except ImportError:
         return {}
     from sfftac_jax.gains import SFFTACGains
+    from sfftac_jax.montecarlo import split_loop
     from sfftac_jax.plant import paper_true_arm
     from sfftac_jax.uncertainty import batch_of
 

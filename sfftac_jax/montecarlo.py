@@ -17,13 +17,20 @@ that waste on each device:
   at a time; on a CPU one at a time. The reference the queue is tested against.
 
 See docs/montecarlo.md for the measurements.
+
+`map_states` is the same engine for any hashable per-row function (the tuner's costs, gradients and held-out
+metrics): the rows sharded over every device by `shard_over_states`, `lax.map` on each, the compiled program
+cached across calls; `split_loop` splits a closed loop into the traced and static halves it takes.
 """
 
+import functools
 import math
 import os
 import time
+from collections.abc import Callable, Hashable
 from dataclasses import dataclass
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -36,6 +43,7 @@ from .batch import rollout_metrics
 from .closed_loop import ClosedLoop
 from .digital import DigitalLoop, digital_rollout_metrics, row_key
 from .metrics import TOL
+from .parameters import as_arrays
 from .plant import AbstractManipulator
 from .queue import queue_metrics
 from .simulate import ACCURATE, SAVE_DT, SolverConfig, as_traced, save_grid
@@ -164,7 +172,7 @@ def _replicated(tree, mesh: Mesh):
 
 def shard_over_states(per_device, mesh: Mesh):
     """jit(shard_map) of per_device(args, block): args replicated, the leading axis of the block and of
-    every output split over the mesh's single axis (the tuner shares this with the Monte-Carlo)."""
+    every output split over the mesh's single axis (the engine of both run_rollouts and map_states)."""
     (axis,) = mesh.axis_names
     return jax.jit(
         jax.shard_map(
@@ -334,6 +342,57 @@ def run_rollouts(
         lanes=lanes,
         n_padded=n_chunks * chunk - n,
     )
+
+
+# ---- any per-row function over rows sharded over every device (the tuner's engine) -----------------
+#
+# Like run_rollouts with engine "map" (shard_over_states over a 1-D mesh, `lax.map` on each device, so no
+# lockstep between rollouts on a CPU), but for any per-row function (forward-mode gradients included, which
+# the work queue does not serve) and with the compiled function cached: the tuner calls the same computation
+# every iteration with new gains, and run_rollouts compiles afresh on every call (4-6 s each, measured).
+#
+# Each row is integrated on its own (no vmap across rows unless `lanes` asks for it), so a row's result does
+# not depend on the other rows of its batch or on the padding (a vmapped solve differs from a lone one by
+# round-off, 4e-4 in a gradient on a measured batch), and a resumed tuner run repeats a fresh one exactly.
+
+
+@functools.cache
+def _compiled_map(kind: type, fn: Callable, n_dev: int, lanes: int | None):
+    """map_states' program for `fn` on the first n_dev devices (one per distinct fn, device count and lanes).
+    `kind` is in the key because equal NamedTuples of different classes compare equal."""
+    mesh = rollout_mesh(jax.devices()[:n_dev])
+
+    def per_device(args, rows):
+        return jax.lax.map(lambda row: fn(args, row), rows, batch_size=lanes)
+
+    return shard_over_states(per_device, mesh)
+
+
+def map_states(fn: Callable[..., dict] | Hashable, args, rows, lanes: int | None = None) -> dict[str, np.ndarray]:
+    """{key: (B, ...)} = fn(args, row) for every row of `rows`, sharded over every device, as host NumPy arrays.
+
+    rows: an array (B, d) or a pytree of arrays that share the leading axis B (e.g. (x0s, plants)).
+    fn must be hashable by value (a NamedTuple with __call__), so that equal configurations share
+    one compile; args is a pytree of arrays, replicated on every device. The batch is padded to
+    a multiple of the device count by repeating its last row. lanes: rows vmapped together on
+    a device (None: one at a time, the right choice for rollouts of very different lengths).
+    """
+    rows = jax.tree.map(lambda a: np.asarray(a, dtype=np.float64), rows)
+    n = jax.tree.leaves(rows)[0].shape[0]
+    n_dev = min(len(jax.devices()), n)
+    padded = n_dev * math.ceil(n / n_dev)
+    block = jax.tree.map(lambda a: np.concatenate([a, np.repeat(a[-1:], padded - n, axis=0)]), rows)
+    out = _compiled_map(type(fn), fn, n_dev, lanes)(args, block)
+    return {k: np.asarray(v)[:n] for k, v in out.items()}
+
+
+def split_loop(loop: ClosedLoop) -> tuple:
+    """(dynamic, static) halves of a closed loop for `map_states`: the controller's parameters (as float64
+    arrays) and every other array leaf are traced (`args`); Python scalars (the closed-form arm, reference
+    and disturbance) stay static, in the hashable function object, so they are compiled in as constants,
+    exactly as when the loop was built inside the traced function. eqx.combine(dynamic, static) is the loop."""
+    loop = eqx.tree_at(lambda lp: lp.controller.params, loop, as_arrays(loop.controller.params))
+    return eqx.partition(loop, eqx.is_array)
 
 
 # ---- statistics over a batch (NumPy, on the host) -------------------------------------------------

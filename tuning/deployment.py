@@ -20,11 +20,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from sfftac_jax.digital import DigitalLoop
+from sfftac_jax.montecarlo import split_loop
 from sfftac_jax.uncertainty import PlantSpread, batch_of, box_size, scaled_plant
 
 from . import heldout
 from .objective import CostWeights, rollout_cost
-from .sharding import split_loop
 
 CONDITIONS = {
     "1khz_noise_1e-3": DigitalLoop(rate=1000, noise_q=1e-3, noise_qd=0.1),

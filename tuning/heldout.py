@@ -17,12 +17,11 @@ from sfftac_jax.batch import rollout_metrics
 from sfftac_jax.closed_loop import ClosedLoop
 from sfftac_jax.digital import DigitalLoop, digital_rollout_metrics, row_key
 from sfftac_jax.metrics import TOL
-from sfftac_jax.montecarlo import percentile_inf
+from sfftac_jax.montecarlo import map_states, percentile_inf, split_loop
 from sfftac_jax.robots import get_robot
 from sfftac_jax.simulate import ACCURATE
 
 from .objective import CostWeights, band_integrand, tail_mean
-from .sharding import map_states, split_loop
 
 DIGITAL_LANES = 16
 """Held-out digital rollouts vmapped together per device (as montecarlo.DIGITAL_LANES)."""
@@ -40,7 +39,7 @@ class HeldOutRollout(NamedTuple):
     t1: float
     digital: DigitalLoop | None = None
     noise_seed: int = 0
-    static: object = None  # the loop's static half (sharding.split_loop)
+    static: object = None  # the loop's static half (sfftac_jax.montecarlo.split_loop)
 
     def __call__(self, dynamic, row):
         x0, plant, noise_id = row

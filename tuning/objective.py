@@ -42,11 +42,11 @@ from jaxtyping import Array, Float
 from sfftac_jax.closed_loop import ClosedLoop
 from sfftac_jax.digital import DigitalLoop, row_key, simulate_digital
 from sfftac_jax.metrics import TOL, ise, tracking_error
+from sfftac_jax.montecarlo import map_states, split_loop
 from sfftac_jax.plant import AbstractManipulator
 from sfftac_jax.simulate import SolverConfig, save_grid, simulate
 
 from .params import Reparam
-from .sharding import map_states, split_loop
 
 TRAIN_SOLVER = SolverConfig(
     solver=diffrax.Tsit5(), rtol=1e-9, atol=1e-9, dt=1e-4, max_steps=200_000, adjoint=diffrax.ForwardMode()
@@ -142,7 +142,7 @@ class StateGradient(NamedTuple):
     t1: float
     weights: CostWeights
     solver: SolverConfig = TRAIN_SOLVER
-    static: object = None  # the loop's static half (sharding.split_loop)
+    static: object = None  # the loop's static half (sfftac_jax.montecarlo.split_loop)
 
     def __call__(self, args, row):
         theta, reparam, dynamic = args
