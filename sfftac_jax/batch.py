@@ -1,18 +1,15 @@
-"""Per-rollout metrics over a batch of initial states, in one jit-compiled, vmapped call.
+"""Per-rollout metrics: one rollout reduced to its metrics inside the traced function.
 
-This is the kernel shared by `montecarlo` (which adds sharding and chunking) and the tuner's
-evaluation. Each rollout is reduced to its metrics inside the compiled function, so a batch
-never materialises N full trajectories on the host.
+This is the kernel shared by `montecarlo` (which maps it over sharded, chunked batches), the digital
+loop (`trajectory_metrics`) and the tuner's held-out evaluation. Each rollout is reduced to its metrics
+inside the compiled function, so a batch never materialises N full trajectories on the host.
 """
 
-import equinox as eqx
-import jax
-import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from .closed_loop import ClosedLoop
 from .metrics import TOL, ise, peak_abs, settling_time, steady_state_error, tracking_error
-from .simulate import ACCURATE, SAVE_DT, SolverConfig, as_traced, simulate
+from .simulate import ACCURATE, SAVE_DT, SolverConfig, simulate
 
 
 def rollout_metrics(
@@ -43,21 +40,3 @@ def trajectory_metrics(traj, tol: float = TOL) -> dict[str, Array]:
         "success": traj.success,
         "t_reached": traj.t_reached,
     }
-
-
-@eqx.filter_jit
-def _batch(loop, x0s, t1, solver, tol, save_dt):
-    return jax.vmap(lambda x0: rollout_metrics(loop, x0, t1, solver=solver, tol=tol, save_dt=save_dt))(x0s)
-
-
-def batch_metrics(
-    loop: ClosedLoop,
-    x0s: Float[Array, "B 2n"],
-    t1: float = 10.0,
-    *,
-    solver: SolverConfig = ACCURATE,
-    tol: float = TOL,
-    save_dt: float = SAVE_DT,
-) -> dict[str, Array]:
-    """`rollout_metrics` for every row of x0s, each output with a leading batch axis B."""
-    return _batch(as_traced(loop), jnp.asarray(x0s, dtype=jnp.float64), t1, solver, tol, save_dt)
