@@ -14,8 +14,9 @@ made of short ones. Measured on 2 CPU cores, 1024 states: 2x the rollouts per se
 Every lane runs diffrax's own solver step and step-size controller, as `diffrax.diffeqsolve` does
 (the same step sequence up to round-off), and saves on the same grid through the solver's dense
 interpolation; the metrics are those of `batch.rollout_metrics` (tests/test_montecarlo.py compares
-them). diffrax's loop itself is not reused, so two of its details are re-implemented here: a next
-step that ends within 100 ULP of t1 is stretched to t1, and a NaN error estimate rejects the step.
+them). diffrax's loop itself is not reused (it has no public one-step API), so two of its details are
+mirrored here, in `_clip_floor`, `_clip_to_end` and `_nan_to_inf`: a next step that ends within 100 ULP
+of t1 is stretched to t1, and a NaN error estimate rejects the step.
 Forward only: the loop is a `lax.while_loop`, which reverse-mode autodiff does not go through.
 """
 
@@ -41,6 +42,37 @@ def _where(pred, a, b):
     return jax.tree.map(select, a, b)
 
 
+# diffrax offers no public API that drives its integration loop one step at a time: `diffeqsolve` runs the
+# whole loop, and the loop's bookkeeping lives in the private diffrax/_integrate.py (`loop` and its helper
+# `_clip_to_end`, diffrax 0.7.2), which the project does not import (private names change between releases;
+# tests/test_code_shape.py). The queue steps each lane through the public `solver.step` and
+# `stepsize_controller.adapt_step_size`, so it supplies that bookkeeping itself in the three small functions
+# below. They mirror diffrax's behaviour line for line, so that a lane takes the steps diffeqsolve would
+# (tests/test_montecarlo.py compares the two); update them with diffrax if its loop changes.
+
+
+def _clip_floor(t_end):
+    """t1 - 100 ULP, the threshold above which a step's end is rounded to t1 (as diffrax's `loop`, with
+    jnp.nextafter for equinox.internal.prevbefore, which differs only at 0; t1 > 0 here)."""
+    floor = t_end
+    for _ in range(100):
+        floor = jnp.nextafter(floor, -jnp.inf)
+    return floor
+
+
+def _clip_to_end(tprev, tnext, t_end, floor, keep):
+    """diffrax's `_clip_to_end`: a next step ending past `floor` ends at t1 (accepted step) or halfway to it
+    (rejected step), so that the dense output never gets a too-small interval just before t1."""
+    clip = tnext > floor
+    return jnp.where(clip, jnp.where(keep, t_end, tprev + 0.5 * (t_end - tprev)), tnext)
+
+
+def _nan_to_inf(y_err):
+    """As diffrax's loop: a NaN error estimate (e.g. a NaN vector field after a too-large step) is infinite,
+    so that the step-size controller rejects the step and shrinks it instead of propagating the NaN."""
+    return jnp.where(jnp.isnan(y_err), jnp.inf, y_err)
+
+
 def queue_metrics(
     loop: ClosedLoop,
     rows: tuple[Float[Array, "M 2n"], AbstractManipulator],
@@ -63,9 +95,7 @@ def queue_metrics(
     solver = solver_cfg.solver
     controller = solver_cfg.stepsize_controller()
     error_order = solver.error_order(terms)
-    t_clip_floor = t_end
-    for _ in range(100):  # as diffeqsolve: a tnext within 100 ULP of t1 is stretched to t1 (t1 > 0 here)
-        t_clip_floor = jnp.nextafter(t_clip_floor, -jnp.inf)
+    t_clip_floor = _clip_floor(t_end)  # as diffeqsolve: a tnext within 100 ULP of t1 is stretched to t1
     n = x0s.shape[1] // 2
     dt0 = solver_cfg.dt
 
@@ -89,15 +119,14 @@ def queue_metrics(
         y1, y_err, dense, sstate1, sres = solver.step(
             terms, lane["tprev"], lane["tnext"], lane["y"], args, lane["sstate"], lane["made_jump"]
         )
-        y_err = jnp.where(jnp.isnan(y_err), jnp.inf, y_err)
+        y_err = _nan_to_inf(y_err)
         keep, tprev, tnext, made_jump, cstate, cres = controller.adapt_step_size(
             lane["tprev"], lane["tnext"], lane["y"], y1, args, y_err, error_order, lane["cstate"]
         )
         # ConstantStepSize returns Python bools (keep always True): as arrays, so that ~keep is a logical not.
         keep, made_jump = jnp.asarray(keep, bool), jnp.asarray(made_jump, bool)
         tprev = jnp.minimum(tprev, t_end)
-        clip = tnext > t_clip_floor
-        tnext = jnp.where(clip, jnp.where(keep, t_end, tprev + 0.5 * (t_end - tprev)), tnext)
+        tnext = _clip_to_end(tprev, tnext, t_end, t_clip_floor, keep)
         ok = lane["ok"] & (~keep | (sres == diffrax.RESULTS.successful)) & (cres == diffrax.RESULTS.successful)
         ok = ok & (lane["n_steps"] + 1 < solver_cfg.max_steps)  # diffrax's max_steps counts rejected steps too
         interp = solver.interpolation_cls(t0=lane["tprev"], t1=lane["tnext"], **dense)
