@@ -121,7 +121,8 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m benchmarks.robots", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter,
                                 epilog=__doc__.split("\n\n", 2)[2])
-    p.add_argument("--robots", default="two-link,puma560", help="comma-separated robot names")
+    p.add_argument("--robots", default="two-link,puma560",
+                   help="comma-separated robot names or URDF paths, as --robot takes them (default two-link,puma560)")
     p.add_argument("--batch", type=int_list, default=[8, 32, 128, 512], help="vmapped batch sizes")
     p.add_argument("--rollouts", type=int, default=16, help="10 s rollouts per robot and controller (0: none)")
     add_common_args(p, "robots")

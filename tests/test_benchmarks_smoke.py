@@ -225,8 +225,27 @@ def test_gradient_cost_cvodes_mode(tmp_path):
     assert rows["cvodes"]["x_cvodes"] == 1.0 and rows["forward_mode"]["x_cvodes"] > 0
 
 
+TWO_JOINT_URDF = """<?xml version="1.0"?>
+<robot name="two_joint">
+  <link name="base"/>
+  <joint name="j1" type="revolute"><parent link="base"/><child link="link1"/><origin xyz="0 0 0" rpy="0 0 0"/>
+    <axis xyz="0 0 1"/><limit lower="-3" upper="3" effort="30" velocity="10"/></joint>
+  <link name="link1"><inertial><origin xyz="0.5 0 0" rpy="0 0 0"/><mass value="1.0"/>
+    <inertia ixx="0.01" ixy="0" ixz="0" iyy="0.01" iyz="0" izz="0.01"/></inertial></link>
+  <joint name="j2" type="revolute"><parent link="link1"/><child link="link2"/><origin xyz="1 0 0" rpy="0 0 0"/>
+    <axis xyz="0 1 0"/><limit lower="-3" upper="3" effort="30" velocity="10"/></joint>
+  <link name="link2"><inertial><origin xyz="0.5 0 0" rpy="0 0 0"/><mass value="1.0"/>
+    <inertia ixx="0.01" ixy="0" ixz="0" iyy="0.01" iyz="0" izz="0.01"/></inertial></link>
+</robot>
+"""
+
+
 def test_robots_benchmark(tmp_path):
-    rc, data = run(robots, tmp_path, "--robots", "puma560", "--batch", "2", "--rollouts", 0, "--repeats", 1)
+    # A two-joint arm from a URDF takes every path PUMA 560 does (URDFArm, the adam.jax baseline rows) at a
+    # fraction of PUMA's compile time (173 s to ~20 s); PUMA's own dynamics are tested in test_robots.py.
+    urdf = tmp_path / "two_joint.urdf"
+    urdf.write_text(TWO_JOINT_URDF)
+    rc, data = run(robots, tmp_path, "--robots", urdf, "--batch", "2", "--rollouts", 0, "--repeats", 1)
     assert rc == 0
     parts = {r["part"] for r in data["results"]["vector_field"]}
     assert parts == {"vector field, sfftac", "vector field, nsftsmc", "vector field, sfftac, adam.jax",
