@@ -113,10 +113,14 @@ def test_forward_mode_gradient_against_finite_differences():
         gains = SFFTACGains(k1=k1, varpi2=0.05)
         return simulate(paper_closed_loop("sfftac", gains), x0, 0.3, solver=cfg).q[-1]
 
+    # One compile serves both sides: the program's primal output, q(t1) of the plain solve (the tangents do not
+    # steer the step-size control), is what the central difference takes at k1 +- h.
+    jac_and_value = jax.jit(jax.jacfwd(lambda k1: (q_end(k1),) * 2, has_aux=True))
     k1 = float(loop.controller.gains.k1)
-    grad = np.asarray(jax.jacfwd(q_end)(jnp.asarray(k1)))
+    grad = np.asarray(jac_and_value(jnp.asarray(k1))[0])
     h = 1e-4
-    fd = (np.asarray(q_end(jnp.asarray(k1 + h))) - np.asarray(q_end(jnp.asarray(k1 - h)))) / (2 * h)
+    q_plus, q_minus = (np.asarray(jac_and_value(jnp.asarray(k1 + s * h))[1]) for s in (1, -1))
+    fd = (q_plus - q_minus) / (2 * h)
     # The finite difference re-runs the step-size control (noise ~ rtol / h), the forward mode differentiates
     # the steps taken: they agree to ~1e-3 (measured 6.7e-4 over 0.5 s).
     np.testing.assert_allclose(grad, fd, rtol=2e-3, atol=1e-8)
