@@ -49,16 +49,18 @@ def test_bound_refuses_u_max_for_a_robot_with_its_own_limits(tmp_path, capsys):
                    tmp_path / "out", capsys, "--u-max", "description")
 
 
+# The bound test's NSFTSMC rollout is simulate's over the same 0.04 s: in one worker it reuses this compile.
+@pytest.mark.xdist_group("puma_nsftsmc_0.04s")
 def test_simulate_puma_writes_every_joint(tmp_path):
     out = tmp_path / "sim"
-    assert run_cli(["simulate", "--robot", "puma560", "--case", "2", "--controller", "nsftsmc", "--t1", "0.05",
+    assert run_cli(["simulate", "--robot", "puma560", "--case", "2", "--controller", "nsftsmc", "--t1", "0.04",
                     "--out", str(out)]) == 0
     summary = json.loads((out / "summary.json").read_text())
     z = np.load(out / "trajectory.npz")
     robot = get_robot("puma560")
     assert summary["robot"]["n_joints"] == 6 and summary["robot"]["u_max"] == list(robot.u_max)
     np.testing.assert_array_equal(summary["x0"], robot.cases[2])
-    assert z["q"].shape == (6, 6) and z["u"].shape == (6, 6)
+    assert z["q"].shape == (5, 6) and z["u"].shape == (5, 6)
     assert np.all(np.abs(z["u"]) <= robot.u_max * (1 + 1e-12))
     np.testing.assert_allclose(z["q_ref"][0], np.asarray(robot.reference(0.0)[0]), atol=1e-15)
     assert (out / "trajectory.png").stat().st_size > 10_000
@@ -92,6 +94,7 @@ def test_montecarlo_puma_has_the_two_link_summary_fields(tmp_path):
     assert (tmp_path / "puma" / "joints.png").is_file()
 
 
+@pytest.mark.xdist_group("puma_nsftsmc_0.04s")
 def test_bound_puma_below_both_controllers(tmp_path):
     """ISE* on a 6-joint arm: the library's dynamics in CasADi equal the JAX ones, and no controller beats
     the optimum (over 0.04 s from case 1)."""
