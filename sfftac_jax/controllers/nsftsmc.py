@@ -46,7 +46,10 @@ class NSFTSMC(AbstractController):
                   "b0": (0.0, True, math.inf, False), "b1": (0.0, True, math.inf, False),
                   "b2": (0.0, True, math.inf, False), "zeta1": POSITIVE, "zeta2": POSITIVE, "delta": POSITIVE,
                   "u_max": POSITIVE}
-    tunable = ("Gamma1", "Gamma2", "b0", "zeta1", "zeta2", "delta")
+    # delta and Gamma2 are held at the paper's values: they set how smooth the switching is (S / (||S|| + delta),
+    # sig^(2 - Gamma2)(ed)), and a tuner that shrinks them buys ISE with chattering that no actuator follows. Tuned,
+    # delta fell and the held-out continuous solve of one iterate took 10 min and failed (docs/fair_table.md).
+    tunable = ("Gamma1", "b0", "zeta1", "zeta2")
 
     def __call__(self, t, q, qd, s, ref, saturation):
         p = self.params
