@@ -53,7 +53,7 @@ def _where(pred, a, b):
 
 def _clip_floor(t_end):
     """t1 - 100 ULP, the threshold above which a step's end is rounded to t1 (as diffrax's `loop`, with
-    jnp.nextafter for equinox.internal.prevbefore, which differs only at 0; t1 > 0 here)."""
+    jnp.nextafter for equinox's private prevbefore, which differs only at 0; t1 > 0 here)."""
     floor = t_end
     for _ in range(100):
         floor = jnp.nextafter(floor, -jnp.inf)
