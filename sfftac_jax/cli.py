@@ -55,9 +55,9 @@ def controller_list(text: str) -> tuple[str, ...]:
 
 
 def gains_for(path: str | None, controllers: tuple[str, ...]) -> tuple[SFFTACGains, dict]:
-    """(the SFFTAC gains, {controller: its parameters or None for its defaults}) from --gains FILE: a file of
-    SFFTAC gains also lends its u_max to the others (one actuator limit for the comparison); a file that names
-    another controller sets that one's parameters."""
+    """(the SFFTAC gains, {controller: its parameters, another's (which lend only u_max), or None for its
+    defaults}) from --gains FILE: a file of SFFTAC gains also lends its u_max to the others, a file that names
+    another controller sets that one's parameters and lends its u_max, so one comparison has one torque limit."""
     if path is None:
         return SFFTACGains(), {c: None for c in controllers}
     name, params = load_params(path)
@@ -65,7 +65,8 @@ def gains_for(path: str | None, controllers: tuple[str, ...]) -> tuple[SFFTACGai
         return params, {c: params for c in controllers}
     if name not in controllers:
         raise GainsError(f"gains file {path!r} holds {name} parameters, but --controller runs {', '.join(controllers)}")
-    return SFFTACGains(), {c: params if c == name else None for c in controllers}
+    shared = SFFTACGains(u_max=params.u_max)  # the others: their defaults at the file's torque limit
+    return shared, {c: params if c == name else shared for c in controllers}
 
 
 def controller_gains(path: str | None, controller: str):

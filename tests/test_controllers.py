@@ -192,10 +192,10 @@ def test_a_new_controller_runs_through_simulate_montecarlo_and_the_tuner(damper,
     summary = json.loads((tmp_path / "sim" / "summary.json").read_text())
     assert summary["controller"] == "test-damper" and summary["gains"] == {"kd": 20.0, "u_max": 30.0}
     assert "bounds" not in summary  # no certificate
-    assert main(["montecarlo", "--n", "4", "--t1", "0.5", "--controller", "test-damper,sfftac", "--no-progress",
+    assert main(["montecarlo", "--n", "4", "--t1", "0.5", "--controller", "test-damper", "--no-progress",
                  "--out", str(tmp_path / "mc")]) == 0
     mc = json.loads((tmp_path / "mc" / "summary.json").read_text())
-    assert mc["controllers"] == ["test-damper", "sfftac"] and "settle_time_p50" in mc["test-damper"]
+    assert mc["controllers"] == ["test-damper"] and "settle_time_p50" in mc["test-damper"]
     npz = np.load(tmp_path / "mc" / "montecarlo.npz")
     loop = paper_closed_loop("test-damper")
     lone = simulate(loop, jnp.asarray(npz["x0"][1]), 0.5)

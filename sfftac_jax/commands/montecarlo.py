@@ -241,7 +241,8 @@ def run(args: argparse.Namespace) -> int:
     plants = sample_plants(
         jax.random.fold_in(jax.random.PRNGKey(args.seed), PLANT_KEY), len(x0s), spread, robot.true_arm
     )
-    u_max = np.broadcast_to(np.asarray(robot.actuator_limit(gains), np.float64), (robot.n,))
+    first = robot.closed_loop(controllers[0], params[controllers[0]])  # every controller shares its limit
+    u_max = np.broadcast_to(np.asarray(first.controller.u_max, np.float64), (robot.n,))
 
     arrays = {"x0": x0s, "t": save_grid(args.t1, SAVE_DT), "z1_0_norm": norm,
               "envelope_percentiles": np.array(ENVELOPE_PERCENTILES), **plants_to_arrays(plants)}

@@ -30,7 +30,6 @@ from .. import PAPER_CASES
 from ..closed_loop import ClosedLoop
 from ..controllers import build_controller, get_controller
 from ..disturbance import JointDisturbance, PaperDisturbance
-from ..gains import SFFTACGains
 from ..initial_states import Q_RANGE, QD_RANGE, sample_initial_states
 from ..plant import AbstractManipulator, paper_nominal_arm, paper_true_arm
 from ..reference import ExponentialReference, PaperReference
@@ -79,10 +78,6 @@ class Robot:
     @property
     def n(self) -> int:
         return int(np.shape(self.q_range[0])[0])
-
-    def actuator_limit(self, gains: SFFTACGains):
-        """The saturation level: the robot's per-joint limits, or the gains' u_max for the paper's arm."""
-        return gains.u_max if self.u_max is None else jnp.asarray(self.u_max)
 
     def closed_loop(
         self, controller: str = "sfftac", gains=None, *, disturbance: bool = True, saturation: bool = True,
