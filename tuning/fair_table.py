@@ -64,8 +64,9 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def tuner_argv(args: argparse.Namespace, name: str, out: Path) -> list[str]:
-    argv = ["--controller", name, "--out", str(out)]
+def tuner_argv(args: argparse.Namespace, name: str) -> list[str]:
+    """The tuner's options for `name`, without --out (the run's folder is DIR/NAME)."""
+    argv = ["--controller", name]
     for flag in PASSED:
         value = getattr(args, flag.lstrip("-").replace("-", "_"))
         if value is not None:
@@ -78,12 +79,12 @@ def tune(args: argparse.Namespace, name: str, out: Path) -> float:
     from . import optimize_gains
 
     report = out / "report.json"
-    argv = tuner_argv(args, name, out)
+    argv = tuner_argv(args, name)
     if args.reuse and report.is_file() and (out / "fair_table_argv.json").is_file():
         if read_json(out / "fair_table_argv.json", "run record") == argv:
             return float(read_json(report, "report")["wall_s"])
     start = time.perf_counter()
-    rc = optimize_gains.main(argv)
+    rc = optimize_gains.main([*argv, "--out", str(out)])
     if rc != 0:
         raise RuntimeError(f"tuning {name} failed (exit code {rc}); see its message above")
     write_json(out / "fair_table_argv.json", argv)
@@ -203,7 +204,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: {e}", file=sys.stderr)
             return 2
         report = read_json(out / name / "report.json", "report")
-        runs[name] = {"folder": name, "tuning_wall_s": wall, "argv": tuner_argv(args, name, out / name),
+        runs[name] = {"folder": name, "tuning_wall_s": wall, "argv": tuner_argv(args, name),
                       "certified": get_controller(name).certified,
                       "defaults": report["before"]["gains"], "tuned": report["after"]["gains"]}
         rows += rows_of(name, report, wall)
