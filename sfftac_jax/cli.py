@@ -64,20 +64,9 @@ def gains_for(path: str | None, controllers: tuple[str, ...]) -> tuple[SFFTACGai
     if name == "sfftac":
         return params, {c: params for c in controllers}
     if name not in controllers:
-        raise GainsError(f"gains file {path!r} holds {name} parameters, but --controller runs {', '.join(controllers)}")
+        raise GainsError(f"gains file {path!r} holds {name} parameters, not {' or '.join(controllers)}'s")
     shared = SFFTACGains(u_max=params.u_max)  # the others: their defaults at the file's torque limit
     return shared, {c: params if c == name else shared for c in controllers}
-
-
-def controller_gains(path: str | None, controller: str):
-    """The parameters of `controller` from --gains FILE (None: its defaults). A file of SFFTAC gains (no
-    "controller" key) given for another controller lends it its u_max, so that a comparison shares one limit."""
-    if path is None:
-        return None
-    name, params = load_params(path)
-    if name == controller or (name == "sfftac" and isinstance(params, SFFTACGains)):
-        return params
-    raise GainsError(f"gains file {path!r} holds {name} parameters, not {controller}'s")
 
 
 def positive_float(text: str) -> float:

@@ -9,7 +9,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from .controllers import AbstractController, build_controller, get_controller
+from .controllers import AbstractController, build_controller
 from .disturbance import PaperDisturbance
 from .plant import AbstractManipulator, paper_nominal_arm, paper_true_arm
 from .reference import PaperReference
@@ -82,13 +82,9 @@ def paper_closed_loop(
     SFFTACGains given to NSFTSMC) lend it only their u_max, so that the controllers of a comparison share one
     actuator limit (as the paper's comparison does).
     """
-    if gains is not None and not isinstance(gains, get_controller(controller).params_class):
-        ctrl = build_controller(controller, paper_nominal_arm(), None, u_max=gains.u_max)
-    else:
-        ctrl = build_controller(controller, paper_nominal_arm(), gains)
     return ClosedLoop(
         plant=paper_true_arm(),
-        controller=ctrl,
+        controller=build_controller(controller, paper_nominal_arm(), gains),
         reference=PaperReference(),
         disturbance=PaperDisturbance(scale=1.0 if disturbance else 0.0),
         saturation=saturation,

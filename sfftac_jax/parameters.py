@@ -49,12 +49,11 @@ def check_ranges(params: eqx.Module, admissible: dict[str, Range]) -> eqx.Module
         if arr.shape != ():
             raise GainsError(f"gain {key!r} must be a scalar, got shape {arr.shape}")
         x = float(arr)
-        lo, lo_in, hi, hi_in = admissible.get(key, POSITIVE)
+        r = admissible.get(key, POSITIVE)
+        lo, lo_in, hi, hi_in = r
         ok = math.isfinite(x) and (x >= lo if lo_in else x > lo) and (x <= hi if hi_in else x < hi)
         if not ok:
-            raise GainsError(
-                f"gain {key!r} = {x!r} is outside its admissible range {range_text(admissible.get(key, POSITIVE))}"
-            )
+            raise GainsError(f"gain {key!r} = {x!r} is outside its admissible range {range_text(r)}")
     return params
 
 

@@ -10,9 +10,13 @@ from typing import NamedTuple
 import numpy as np
 from matplotlib.figure import Figure
 
-from .controllers import get_controller
+from .controllers import controller_names, get_controller
 from .simulate import Trajectory
 
+
+def controller_color(name: str) -> str:
+    """One colour per registered controller, the same in every figure (SFFTAC C0 blue, NSFTSMC C1 orange, ...)."""
+    return f"C{controller_names().index(name) % 10}"
 
 class PaperFigure(NamedTuple):
     """One figure of the paper: its number, what it shows, of which rollout, and its caption.

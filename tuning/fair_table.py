@@ -28,6 +28,7 @@ from sfftac_jax.cli import controller_list
 from sfftac_jax.controllers import controller_names, get_controller
 from sfftac_jax.io import prepare_out_dir, save_figure, write_json, write_text
 from sfftac_jax.parameters import read_json
+from sfftac_jax.plots import controller_color
 
 CONDITIONS = {
     "continuous, nominal plant": ("report", "nominal"),
@@ -172,7 +173,7 @@ def figure(rows: list[dict]) -> Figure:
         for k, gains in enumerate(("defaults", "tuned")):
             pick = {r["condition"]: r for r in rows if r["controller"] == name and r["gains"] == gains}
             offset = (2 * j + k - len(names) + 0.5) * width
-            style = dict(color=f"C{controller_names().index(name) % 10}", alpha=0.45 if gains == "defaults" else 1.0,
+            style = dict(color=controller_color(name), alpha=0.45 if gains == "defaults" else 1.0,
                          label=f"{get_controller(name).label}, {gains}")
             ise = [pick[c]["mean_ise"] if c in pick else np.nan for c in conditions]
             p95 = [pick[c]["settle_time_p95"] if c in pick else np.nan for c in conditions]

@@ -42,6 +42,7 @@ from ..montecarlo import (
     run_rollouts,
 )
 from ..parameters import to_dict
+from ..plots import controller_color
 from ..simulate import SAVE_DT, save_grid
 from ..uncertainty import PlantSpread, plants_to_arrays, sample_plants
 from .simulate import SOLVERS, check_horizon
@@ -312,11 +313,6 @@ def label(name: str) -> str:
     return get_controller(name).label
 
 
-def color(name: str) -> str:
-    """One colour per registered controller (SFFTAC C0 blue, NSFTSMC C1 orange, ...)."""
-    return f"C{controller_names().index(name) % 10}"
-
-
 def write_figures(out, arrays: dict, summary: dict, u_max: np.ndarray) -> None:
     """settle_vs_z1.png, settle_hist.png, err_envelope.png (one panel or colour per controller) and
     joints.png (every joint)."""
@@ -335,7 +331,7 @@ def write_figures(out, arrays: dict, summary: dict, u_max: np.ndarray) -> None:
         ok = np.isfinite(st)
         failed = ~arrays[f"{name}_success"]
         unsettled = ~ok & ~failed
-        ax.scatter(norm[ok], st[ok], s=4, alpha=0.4, color=color(name), label="settled")
+        ax.scatter(norm[ok], st[ok], s=4, alpha=0.4, color=controller_color(name), label="settled")
         if unsettled.any():
             ax.scatter(norm[unsettled], np.full(unsettled.sum(), t1), s=12, marker="x", color="red",
                        label=f"not settled by t1 ({unsettled.sum()})")
@@ -360,7 +356,7 @@ def write_figures(out, arrays: dict, summary: dict, u_max: np.ndarray) -> None:
     values = np.concatenate(finite)
     bins = np.arange(math.floor(values.min() * 10) / 10, values.max() + 0.2, 0.05) if values.size else 10
     for name, st in zip(controllers, finite, strict=True):
-        ax.hist(st, bins=bins, alpha=0.6, color=color(name),
+        ax.hist(st, bins=bins, alpha=0.6, color=controller_color(name),
                 label=f"{label(name)} ({summary['n'] - st.size} not settled)")
     ax.axvline(b["T_max"], color="k", lw=1, label=f"T_max (zeta = {b['zeta']:g})")
     ax.set_xlabel("settling time [s]")
@@ -375,9 +371,9 @@ def write_figures(out, arrays: dict, summary: dict, u_max: np.ndarray) -> None:
     floor = 1e-12  # err can be exactly 0 at t = 0 for a state on the reference; keep the log axis finite
     for name in controllers:
         p5, p50, p95, p100 = np.maximum(arrays[f"{name}_err_envelope"], floor)
-        ax.fill_between(t, p5, p95, color=color(name), alpha=0.25, label=f"{label(name)} 5-95 %")
-        ax.plot(t, p50, color=color(name), lw=1.2, label=f"{label(name)} median")
-        ax.plot(t, p100, color=color(name), lw=0.8, ls=":", label=f"{label(name)} max")
+        ax.fill_between(t, p5, p95, color=controller_color(name), alpha=0.25, label=f"{label(name)} 5-95 %")
+        ax.plot(t, p50, color=controller_color(name), lw=1.2, label=f"{label(name)} median")
+        ax.plot(t, p100, color=controller_color(name), lw=0.8, ls=":", label=f"{label(name)} max")
     ax.axhline(summary["tol"], color="k", lw=0.8, ls="--", label=f"tol {summary['tol']:g} rad")
     ax.set_yscale("log")
     ax.set_xlabel("t [s]")
@@ -412,9 +408,9 @@ def write_joint_figure(out, arrays: dict, summary: dict, u_max: np.ndarray) -> N
                 parts = ax.boxplot([data[:, i] for i in range(n)], positions=pos, widths=width * 0.9,
                                    patch_artist=True, showfliers=True, flierprops={"markersize": 2})
                 for box in parts["boxes"]:
-                    box.set_facecolor(color(name))
+                    box.set_facecolor(controller_color(name))
                     box.set_alpha(0.5)
-        axes[0].plot([], [], color=color(name), lw=6, alpha=0.5, label=label(name))
+        axes[0].plot([], [], color=controller_color(name), lw=6, alpha=0.5, label=label(name))
     axes[0].axhline(summary["tol"], color="k", lw=0.8, ls="--", label=f"tol {summary['tol']:g} rad")
     axes[0].set_yscale("log")
     axes[0].set_ylabel("|z1_i(t1)| [rad]")

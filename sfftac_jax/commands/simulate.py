@@ -14,8 +14,8 @@ from ..cli import (
     add_controller_argument,
     add_digital_arguments,
     add_robot_argument,
-    controller_gains,
     digital_loop,
+    gains_for,
     positive_float,
     resolve_robot,
 )
@@ -84,7 +84,7 @@ def check_success(traj: Trajectory, what: str) -> None:
 
 def run(args: argparse.Namespace) -> int:
     cls = get_controller(args.controller)
-    gains = controller_gains(args.gains, args.controller)
+    gains = gains_for(args.gains, (args.controller,))[1][args.controller]
     own = gains if isinstance(gains, cls.params_class) else cls.params_class()
     if isinstance(gains, SFFTACGains) and cls.params_class is not SFFTACGains:  # lent: its u_max only
         own = eqx.tree_at(lambda p: p.u_max, own, gains.u_max)

@@ -43,11 +43,13 @@ def get_controller(name: str) -> type[AbstractController]:
 
 def build_controller(name: str, nominal, params=None, u_max=None) -> AbstractController:
     """Controller `name` around the nominal model, with `params` (default: its defaults) and, if given, the
-    actuator limit `u_max` in place of the parameters' own."""
+    actuator limit `u_max` in place of the parameters' own. Another controller's parameters (e.g. SFFTAC gains
+    given to NSFTSMC) lend only their u_max, unless `u_max` is given: the controllers of one comparison share
+    one actuator limit."""
     cls = get_controller(name)
+    if params is not None and not isinstance(params, cls.params_class):
+        params, u_max = None, params.u_max if u_max is None else u_max
     params = cls.params_class() if params is None else params
-    if not isinstance(params, cls.params_class):
-        raise TypeError(f"{name}: parameters must be {cls.params_class.__name__}, got {type(params).__name__}")
     if u_max is not None:
         params = eqx.tree_at(lambda p: p.u_max, params, u_max)
     return cls(params=params, nominal=nominal)

@@ -28,7 +28,7 @@ import numpy as np
 
 from .. import PAPER_CASES
 from ..closed_loop import ClosedLoop
-from ..controllers import build_controller, get_controller
+from ..controllers import build_controller
 from ..disturbance import JointDisturbance, PaperDisturbance
 from ..initial_states import Q_RANGE, QD_RANGE, sample_initial_states
 from ..plant import AbstractManipulator, paper_nominal_arm, paper_true_arm
@@ -85,10 +85,7 @@ class Robot:
         """The robot under any registered controller (sfftac_jax.controllers), with `gains` its parameters
         (default: its defaults); another controller's parameters lend it only their u_max. Every
         controller gets the robot's actuator limit (the two-link arm: that of the gains, 30 N m by default)."""
-        u_max = None if self.u_max is None else jnp.asarray(self.u_max)
-        if gains is not None and not isinstance(gains, get_controller(controller).params_class):
-            # another controller's parameters lend only their u_max (the robot's own limit, if it has one, wins)
-            u_max, gains = (gains.u_max if u_max is None else u_max), None
+        u_max = None if self.u_max is None else jnp.asarray(self.u_max)  # the robot's own limit, if it has one
         ctrl = build_controller(controller, self.nominal_arm, gains, u_max=u_max)
         return ClosedLoop(
             plant=self.true_arm,
