@@ -124,6 +124,14 @@ def tail_level(text: str) -> float:
     return x
 
 
+def unit_fraction(text: str) -> float:
+    """A fraction in [0, 1) (the tuner's --continuous-fraction)."""
+    x = nonnegative_float(text)
+    if not x < 1.0:
+        raise argparse.ArgumentTypeError(f"must lie in [0, 1), got {text}")
+    return x
+
+
 def nonnegative_int(text: str) -> int:
     """An integer in [0, 1000] (the tuner's --adversary)."""
     try:

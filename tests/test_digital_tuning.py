@@ -4,12 +4,13 @@ worst-plant search (tuning/objective.py, tuning/deployment.py)."""
 import json
 import math
 
+import jax
 import numpy as np
 import pytest
 
 from sfftac_jax.digital import DigitalLoop
 from tuning import deployment, optimize_gains
-from tuning.objective import robust_mean, tail_mean
+from tuning.objective import continuous_rows, robust_mean, tail_mean
 
 
 def test_tail_mean_is_the_mean_of_the_worst_fraction():
@@ -58,3 +59,31 @@ def test_a_digital_run_reports_its_sets_the_deployment_and_the_worst_plant(tmp_p
     assert all(0.8 - 1e-12 <= f <= 1.2 + 1e-12 for f in case["worst_factors"])
     assert 0.0 <= case["worst_payload"] <= 0.5
     assert set(case["after"]) == {"settle_time", "ise", "success"}
+
+
+def test_continuous_rows_are_spread_evenly():
+    assert continuous_rows(14, 0.5).tolist() == [False, True] * 7
+    assert np.flatnonzero(continuous_rows(8, 0.25)).tolist() == [3, 7]
+    assert not continuous_rows(5, 0.0).any()
+    assert [c.sum() for c in map(lambda f: continuous_rows(14, f), (0.1, 0.3, 0.75))] == [1, 4, 10]  # floor(f b)
+
+
+def test_a_mixed_batch_costs_each_row_on_its_own_loop():
+    """--continuous-fraction: the mixed batch's rows and gradients equal those of each loop's batch alone."""
+    from sfftac_jax.closed_loop import paper_closed_loop
+    from sfftac_jax.gains import SFFTACGains
+    from sfftac_jax.uncertainty import batch_of
+    from tuning.objective import CostWeights, batch_gradient
+    from tuning.params import Reparam
+
+    rp, loop = Reparam(SFFTACGains()), paper_closed_loop()
+    x0s = np.array([[0.4, 1.2, 0.0, 0.0], [0.1, 1.6, 0.5, -0.5]])
+    batch = (x0s, batch_of(loop.plant, 2), np.array([0.0, 1.0]))
+    digital = CostWeights(tv=0.01, digital=DigitalLoop(rate=500, noise_q=1e-3, noise_qd=0.1))
+    theta, t1 = rp.start(), 0.2
+    mixed = batch_gradient(theta, rp, batch, t1, digital._replace(continuous_fraction=0.5), loop)
+    alone = [batch_gradient(theta, rp, jax.tree.map(lambda a, i=i: np.asarray(a)[i:i + 1], batch), t1, w, loop)
+             for i, w in enumerate((digital, digital._replace(digital=None)))]
+    np.testing.assert_allclose(mixed.per_state_cost, [a.cost for a in alone], rtol=1e-12)
+    np.testing.assert_allclose(mixed.grad, np.mean([a.grad for a in alone], axis=0), rtol=1e-10)
+    assert alone[0].cost != pytest.approx(alone[1].cost, rel=1e-6)  # the two loops differ on these rows

@@ -18,7 +18,10 @@ sooner and deeper (an error of tol / 4 still costs 0.06 per second).
 
 With `CostWeights.digital` set, every rollout is the sampled controller of `sfftac_jax.digital`, each
 row with its own sensor noise, keyed by its noise id (common random numbers: the same rows see the
-same noise at every iterate).
+same noise at every iterate); with `CostWeights.continuous_fraction` f > 0 as well, that fraction of the
+rows (spread evenly over the batch, `continuous_rows`) runs on the continuous loop with exact
+measurements instead, so that one objective sees the digital loop's noise and the continuous loop's
+settling.
 
 The batch cost is mean(J) + w_tail * CVaR_a(J) over the rows whose gradient is kept (`robust_mean`):
 CVaR_a is the mean of the worst ceil(a B) of the B rows, the tail that a mean alone neglects.
@@ -75,6 +78,44 @@ class CostWeights(NamedTuple):
     tail_level: float = 0.25
     digital: DigitalLoop | None = None
     noise_seed: int = 0
+    continuous_fraction: float = 0.0
+
+
+def continuous_rows(b: int, fraction: float) -> np.ndarray:
+    """Which of b rows a mixed batch runs on the continuous loop: floor(fraction * b) of them, spread evenly
+    (row i when floor((i + 1) f) > floor(i f))."""
+    i = np.arange(b)
+    return np.floor((i + 1) * fraction + 1e-9) > np.floor(i * fraction + 1e-9)
+
+
+def row_parts(n_rows: int, weights: CostWeights, b: int | None = None) -> list[tuple[CostWeights, np.ndarray]]:
+    """[(the weights a part of the rows is costed with, the part's row indices)]: one part, or the digital
+    and the continuous rows of a mixed batch (`CostWeights.continuous_fraction`); row r is row r mod b of a
+    batch of b rows (b: n_rows unless the rows tile a batch, as candidate_costs's do)."""
+    if weights.digital is None or weights.continuous_fraction <= 0:
+        return [(weights, np.arange(n_rows))]
+    b = n_rows if b is None else b
+    mask = continuous_rows(b, weights.continuous_fraction)[np.arange(n_rows) % b]
+    digital = weights._replace(continuous_fraction=0.0)  # a part is one loop: the weights of a batch of it
+    parts = [(digital, np.flatnonzero(~mask)), (digital._replace(digital=None), np.flatnonzero(mask))]
+    return [(w, idx) for w, idx in parts if idx.size]
+
+
+def _map_parts(make, args, rows: tuple, weights: CostWeights, b: int | None = None) -> dict:
+    """map_states of make(weights of the part) over each part of `rows` (row_parts), reassembled in row order."""
+    n_rows = len(rows[0])
+    parts = row_parts(n_rows, weights, b)
+    if len(parts) == 1:
+        return map_states(make(parts[0][0]), args, rows)
+    out = {}
+    for w, idx in parts:
+        part = map_states(make(w), args, jax.tree.map(lambda a, idx=idx: np.asarray(a)[idx], rows))
+        for key, value in part.items():
+            value = np.asarray(value)
+            if key not in out:
+                out[key] = np.zeros((n_rows, *value.shape[1:]), value.dtype)
+            out[key][idx] = value
+    return out
 
 
 def band_integrand(err, tol: float = TOL):
@@ -215,7 +256,8 @@ def batch_gradient(theta, reparam: Reparam, batch: tuple, t1: float, weights: Co
     sharded over every device, robustly averaged (with the tail term of `weights`)."""
     save_grid(t1)
     dynamic, static = split_loop(loop)
-    out = map_states(StateGradient(t1, weights, static=static), (jnp.asarray(theta), reparam, dynamic), batch)
+    out = _map_parts(lambda w: StateGradient(t1, w, static=static), (jnp.asarray(theta), reparam, dynamic),
+                     tuple(batch), weights)
     return robust_mean(out["cost"], out["grad"], out["success"], weights.tail, weights.tail_level)
 
 
@@ -232,7 +274,7 @@ def candidate_costs(thetas, reparam: Reparam, batch: tuple, t1: float, weights: 
 
     rows = (np.repeat(thetas, b, axis=0), *jax.tree.map(tile, tuple(batch)))
     dynamic, static = split_loop(loop)
-    out = map_states(CandidateCost(t1, weights, static=static), (reparam, dynamic), rows)
+    out = _map_parts(lambda w: CandidateCost(t1, w, static=static), (reparam, dynamic), rows, weights, b)
     cost = np.where(out["success"], out["cost"], np.inf).reshape(k, b)
     total = np.mean(cost, axis=1)
     if weights.tail > 0:

@@ -50,6 +50,7 @@ from sfftac_jax.cli import (  # noqa: E402
     seed_int,
     t_max_bound,
     tail_level,
+    unit_fraction,
     zeta_type,
 )
 from sfftac_jax.controllers import get_controller, load_params  # noqa: E402
@@ -125,6 +126,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--w-tail", type=nonnegative_float, default=0.5,
                    help="weight of CVaR, the mean cost of the worst --tail-level of the batch's rows (0.5)")
     g.add_argument("--tail-level", type=tail_level, default=0.25, help="the tail's fraction, in (0, 1] (0.25)")
+    g.add_argument("--continuous-fraction", type=unit_fraction, default=0.0, metavar="F",
+                   help="on the digital loop: this fraction of each batch's rows runs on the continuous loop with "
+                        "exact measurements instead, spread evenly (default 0)")
     g.add_argument(
         "--varpi2-floor", type=positive_float, default=VARPI2_FLOOR, help=f"lower bound on varpi2 ({VARPI2_FLOOR:g})"
     )
@@ -174,6 +178,7 @@ def configuration(args: argparse.Namespace, init, free: tuple[str, ...], max_t_m
         "w_tv": args.w_tv,
         "w_tail": args.w_tail,
         "tail_level": args.tail_level,
+        **({"continuous_fraction": args.continuous_fraction} if args.continuous_fraction else {}),
         "digital": None if digital_loop(args) is None else digital_loop(args).describe(),
         "heldout_noise_seed": args.heldout_noise_seed,
         "heldout": args.heldout,
@@ -200,6 +205,9 @@ def check_inputs(args: argparse.Namespace):
     """Everything that can be wrong with the command line, before anything is written."""
     if args.rate is None and (args.noise_q, args.noise_qd) == TRAIN_NOISE:
         args.noise_q, args.noise_qd = 0.0, 0.0  # the continuous loop has exact measurements
+    if args.rate is None and args.continuous_fraction:
+        raise UsageError("--continuous-fraction mixes continuous rows into a digital loop's batch; with "
+                         "--rate continuous every row is continuous already")
     cls = get_controller(args.controller)
     init = cls.params_class() if args.init is None else load_params(args.init, args.controller)[1]
     robot = resolve_robot(args)
@@ -262,7 +270,7 @@ def run(args: argparse.Namespace) -> int:
     t_start = time.perf_counter()
     digital = digital_loop(args)
     weights = CostWeights(args.w_time, args.w_band, args.w_effort, args.w_chatter, args.w_tv, args.w_tail,
-                          args.tail_level, digital, args.seed)
+                          args.tail_level, digital, args.seed, args.continuous_fraction)
     cls = get_controller(args.controller)
     u_max = np.asarray(robot.closed_loop(args.controller, init).controller.u_max, np.float64)
     spread = PlantSpread(args.plant_spread, args.payload)
