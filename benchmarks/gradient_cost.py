@@ -82,6 +82,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--varpi2", type=positive_float, default=None,
                    help="varpi2 of the loop (default the paper's 1e-3, where gradients explode; "
                         "the tuner's floor is 0.03)")
+    p.add_argument("--no-tuner-memory", dest="memory", action="store_false",
+                   help="skip the tuner modes' memory (XLA's analysis of a second compile of each program)")
     p.add_argument("--cvodes-rtol", type=positive_float, default=1e-8, help="rtol = atol of the cvodes mode (1e-8)")
     p.add_argument("--checkpoints", type=positive_int, default=None,
                    help="checkpoints of the reverse modes' RecursiveCheckpointAdjoint (default: diffrax's)")
@@ -314,7 +316,7 @@ def main(argv=None) -> int:
                 call()  # the first call compiles (tuning caches the compiled function)
                 first_s = time.perf_counter() - start
                 times, (value, grad) = timed(call, args.repeats, args.budget)
-                memory = per_device_memory(fn, fn_args, fn_rows)
+                memory = per_device_memory(fn, fn_args, fn_rows) if args.memory else {}
                 rows.append(_row(t1, mode, args.batch, first_s - min(times), times, value, grad, memory))
         if "cvodes" in args.modes:
             from .model_casadi import ise_value_and_gradient

@@ -147,16 +147,29 @@ def test_gradient_cost(tmp_path):
 
 
 def test_gradient_cost_tuner_modes(tmp_path):
-    # The tuner's own value-and-gradient (forward mode) and the reverse-mode variant agree, and each row
-    # carries the per-device memory. 0.2 s: over the first 0.05 s the torque is saturated and the gradient is 0.
-    rc, data = run(gradient_cost, tmp_path, "--horizons", 0.2, "--batch", 2, "--modes", "tuner", "--repeats", 1)
+    # The tuner's own value-and-gradient (forward mode) and the reverse-mode variant agree (their memory, a second
+    # compile of each program: test_per_device_memory). 0.2 s: over the first 0.05 s the torque is saturated and
+    # the gradient is 0.
+    rc, data = run(gradient_cost, tmp_path, "--horizons", 0.2, "--batch", 2, "--modes", "tuner", "--repeats", 1,
+                   "--no-tuner-memory")
     assert rc == 0
     rows = {r["mode"]: r for r in data["results"]}
     assert set(rows) == {"tuner_forward", "tuner", "tuner_reverse"}
     assert rows["tuner"]["value"] == pytest.approx(rows["tuner_forward"]["value"], rel=1e-9)
     assert np.max(np.abs(rows["tuner"]["grad"])) > 0
     assert rows["tuner_reverse"]["grad_rel_diff_to_tuner"] < 1e-4
-    assert all(r["memory_bytes"]["peak"] > 0 for r in rows.values())
+    assert all(r["memory_bytes"] == {} for r in rows.values())
+
+
+def test_per_device_memory():
+    """The memory of the program one device runs: its share of the rows (5 rows on 2 devices: 3), mapped."""
+    def fn(args, row):
+        return {"y": jnp.outer(row, row).sum() * args}
+
+    rows = np.arange(5 * 64, dtype=np.float64).reshape(5, 64)
+    memory = gradient_cost.per_device_memory(fn, jnp.float64(2.0), rows)
+    share = -(-5 // len(jax.devices()))
+    assert memory["argument"] >= share * 64 * 8 and memory["peak"] >= memory["argument"] + memory["output"] > 0
 
 
 def test_accuracy(tmp_path):

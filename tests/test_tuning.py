@@ -42,6 +42,9 @@ FINE = SolverConfig(solver=diffrax.Tsit5(), rtol=1e-12, atol=1e-12, dt=1e-5, max
 QUICK = ["--iters", "2", "--batch", "1", "--horizon", str(HORIZON), "--heldout", "2", "--heldout-t1", "2",
          "--eval-every", "1", "--checkpoint-every", "1", "--no-deployment",
          "--rate", "continuous"]  # fmt: skip; the digital default: tests/test_digital_tuning.py
+QUICK_GROUP = pytest.mark.xdist_group("tuner_quick")
+"""The tests that run QUICK's programs share one worker: the module's quick_run fixture runs once, and its
+compiles serve the others."""
 
 
 # ---- reparametrisation ---------------------------------------------------------------------------
@@ -206,6 +209,7 @@ def quick_run(tmp_path_factory, bound_file):
     return out
 
 
+@QUICK_GROUP
 def test_quick_run_writes_every_output(quick_run):
     out = quick_run
     for name in ("gains.json", "history.csv", "report.json", "checkpoint.npz", *figures.FILENAMES):
@@ -263,6 +267,7 @@ def test_quick_run_writes_every_output(quick_run):
     assert_no_nan(out)
 
 
+@QUICK_GROUP
 def test_resume_continues_exactly(quick_run, tmp_path):
     resumed = tmp_path / "resumed"
     shutil.copytree(quick_run, resumed)
@@ -279,6 +284,7 @@ def test_resume_continues_exactly(quick_run, tmp_path):
     assert ra["after"] == rb["after"] and ra["targets"] == rb["targets"]
 
 
+@QUICK_GROUP
 def test_interrupt_leaves_best_gains_and_a_resumable_checkpoint(tmp_path, monkeypatch):
     out = tmp_path / "interrupted"
     real_batch = optimize_gains.training_batch
@@ -299,6 +305,7 @@ def test_interrupt_leaves_best_gains_and_a_resumable_checkpoint(tmp_path, monkey
     assert_no_nan(out)
 
 
+@QUICK_GROUP
 def test_cmaes_runs_on_the_same_objective(tmp_path):
     pytest.importorskip("cma")
     out = tmp_path / "cmaes"
@@ -312,6 +319,7 @@ def test_cmaes_runs_on_the_same_objective(tmp_path):
     assert_no_nan(out)
 
 
+@QUICK_GROUP
 def test_random_search_keeps_the_certificate(tmp_path):
     out = tmp_path / "random"
     args = ["--iters", "1"] + QUICK[2:] + ["--method", "random", "--sigma0", "1.0", "--out", str(out)]
@@ -325,6 +333,7 @@ def test_random_search_keeps_the_certificate(tmp_path):
     assert_no_nan(out)
 
 
+@QUICK_GROUP
 def test_compare_reads_both_histories(quick_run, tmp_path):
     assert compare.main(["--run", f"a={quick_run}", "--run", f"b={quick_run}", "--out", str(tmp_path)]) == 0
     summary = strict_json(tmp_path / "compare.json")
@@ -405,6 +414,7 @@ def test_resume_of_a_folder_that_is_not_a_checkpoint(tmp_path, capsys):
     assert snapshot(tmp_path) == before
 
 
+@QUICK_GROUP
 def test_resume_of_another_configuration(quick_run, capsys):
     before = snapshot(quick_run)
     assert optimize_gains.main(QUICK[:2] + ["--batch", "4"] + QUICK[4:] + ["--resume", str(quick_run)]) == 2
