@@ -9,10 +9,8 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from .controllers import AbstractController, build_controller
-from .disturbance import PaperDisturbance
-from .plant import AbstractManipulator, paper_nominal_arm, paper_true_arm
-from .reference import PaperReference
+from .controllers import AbstractController
+from .plant import AbstractManipulator
 
 
 class ClosedLoop(eqx.Module):
@@ -76,16 +74,13 @@ def paper_closed_loop(
     disturbance: bool = True,
     saturation: bool = True,
 ) -> ClosedLoop:
-    """The paper's two-link example (Section IV) under any registered controller.
+    """The paper's two-link example (Section IV) under any registered controller: the "two-link" robot's
+    loop (`sfftac_jax.robots`, which this module cannot import at its top: the robots build on ClosedLoop).
 
     `gains`: the controller's parameters (default its defaults). Another controller's parameters (e.g.
     SFFTACGains given to NSFTSMC) lend it only their u_max, so that the controllers of a comparison share one
     actuator limit (as the paper's comparison does).
     """
-    return ClosedLoop(
-        plant=paper_true_arm(),
-        controller=build_controller(controller, paper_nominal_arm(), gains),
-        reference=PaperReference(),
-        disturbance=PaperDisturbance(scale=1.0 if disturbance else 0.0),
-        saturation=saturation,
-    )
+    from .robots import get_robot
+
+    return get_robot("two-link").closed_loop(controller, gains, disturbance=disturbance, saturation=saturation)
