@@ -70,3 +70,23 @@ def test_unknown_controller_is_one_line_and_exit_2(tmp_path, capsys):
     assert e.value.code == 2
     assert "unknown controller(s) pid" in capsys.readouterr().err
     assert not (tmp_path / "t").exists()
+
+
+def test_without_the_deployment_check_the_training_condition_comes_from_the_heldout_sets():
+    """--no-deployment: a run trained on a deployment condition has that condition's rows in its held-out sets
+    (same states, plants and noise); the other conditions are left out, not invented."""
+    from tuning import deployment
+
+    r = report(7.0, True)
+    del r["deployment"]
+    r["config"] = {"digital": json.loads(json.dumps(deployment.CONDITIONS["1khz_noise_1e-3"].describe()))}
+    for which in ("before", "after"):
+        r[which] |= {"digital_nominal": stats(9.0, 4.0, tv=100.0), "digital_uncertain": stats(10.0, 5.0, tv=200.0)}
+    rows = fair_table.rows_of("sfftac", r, 1.0)
+    continuous = {"continuous, nominal plant", "continuous, held-out plants"}
+    assert {x["condition"] for x in rows} == continuous | {"1 kHz + noise 1e-3, nominal plant",
+                                                           "1 kHz + noise 1e-3, held-out plants"}
+    digital = next(x for x in rows if x["condition"] == "1 kHz + noise 1e-3, held-out plants")
+    assert digital["mean_ise"] == 10.0 and digital["torque_variation_mean"] == 200.0
+    r["config"]["digital"]["rate_hz"] = 500  # another training loop: no digital rows at all
+    assert {x["condition"] for x in fair_table.rows_of("sfftac", r, 1.0)} == continuous

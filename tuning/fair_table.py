@@ -30,6 +30,8 @@ from sfftac_jax.io import prepare_out_dir, save_figure, write_json, write_text
 from sfftac_jax.parameters import read_json
 from sfftac_jax.plots import controller_color
 
+from . import deployment
+
 CONDITIONS = {
     "continuous, nominal plant": ("report", "nominal"),
     "continuous, held-out plants": ("report", "uncertain"),
@@ -62,6 +64,9 @@ def build_parser() -> argparse.ArgumentParser:
     g = p.add_argument_group("the budget and seeds, the same for every controller (default: the tuner's)")
     for flag in PASSED:
         g.add_argument(flag, metavar="VALUE", help=f"passed to python -m tuning.optimize_gains {flag}")
+    g.add_argument("--no-deployment", action="store_true",
+                   help="passed to python -m tuning.optimize_gains: no deployment check (the digital conditions "
+                        "then come from the held-out sets of the training loop, where it is one of them)")
     return p
 
 
@@ -72,6 +77,8 @@ def tuner_argv(args: argparse.Namespace, name: str) -> list[str]:
         value = getattr(args, flag.lstrip("-").replace("-", "_"))
         if value is not None:
             argv += [flag, value]
+    if args.no_deployment:
+        argv.append("--no-deployment")
     return argv
 
 
@@ -103,6 +110,9 @@ def rows_of(name: str, report: dict, wall: float) -> list[dict]:
                 s = report[which].get(set_name)
             else:
                 s = (report.get("deployment") or {}).get(which, {}).get(where, {}).get(set_name)
+                if s is None and report.get("config", {}).get("digital") == deployment.CONDITIONS[where].describe():
+                    # The training loop is this condition: its held-out sets are the same rows and noise.
+                    s = report[which].get(f"digital_{set_name}")
             if s is None:
                 continue
             rows.append({
