@@ -63,6 +63,7 @@ def assert_metrics_close(a: dict, b: dict):
         np.testing.assert_allclose(a[key], b[key], rtol=1e-4, atol=1e-5, err_msg=key)
 
 
+@pytest.mark.xdist_group("montecarlo_sharded")  # one worker builds the fixture
 def test_batched_equals_a_loop_of_single_rollouts(sharded):
     loop = paper_closed_loop("sfftac")
     one = jax.jit(lambda x0: rollout_metrics(loop, x0, T1, tol=TOL))
@@ -74,6 +75,7 @@ def test_batched_equals_a_loop_of_single_rollouts(sharded):
     assert sharded.devices == ["cpu:0", "cpu:1"]
 
 
+@pytest.mark.xdist_group("montecarlo_sharded")  # one worker builds the fixture
 def test_sharded_equals_unsharded_and_vmapped_lanes(sharded):
     loop = paper_closed_loop("sfftac")
     single_device = run_rollouts(loop, X0S, T1, chunk=4, tol=TOL, devices=jax.devices()[:1], progress=False)

@@ -34,6 +34,10 @@ SIGNAL_ATOL = {"z2": 1e-4, "eta": 1e-4, "theta_hat": 1e-4, "u": {"sfftac": 0.1, 
 
 CASES = [(ctrl, case) for ctrl in ("sfftac", "nsftsmc") for case in (1, 2)]
 
+# One worker runs the module, so that each (controller, case) is integrated once (`solutions` is a per-process
+# cache): the SciPy reference is ~60k Python evaluations of the vector field.
+pytestmark = pytest.mark.xdist_group("reference_solution")
+
 
 @functools.cache
 def solutions(ctrl, case):
