@@ -25,6 +25,12 @@ Tsit5 at rtol = atol = --reference-rtol, default 1e-11) of the same states, and 
 after writing the JSON) unless every method's max |q(t1) - q_ref(t1)| is at most --tol-final (1e-6 rad).
 SciPy is too slow for 1024 rollouts: it runs on the first --scipy-subset states and its time per rollout
 is extrapolated to n (the table says so).
+
+--work-precision FILE.png sweeps instead: every tolerance of --cvodes-rtols and --lsoda-rtols is measured
+(the table keeps the loosest accurate one, the JSON's `attempts` hold the others), the project's tiers are
+those listed (e.g. accurate,accurate:1e-7,stiff:1e-6,stiff,stiff:1e-8), and the figure plots rollouts per
+second against the largest final-state error, one curve per method; a point outside --tol-final is a
+point of the curve, not a failure (exit 0).
 """
 
 import argparse
@@ -40,10 +46,12 @@ import equinox as eqx  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
 
 from sfftac_jax.cli import positive_float, positive_int  # noqa: E402
 from sfftac_jax.closed_loop import paper_closed_loop  # noqa: E402
 from sfftac_jax.initial_states import sample_initial_states  # noqa: E402
+from sfftac_jax.io import save_figure  # noqa: E402
 from sfftac_jax.rosenbrock import AbstractRosenbrock  # noqa: E402
 from sfftac_jax.simulate import SolverConfig, _vector_field, as_traced  # noqa: E402
 
@@ -103,6 +111,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--numba-dt", type=positive_float, default=1e-5, help="RK4 step [s] (default 1e-5)")
     p.add_argument("--numba-subset", type=positive_int, default=None,
                    help="states run through Numba (default all n); its time is extrapolated to n")
+    p.add_argument("--work-precision", metavar="FILE.png",
+                   help="measure every tolerance of --cvodes-rtols and --lsoda-rtols (not only the loosest accurate "
+                        "one) and plot rollouts per second against the final-state error of every row, the project's "
+                        "tiers as listed in --project-solvers; a point outside --tol-final is then not a failure")
     p.add_argument("--tol-final", type=positive_float, default=1e-6,
                    help="required max |q(t1) - q_ref(t1)| [rad] (default 1e-6)")
     add_common_args(p, "side_by_side")
@@ -167,6 +179,7 @@ def main(argv=None) -> int:
     from .model_casadi import cvodes_final_states, cvodes_stats
 
     for method in methods:
+        chosen = False
         for rtol in sorted(args.cvodes_rtols, reverse=True):
             times, y = timed(lambda m=method, r=rtol: cvodes_final_states(x0s, P, args.t1, threads, method=m, rtol=r),
                              args.repeats)
@@ -174,14 +187,18 @@ def main(argv=None) -> int:
                        args.n, args.n, times, 0.0)
             row.update(cvodes_stats(sample, P, args.t1, method=method, rtol=rtol))
             err = error_of(y, args.n)
-            if err.max() <= args.tol_final or rtol == min(args.cvodes_rtols):
+            if not chosen and (err.max() <= args.tol_final or rtol == min(args.cvodes_rtols)):
                 rows.append(row)
                 finals.append(y)
+                chosen = True
+            else:
+                attempts.append({**row, "max_final_error": float(err.max())})
+            if chosen and not args.work_precision:
                 break
-            attempts.append({**row, "max_final_error": float(err.max())})
 
     n_lsoda = min(args.lsoda_subset, args.n)
     lsoda_final_states(X[:1], P, 0.01)  # load the compiled vector field from Numba's cache before timing
+    chosen = False
     for rtol in sorted(args.lsoda_rtols, reverse=True):
         start = time.perf_counter()
         y, nst, nfe, nje = lsoda_final_states(X[:n_lsoda], P, args.t1, rtol=rtol, atol=rtol)
@@ -190,11 +207,14 @@ def main(argv=None) -> int:
         row.update(steps_per_rollout=float(nst.mean()), rhs_per_rollout=float(nfe.mean()),
                    jacobians_per_rollout=float(nje.mean()))
         err = error_of(y, n_lsoda)
-        if err.max() <= args.tol_final or rtol == min(args.lsoda_rtols):
+        if not chosen and (err.max() <= args.tol_final or rtol == min(args.lsoda_rtols)):
             rows.append(row)
             finals.append(y)
+            chosen = True
+        else:
+            attempts.append({**row, "max_final_error": float(err.max())})
+        if chosen and not args.work_precision:
             break
-        attempts.append({**row, "max_final_error": float(err.max())})
 
     n_numba = min(args.numba_subset or args.n, args.n)
     start = time.perf_counter()
@@ -240,11 +260,50 @@ def main(argv=None) -> int:
     config = {k: v for k, v in vars(args).items() if k != "out"}
     save(out, "side_by_side", config, rows, reference={"rtol": args.reference_rtol, "seconds": reference_s},
          attempts=attempts, accuracy_met=accurate, x0=x0s)
+    if args.work_precision:
+        save_figure(work_precision_figure(rows + attempts, args.tol_final, args.n, args.t1), args.work_precision)
+        print(f"wrote {args.work_precision}")
+        missed = [f"{r['method']} ({r['setting']})" for r in rows if not r["accurate"]]
+        if missed:
+            print(f"outside {args.tol_final:g} rad (a point of the sweep, not a failure): {'; '.join(missed)}")
+        return 0
     if not accurate:
         failed = ", ".join(r["method"] for r in rows if not r["accurate"])
         print(f"ACCURACY NOT MET (> {args.tol_final:g} rad): {failed}")
         return 1
     return 0
+
+
+def family(row: dict) -> str:
+    """The curve a row belongs to in the work-precision figure: the method without its tolerance."""
+    method = row["method"]
+    if method.startswith("project "):
+        return f"project {method.split()[1].upper()} ({row['setting'].split()[0]})"
+    return method
+
+
+def work_precision_figure(rows: list[dict], tol: float, n: int, t1: float) -> Figure:
+    """Rollouts per second against the largest final-state error, one curve per method over its tolerances."""
+    fig = Figure(figsize=(8, 5.5), layout="constrained")
+    ax = fig.subplots()
+    curves: dict[str, list[dict]] = {}
+    for r in rows:
+        if r.get("max_final_error") is not None and r.get("rollouts_per_s"):
+            curves.setdefault(family(r), []).append(r)
+    for name, points in curves.items():
+        points.sort(key=lambda r: r["max_final_error"])
+        err = [max(r["max_final_error"], 1e-12) for r in points]
+        ax.plot(err, [r["rollouts_per_s"] for r in points], marker="o", label=name)
+    ax.axvline(tol, color="0.4", linestyle="--", linewidth=1)
+    ax.text(tol, ax.get_ylim()[0], f" {tol:g} rad", color="0.3", fontsize=8, va="bottom")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("max over states of |q(t1) - q_ref(t1)| [rad]")
+    ax.set_ylabel("rollouts per second (two cores)")
+    ax.set_title(f"work-precision: {n} states of the default distribution, paper gains, {t1:g} s")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=7)
+    return fig
 
 
 def tier_spec(text: str):

@@ -125,6 +125,23 @@ def test_side_by_side(tmp_path):
     assert len(data["x0"]) == 3
 
 
+def test_side_by_side_work_precision_measures_every_tolerance(tmp_path):
+    png = tmp_path / "wp.png"
+    rc, data = run(side_by_side, tmp_path, "--n", 2, "--t1", 0.05, "--scipy-subset", 1, "--numba-dt", 5e-3,
+                   "--repeats", 1, "--tol-final", 1e-8, "--project-solvers", "accurate",
+                   "--cvodes-rtols", "1e-12,1e-6,1e-9", "--cvodes-methods", "bdf", "--lsoda-subset", 1,
+                   "--lsoda-rtols", "1e-6,1e-12", "--stats-sample", 1, "--work-precision", png)
+    assert rc == 0 and not data["accuracy_met"]  # RK4 misses: a point of the sweep, not a failure
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    points = data["results"] + data["attempts"]
+    cvodes = sorted(r["setting"] for r in points if r["method"].startswith("CasADi"))
+    assert len(cvodes) == 3 and len([r for r in points if r["method"].startswith("SciPy LSODA")]) == 2
+    # The table's row is still the loosest accurate tolerance; the others are the sweep's points.
+    (row,) = [r for r in data["results"] if r["method"].startswith("CasADi")]
+    assert "1e-09" in row["setting"] and row["accurate"]
+    assert {side_by_side.family(r) for r in points} >= {"project ACCURATE (Tsit5)", "CasADi + CVODES BDF"}
+
+
 def test_side_by_side_bad_numba_step_exits_2_and_writes_nothing(tmp_path, capsys):
     out = tmp_path / "out.json"
     with pytest.raises(SystemExit) as e:
