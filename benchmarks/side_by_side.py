@@ -174,6 +174,16 @@ def main(argv=None) -> int:
     def error_of(q, n):
         return np.abs(q[:, :2] - q_ref[:n]).max(axis=1)
 
+    def keep(row, y, err, tightest: bool, chosen: bool) -> bool:
+        """Tolerances are tried loosest first: the first within --tol-final (or the tightest) is the table's row,
+        every other one measured an attempt. Whether a row is chosen now."""
+        if not chosen and (err.max() <= args.tol_final or tightest):
+            rows.append(row)
+            finals.append(y)
+            return True
+        attempts.append({**row, "max_final_error": float(err.max())})
+        return chosen
+
     P = loop_parameters(loop)
     X = np.hstack([x0s, np.zeros((args.n, 3))])
     from .model_casadi import cvodes_final_states, cvodes_stats
@@ -186,13 +196,7 @@ def main(argv=None) -> int:
             row = _row(f"CasADi + CVODES {method.upper()}", f"Newton, rtol=atol={rtol:g}, map over {threads} threads",
                        args.n, args.n, times, 0.0)
             row.update(cvodes_stats(sample, P, args.t1, method=method, rtol=rtol))
-            err = error_of(y, args.n)
-            if not chosen and (err.max() <= args.tol_final or rtol == min(args.cvodes_rtols)):
-                rows.append(row)
-                finals.append(y)
-                chosen = True
-            else:
-                attempts.append({**row, "max_final_error": float(err.max())})
+            chosen = keep(row, y, error_of(y, args.n), rtol == min(args.cvodes_rtols), chosen)
             if chosen and not args.work_precision:
                 break
 
@@ -206,13 +210,7 @@ def main(argv=None) -> int:
                    [time.perf_counter() - start], 0.0)
         row.update(steps_per_rollout=float(nst.mean()), rhs_per_rollout=float(nfe.mean()),
                    jacobians_per_rollout=float(nje.mean()))
-        err = error_of(y, n_lsoda)
-        if not chosen and (err.max() <= args.tol_final or rtol == min(args.lsoda_rtols)):
-            rows.append(row)
-            finals.append(y)
-            chosen = True
-        else:
-            attempts.append({**row, "max_final_error": float(err.max())})
+        chosen = keep(row, y, error_of(y, n_lsoda), rtol == min(args.lsoda_rtols), chosen)
         if chosen and not args.work_precision:
             break
 

@@ -18,6 +18,7 @@ def controller_color(name: str) -> str:
     """One colour per registered controller, the same in every figure (SFFTAC C0 blue, NSFTSMC C1 orange, ...)."""
     return f"C{controller_names().index(name) % 10}"
 
+
 class PaperFigure(NamedTuple):
     """One figure of the paper: its number, what it shows, of which rollout, and its caption.
 

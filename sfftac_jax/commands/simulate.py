@@ -2,7 +2,6 @@
 
 import argparse
 
-import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
@@ -19,7 +18,7 @@ from ..cli import (
     positive_float,
     resolve_robot,
 )
-from ..controllers import get_controller
+from ..controllers import build_controller, get_controller
 from ..digital import row_key, simulate_digital
 from ..gains import SFFTACGains, load_gains
 from ..io import prepare_out_dir, save_figure, write_json, write_npz
@@ -85,11 +84,11 @@ def check_success(traj: Trajectory, what: str) -> None:
 def run(args: argparse.Namespace) -> int:
     cls = get_controller(args.controller)
     gains = gains_for(args.gains, (args.controller,))[1][args.controller]
-    own = gains if isinstance(gains, cls.params_class) else cls.params_class()
-    if isinstance(gains, SFFTACGains) and cls.params_class is not SFFTACGains:  # lent: its u_max only
-        own = eqx.tree_at(lambda p: p.u_max, own, gains.u_max)
     check_horizon(args.t1)
     robot = resolve_robot(args)
+    # The parameters as given (lent SFFTAC gains: the controller's defaults at their u_max), before the robot's
+    # own actuator limit, if it has one, replaces u_max in the loop.
+    own = build_controller(args.controller, robot.nominal_arm, gains).params
     digital = digital_loop(args)
     out = prepare_out_dir(args.out)
     loop = robot.closed_loop(args.controller, gains, disturbance=not args.no_disturbance)
