@@ -38,8 +38,20 @@ def test_a_digital_run_reports_its_sets_the_deployment_and_the_worst_plant(tmp_p
     # The deployment conditions cut to the one the run trains on: its held-out rollouts are compiled already.
     train = DigitalLoop(rate=500, noise_q=1e-3, noise_qd=0.1)
     monkeypatch.setattr(deployment, "CONDITIONS", {"1khz_noise_1e-3": train})
+    # That condition takes the held-out digital sets' statistics: they must equal fresh rollouts.
+    evaluate_conditions, reused = deployment.evaluate_conditions, []
+
+    def checked(loop, sets, t1, weights, seed, u_max=30.0, known=None):
+        got = evaluate_conditions(loop, sets, t1, weights, seed, u_max, known)
+        fresh = evaluate_conditions(loop, sets, t1, weights, seed, u_max)
+        assert json.dumps(got, sort_keys=True) == json.dumps(fresh, sort_keys=True)
+        reused.append(set(known or ()))
+        return got
+
+    monkeypatch.setattr(deployment, "evaluate_conditions", checked)
     out = tmp_path / "tuned"
     assert optimize_gains.main([*DIGITAL, "--out", str(out)]) == 0
+    assert reused == [{"nominal", "uncertain"}] * 3  # before, after, NSFTSMC
     report = json.loads((out / "report.json").read_text())
     assert report["config"]["digital"]["rate_hz"] == 500 and report["config"]["w_tail"] == 0.5
     for part in ("before", "after", "nsftsmc"):

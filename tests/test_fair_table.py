@@ -64,6 +64,33 @@ def test_reuse_keeps_a_finished_run_with_the_same_options(tmp_path, monkeypatch)
     assert calls == [["--controller", "ct-pd", "--iters", "4", "--out", str(out)]]
 
 
+def test_reuse_continues_a_run_that_has_a_checkpoint(tmp_path, monkeypatch):
+    """A run of other options with a checkpoint is continued (--resume: the tuner checks its training
+    options), and its wall time is the tuner's record, not this call's."""
+    out = tmp_path / "ct-pd"
+    out.mkdir()
+    (out / "report.json").write_text(json.dumps({"wall_s": 42.0}))
+    (out / "checkpoint.npz").write_bytes(b"")
+    (out / "fair_table_argv.json").write_text(json.dumps(["--controller", "ct-pd", "--no-deployment"]))
+    from tuning import optimize_gains
+
+    calls = []
+
+    def resumed(argv):
+        calls.append(argv)
+        (out / "report.json").write_text(json.dumps({"wall_s": 50.0}))
+        return 0
+
+    monkeypatch.setattr(optimize_gains, "main", resumed)
+    args = fair_table.build_parser().parse_args(["--out", str(tmp_path), "--reuse"])
+    assert fair_table.tune(args, "ct-pd", out) == 50.0
+    assert calls == [["--controller", "ct-pd", "--resume", str(out)]]
+    assert json.loads((out / "fair_table_argv.json").read_text()) == ["--controller", "ct-pd"]
+    args = fair_table.build_parser().parse_args(["--out", str(tmp_path)])  # without --reuse: tuned afresh
+    fair_table.tune(args, "ct-pd", out)
+    assert calls[-1] == ["--controller", "ct-pd", "--out", str(out)]
+
+
 def test_unknown_controller_is_one_line_and_exit_2(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         fair_table.main(["--controllers", "sfftac,pid", "--out", str(tmp_path / "t")])

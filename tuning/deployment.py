@@ -40,14 +40,25 @@ TV_RATIO_1KHZ = 1.5
 """Torque variation of the tuned gains over the starting gains', at most, at 1 kHz with the large noise."""
 
 
-def evaluate_conditions(loop, sets: dict, t1: float, weights: CostWeights, noise_seed: int, u_max=30.0) -> dict:
+def evaluate_conditions(
+    loop, sets: dict, t1: float, weights: CostWeights, noise_seed: int, u_max=30.0, known: dict | None = None,
+) -> dict:
     """{condition: {set: heldout.statistics}} of `loop` (a controller with its parameters) for sets =
     {name: (x0s, plants)}; row i's noise keyed by fold_in(PRNGKey(noise_seed), i), the same rows and noise
-    for every controller."""
+    for every controller.
+
+    known: {set: statistics} already computed on the same rows, noise seed, t1 and weights under the digital
+    loop `weights.digital` (the tuner's held-out digital sets); a condition equal to that loop takes them
+    instead of running the rollouts again (the same numbers: the digital loop's rows do not depend on how
+    they are batched)."""
     out = {}
     for cond, digital in CONDITIONS.items():
         out[cond] = {}
+        same = known is not None and weights.digital is not None and weights.digital.describe() == digital.describe()
         for name, batch in sets.items():
+            if same and name in known:
+                out[cond][name] = known[name]
+                continue
             metrics = heldout.evaluate(loop, batch, t1, digital, noise_seed)
             out[cond][name] = heldout.statistics(metrics, weights, t1, u_max)
     return out

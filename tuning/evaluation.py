@@ -147,16 +147,23 @@ def optimality_gaps(evaluate: Evaluator, bounds: list[dict], state: dict, nsftsm
     return gaps, notes
 
 
-def robustness_checks(args, robot, state: dict, evaluate: Evaluator, spread: PlantSpread, say) -> dict:
+def robustness_checks(args, robot, state: dict, evaluate: Evaluator, spread: PlantSpread, say,
+                      nsftsmc: dict | None = None) -> dict:
     """The report's deployment section (tuning.deployment.CONDITIONS on the held-out states, for the starting
-    gains, the tuned gains and NSFTSMC, with its targets) and the worst plants of the adversarial search."""
+    gains, the tuned gains and NSFTSMC, with its targets) and the worst plants of the adversarial search.
+
+    A condition that is the training loop's takes the held-out digital sets of state["before"],
+    state["best"] and `nsftsmc` (Evaluator results) rather than rolling them out again."""
     cls = get_controller(evaluate.controller)
     init, after = cls.params_from_dict(state["config"]["init"]), cls.params_from_dict(state["best"]["gains"])
     sets = {name: evaluate.heldout_rows(name) for name in ("nominal", "uncertain") if name in evaluate.sets}
     t1, weights, seed = evaluate.t1, evaluate.weights, evaluate.noise_seed
     say(f"deployment check: {', '.join(deployment.CONDITIONS)} on {len(sets)} held-out set(s) ...")
     loops = {"before": evaluate.loop(init), "after": evaluate.loop(after), "nsftsmc": evaluate.loop(init, "nsftsmc")}
-    stats = {label: deployment.evaluate_conditions(loop, sets, t1, weights, seed, evaluate.u_max)
+    held = {"before": state["before"], "after": state["best"], "nsftsmc": nsftsmc}
+    known = {label: {name: ev["stats"][f"digital_{name}"] for name in sets if f"digital_{name}" in ev["stats"]}
+             for label, ev in held.items() if ev is not None}
+    stats = {label: deployment.evaluate_conditions(loop, sets, t1, weights, seed, evaluate.u_max, known.get(label))
              for label, loop in loops.items()}
     out = {"deployment": {"conditions": {k: d.describe() for k, d in deployment.CONDITIONS.items()},
                           "noise_seed": seed, **stats,

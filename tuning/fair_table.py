@@ -12,7 +12,9 @@ mean ISE, settling time p50 / p95 / worst (never settled = inf), states not sett
 peak |u|, torque variation per second (digital loop), the certified T_max where the controller has a
 certificate, and the tuning wall time. Writes DIR/fair_table.json, fair_table.csv, fair_table.md (the tables
 of docs/fair_table.md) and fair_table.png. `--reuse` keeps a controller's finished run (its report.json
-written with the same options) instead of tuning it again.
+written with the same options) instead of tuning it again, and continues one that has a checkpoint of the
+same training options (`--resume`): an interrupted run, or one finished with other reporting options (say
+`--no-deployment`, whose deployment check then runs on the tuned gains without tuning again).
 """
 
 import argparse
@@ -30,7 +32,7 @@ from sfftac_jax.io import prepare_out_dir, save_figure, write_json, write_text
 from sfftac_jax.parameters import read_json
 from sfftac_jax.plots import controller_color
 
-from . import deployment
+from . import checkpoint, deployment
 
 CONDITIONS = {
     "continuous, nominal plant": ("report", "nominal"),
@@ -60,7 +62,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, metavar="DIR", help="writes DIR/NAME/ per controller and the tables")
     p.add_argument("--controllers", type=controller_list, default=None, metavar="NAME[,NAME...]",
                    help=f"controllers to tune (default: every registered one: {', '.join(controller_names())})")
-    p.add_argument("--reuse", action="store_true", help="keep a controller's finished run in DIR/NAME")
+    p.add_argument("--reuse", action="store_true",
+                   help="keep a controller's finished run in DIR/NAME; continue one with a checkpoint of the same "
+                        "training options (interrupted, or finished with other reporting options)")
     g = p.add_argument_group("the budget and seeds, the same for every controller (default: the tuner's)")
     for flag in PASSED:
         g.add_argument(flag, metavar="VALUE", help=f"passed to python -m tuning.optimize_gains {flag}")
@@ -91,12 +95,16 @@ def tune(args: argparse.Namespace, name: str, out: Path) -> float:
     if args.reuse and report.is_file() and (out / "fair_table_argv.json").is_file():
         if read_json(out / "fair_table_argv.json", "run record") == argv:
             return float(read_json(report, "report")["wall_s"])
+    resume = args.reuse and (out / checkpoint.FILENAME).is_file()
     start = time.perf_counter()
-    rc = optimize_gains.main([*argv, "--out", str(out)])
+    # A checkpoint of other options: the tuner continues it (it refuses one whose training options differ),
+    # so a finished run's final evaluation and checks run again under the new reporting options.
+    rc = optimize_gains.main([*argv, "--resume" if resume else "--out", str(out)])
     if rc != 0:
         raise RuntimeError(f"tuning {name} failed (exit code {rc}); see its message above")
     write_json(out / "fair_table_argv.json", argv)
-    return time.perf_counter() - start
+    # A continued run's wall time is the tuner's own record, summed over its sessions.
+    return float(read_json(report, "report")["wall_s"]) if resume else time.perf_counter() - start
 
 
 def rows_of(name: str, report: dict, wall: float) -> list[dict]:

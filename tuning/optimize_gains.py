@@ -356,7 +356,7 @@ def run(args: argparse.Namespace) -> int:
     gaps, gap_notes = optimality_gaps(evaluate, bounds, state, nsftsmc)
     for note in gap_notes:
         say(f"note: {note}")
-    checks = {} if args.no_deployment else robustness_checks(args, robot, state, evaluate, spread, say)
+    checks = {} if args.no_deployment else robustness_checks(args, robot, state, evaluate, spread, say, nsftsmc)
     wall = wall0 + time.perf_counter() - t_start
     write_outputs(out, args, robot, state, nsftsmc, gaps, evaluate.t, wall, gap_notes, checks)
     checkpoint.save(out, dict(state, wall_s=wall))
