@@ -32,7 +32,8 @@ def test_two_processes_on_localhost_match_one_process(tmp_path):
     procs = [
         subprocess.Popen(
             [sys.executable, "-m", "sfftac_jax", "montecarlo", "--ics", str(ics), "--controller", "sfftac",
-             "--t1", str(T1), "--tol", str(TOL), "--chunk", "2", "--no-progress", "--out", str(tmp_path / f"out{i}"),
+             "--t1", str(T1), "--tol", str(TOL), "--chunk", "2", "--solver", "accurate", "--no-progress",
+             "--out", str(tmp_path / f"out{i}"),
              "--coordinator", f"localhost:{port}", "--num-processes", "2", "--process-id", str(i)],
             env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
         )

@@ -35,21 +35,23 @@ def one_error_line(capsys) -> list[str]:
 
 # ---- item 2: every solver tier through each command's default engine --------------------------------------------
 # Run elsewhere: simulate's accurate and stiff tiers (tests/test_cli.py), montecarlo's accurate tier
-# (tests/test_montecarlo.py, through main), reproduce's one tier, accurate (tests/test_cli.py).
+# (tests/test_montecarlo.py, through main, where auto picks it), reproduce's one tier, accurate (tests/test_cli.py).
 
 
-@pytest.mark.parametrize("argv", [
-    ["simulate", "--case", "1", "--controller", "sfftac", "--solver", "fast"],
-    *(["montecarlo", "--n", "2", "--controller", "sfftac", "--solver", s, "--no-progress"]
-      for s in ("fast", "stiff")),
-], ids=["simulate-fast", "montecarlo-fast", "montecarlo-stiff"])
-def test_every_solver_tier_runs_through_the_default_engine(argv, tmp_path):
+@pytest.mark.parametrize("argv, tier", [
+    (["simulate", "--case", "1", "--controller", "sfftac", "--solver", "fast"], "fast"),
+    (["montecarlo", "--n", "2", "--controller", "sfftac", "--solver", "fast", "--no-progress"], "fast"),
+    # The default, auto: SFFTAC on the two-link arm's nominal plant runs the stiff tier.
+    (["montecarlo", "--n", "2", "--controller", "sfftac", "--no-progress"], "stiff"),
+], ids=["simulate-fast", "montecarlo-fast", "montecarlo-auto-stiff"])
+def test_every_solver_tier_runs_through_the_default_engine(argv, tier, tmp_path):
     # montecarlo --solver fast crashed in the queue (a Python True for `keep`, ~True == -2).
     out = tmp_path / "out"
     assert run_cli([*argv, "--t1", T1, "--out", str(out)]) == 0
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["solver"] == argv[argv.index("--solver") + 1]
+    assert summary["solver"] == (argv[argv.index("--solver") + 1] if "--solver" in argv else "auto")
     if argv[0] == "montecarlo":
+        assert summary["sfftac"]["solver"] == tier
         assert summary["sfftac"]["failed"]["count"] == 0
         metrics = np.load(out / "montecarlo.npz")
         assert metrics["sfftac_success"].all() and np.isfinite(metrics["sfftac_ise"]).all()

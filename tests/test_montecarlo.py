@@ -306,3 +306,26 @@ def test_bad_flags_are_argparse_errors(tmp_path, args):
         main(["montecarlo", *args, "--out", str(out)])
     assert e.value.code == 2
     assert not out.exists()
+
+
+@pytest.mark.parametrize("flags, controller, tier", [
+    ([], "sfftac", "stiff"),  # validated (benchmarks.validate_tier) and 4x faster: the default
+    ([], "nsftsmc", "accurate"),  # validated, but slower than Tsit5
+    ([], "ct-pid", "accurate"),  # never validated
+    (["--no-saturation"], "sfftac", "accurate"),
+    (["--no-disturbance"], "sfftac", "accurate"),
+    (["--plant-spread", "0.2"], "sfftac", "accurate"),
+    (["--t1", "20"], "sfftac", "accurate"),
+    (["--tol", "0.001"], "sfftac", "accurate"),
+    (["--robot", "puma560"], "sfftac", "accurate"),
+    (["--solver", "accurate"], "sfftac", "accurate"),
+    (["--solver", "fast"], "nsftsmc", "fast"),
+])  # fmt: skip
+def test_auto_picks_the_stiff_tier_only_where_it_was_validated(flags, controller, tier):
+    from sfftac_jax.cli import build_parser
+    from sfftac_jax.commands.montecarlo import solver_for
+    from sfftac_jax.robots import get_robot
+    from sfftac_jax.uncertainty import PlantSpread
+
+    args = build_parser().parse_args(["montecarlo", *flags, "--out", "unused"])
+    assert solver_for(args, get_robot(args.robot), controller, PlantSpread(args.plant_spread, args.payload)) == tier

@@ -89,11 +89,12 @@ def add_parser(sub) -> None:
                    help="range of each qd_i(0) [rad/s] (default -1 1)")
     p.add_argument("--no-saturation", action="store_true", help="apply v unclipped (and drop the auxiliary system)")
     p.add_argument("--no-disturbance", action="store_true", help="switch the paper's d(t) off")
-    p.add_argument("--solver", choices=sorted(SOLVERS), default="accurate",
-                   help="accurate: adaptive Tsit5 rtol 1e-9 (default; see docs/montecarlo.md); "
-                        "stiff: Rodas5P rtol 1e-7, validated with saturation and disturbance on "
-                        "(benchmarks/results/validate_tier.json); "
-                        "fast: RK4 dt=2e-4")
+    p.add_argument("--solver", choices=("auto", *sorted(SOLVERS)), default="auto",
+                   help="auto (default): stiff where it was validated to give accurate's statistics and runs faster "
+                        "(SFFTAC on the two-link arm, nominal plant, saturation and disturbance on, t1 <= 10 s, "
+                        "--tol >= 0.01), accurate elsewhere; accurate: adaptive Tsit5 rtol 1e-9, the reference "
+                        "(docs/montecarlo.md); stiff: Rodas5P rtol 1e-7, validated with saturation and disturbance "
+                        "on (benchmarks/results/validate_tier_pi.json); fast: RK4 dt=2e-4")
     p.add_argument("--chunk", type=positive_int, default=DEFAULT_CHUNK,
                    help=f"rollouts per compiled call (default {DEFAULT_CHUNK}), made a multiple of the devices")
     p.add_argument("--engine", choices=ENGINES, default="queue",
@@ -168,6 +169,21 @@ def check_solver_covered(args) -> None:
     if args.solver == "stiff" and (args.no_saturation or args.no_disturbance):
         raise UsageError("--solver stiff is validated only with saturation and disturbance on "
                          "(python -m benchmarks.validate_tier); use --solver accurate")
+
+
+AUTO_T1 = 10.0
+"""The longest horizon [s] at which --solver auto picks the stiff tier: the validation's (benchmarks.validate_tier)."""
+
+
+def solver_for(args, robot, name: str, spread: PlantSpread) -> str:
+    """The tier of `name`'s rollouts: --solver, or for auto the stiff tier where it reproduced ACCURATE's
+    Monte-Carlo statistics and ran faster (a controller of robot.stiff_controllers, the nominal plant,
+    saturation and disturbance on, t1 and the settling band within the validation's), ACCURATE elsewhere."""
+    if args.solver != "auto":
+        return args.solver
+    validated = (name in robot.stiff_controllers and spread.is_nominal and not args.no_saturation
+                 and not args.no_disturbance and args.t1 <= AUTO_T1 and args.tol >= TOL)
+    return "stiff" if validated else "accurate"
 
 
 def check_distributed(args) -> None:
@@ -251,8 +267,9 @@ def run(args: argparse.Namespace) -> int:
     for name in controllers:
         loop = robot.closed_loop(name, params[name], disturbance=not args.no_disturbance,
                                  saturation=not args.no_saturation)
+        tier = solver_for(args, robot, name, spread)
         mc = run_rollouts(
-            loop, x0s, args.t1, plants=plants, solver=SOLVERS[args.solver], tol=args.tol, chunk=args.chunk,
+            loop, x0s, args.t1, plants=plants, solver=SOLVERS[tier], tol=args.tol, chunk=args.chunk,
             lanes=args.lanes, engine=args.engine, progress=not args.no_progress, desc=name, digital=digital,
             noise_seed=args.noise_seed,
         )
@@ -267,6 +284,7 @@ def run(args: argparse.Namespace) -> int:
         stats["n_in_envelope"] = int(np.sum(np.all(np.isfinite(m["err"]), axis=1)))
         if digital is not None:
             stats.update(torque_variation_statistics(m["torque_variation"]))
+        stats["solver"] = tier if digital is None else "digital"
         stats["timing"] = {"compile_s": mc.compile_s, "run_s": mc.run_s, "rollouts_per_s": mc.rollouts_per_s}
         per_controller[name] = stats
         if stats["failed"]["count"] and writer:

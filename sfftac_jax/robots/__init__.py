@@ -74,6 +74,10 @@ class Robot:
     description's vector field is library code of many small ops (5x per state one at a time against 8 vmapped,
     benchmarks/robots.py); the two-link arm's closed form is not, and its adaptive steps would make each lane
     wait for the slowest (the tuner's held-out sets)."""
+    stiff_controllers: tuple[str, ...] = ()
+    """Controllers whose Monte-Carlo on this arm `montecarlo --solver auto` (the default) runs with the STIFF tier
+    (Rodas5P): those for which it reproduced ACCURATE's statistics (benchmarks.validate_tier) and ran faster;
+    every other controller, and every other arm, keeps ACCURATE."""
 
     @property
     def n(self) -> int:
@@ -134,6 +138,8 @@ def make_two_link() -> Robot:
         true_arm_name="paper_true_arm",
         optimality_gap=True,
         vmapped_rollouts=False,
+        # SFFTAC's boundary layer is stiff: Rodas5P 4.4x Tsit5 at equal statistics; NSFTSMC is not (0.66x).
+        stiff_controllers=("sfftac",),
     )
 
 
