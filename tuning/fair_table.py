@@ -200,7 +200,9 @@ def figure(rows: list[dict]) -> Figure:
     axes[0].set_ylabel("mean ISE [rad^2 s]")
     axes[1].set_ylabel("settling p95 [s] (10: never)")
     axes[1].set_xticks(x, [c.replace(", ", "\n") for c in conditions], fontsize=8)
-    axes[0].legend(fontsize=7, ncol=2)
+    # Above the bars: inside the axes it covers a condition's group.
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside upper center", ncol=len(names), fontsize=7)
     for ax in axes:
         ax.grid(alpha=0.3, axis="y")
     return fig
