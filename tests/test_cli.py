@@ -277,9 +277,10 @@ def test_each_figure_plots_its_rollout_and_quantity():
             assert len(plotted) == len(expected)
 
 
+@pytest.mark.xdist_group("reference_solution")  # the program of test_rosenbrock's 10 s STIFF solve, compiled once
 def test_simulate_with_the_stiff_tier(tmp_path):
     out = tmp_path / "out"
-    argv = ["simulate", "--case", "1", "--controller", "sfftac", "--t1", str(T1), "--solver", "stiff"]
+    argv = ["simulate", "--case", "1", "--controller", "sfftac", "--t1", "10", "--solver", "stiff"]
     assert main([*argv, "--out", str(out)]) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["solver"] == "stiff" and summary["num_steps"] > 0

@@ -79,6 +79,7 @@ def test_robertson_against_scipy_radau(solver):
     assert int(sol.stats["num_steps"]) < 1000
 
 
+@pytest.mark.xdist_group("reference_solution")  # the worker that holds the SciPy solves (a per-process cache)
 def test_closed_loop_final_state_against_dop853_reference():
     # The STIFF tier's promise is q(t1) within 1e-6 rad (it is looser mid-trajectory than ACCURATE).
     for case in (1, 2):
