@@ -164,9 +164,14 @@ def load_ics(path: str, n_joints: int = 2) -> np.ndarray:
     return x
 
 
+def stiff_validated_loop(args) -> bool:
+    """Saturation and disturbance on: the loop on which benchmarks.validate_tier ran the stiff tier."""
+    return not (args.no_saturation or args.no_disturbance)
+
+
 def check_solver_covered(args) -> None:
     """The stiff tier reproduces ACCURATE's statistics only where its validation ran (benchmarks.validate_tier)."""
-    if args.solver == "stiff" and (args.no_saturation or args.no_disturbance):
+    if args.solver == "stiff" and not stiff_validated_loop(args):
         raise UsageError("--solver stiff is validated only with saturation and disturbance on "
                          "(python -m benchmarks.validate_tier); use --solver accurate")
 
@@ -181,8 +186,8 @@ def solver_for(args, robot, name: str, spread: PlantSpread) -> str:
     saturation and disturbance on, t1 and the settling band within the validation's), ACCURATE elsewhere."""
     if args.solver != "auto":
         return args.solver
-    validated = (name in robot.stiff_controllers and spread.is_nominal and not args.no_saturation
-                 and not args.no_disturbance and args.t1 <= AUTO_T1 and args.tol >= TOL)
+    validated = (name in robot.stiff_controllers and spread.is_nominal and stiff_validated_loop(args)
+                 and args.t1 <= AUTO_T1 and args.tol >= TOL)
     return "stiff" if validated else "accurate"
 
 
