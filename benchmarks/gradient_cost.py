@@ -2,7 +2,7 @@
 
     python -m benchmarks.gradient_cost [--horizons 1,2,5,10] [--batch 8] [--solver accurate|stiff|fast]
                                        [--modes forward,reverse,forward_mode,tuner,cvodes] [--varpi2 V]
-                                       [--cvodes-rtol R] [--checkpoints N]
+                                       [--cvodes-rtol R] [--checkpoints N] [--tuner-loop digital|continuous]
                                        [--out FILE.json]
 
 The cost is the tuner's core objective, mean ISE over a batch of initial states (the paper's two cases
@@ -13,12 +13,13 @@ diffrax.ForwardMode (one tangent per gain); `tuner` the tuner's own batch value-
 `tuning.objective.batch_gradient` (its cost J, its solve and varpi2 floor, forward-mode, one state
 at a time per device), with `tuner_forward` = `tuning.objective.candidate_costs` of the same batch
 and gains as its forward cost, and `tuner_reverse` the same per-state cost and robust mean with
-reverse-mode gradients (all three only when `tuning` is importable); `cvodes` the same mean ISE and its
-gradient by CasADi + CVODES (BDF, Newton) forward sensitivities, `Function.map` over one thread per core
-(benchmarks/model_casadi.py), at rtol = atol = --cvodes-rtol; its row gives the gradient's relative difference
-to forward_mode's and forward_mode's time as a multiple of it (`x_cvodes`). Memory is XLA's buffer
-assignment for the compiled program (arguments + outputs + temporaries, `Compiled.memory_analysis()`),
-i.e. the program allocates; for the tuner modes, of the program one device runs over its share of the batch.
+reverse-mode gradients (all three only when `tuning` is importable; by default on the tuner's default loop and
+cost, the 1 kHz digital loop with sensor noise, `--tuner-loop continuous` for the exact loop); `cvodes` the same
+mean ISE and its gradient by CasADi + CVODES (BDF, Newton) forward sensitivities, `Function.map` over one thread
+per core (benchmarks/model_casadi.py), at rtol = atol = --cvodes-rtol; its row gives the gradient's relative
+difference to forward_mode's and forward_mode's time as a multiple of it (`x_cvodes`). Memory is XLA's buffer
+assignment for the compiled program (arguments + outputs + temporaries, `Compiled.memory_analysis()`), i.e. the
+program allocates; for the tuner modes, of the program one device runs over its share of the batch.
 The fraction of finite gradient entries is reported (the gradient hazard of docs/tuning.md).
 --checkpoints sets RecursiveCheckpointAdjoint's checkpoint count for the reverse modes (default diffrax's,
 about log2(max_steps), which re-runs steps in the backward pass; more checkpoints trade memory for fewer
@@ -82,6 +83,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--varpi2", type=positive_float, default=None,
                    help="varpi2 of the loop (default the paper's 1e-3, where gradients explode; "
                         "the tuner's floor is 0.03)")
+    p.add_argument("--tuner-loop", choices=("digital", "continuous"), default="digital",
+                   help="the loop and cost of the tuner modes: digital, the tuner's default run (1 kHz, sensor "
+                        "noise, its default weights); continuous, the exact continuous loop with the cost's "
+                        "plain weights (the tuner before the digital default). Default digital")
     p.add_argument("--no-tuner-memory", dest="memory", action="store_false",
                    help="skip the tuner modes' memory (XLA's analysis of a second compile of each program)")
     p.add_argument("--cvodes-rtol", type=positive_float, default=1e-8, help="rtol = atol of the cvodes mode (1e-8)")
@@ -129,9 +134,11 @@ class _ReverseStateGradient(NamedTuple):
 
         theta, reparam, dynamic = args
         loop = eqx.combine(dynamic, self.static)
-        x0, plant = row
+        x0, plant, *rest = row  # (x0, plant) or (x0, plant, noise id), as the tuner's rows
+        noise_id = rest[0] if rest else 0
         (J, ok), grad = jax.value_and_grad(
-            lambda th: rollout_cost(reparam.apply(th, loop), x0, plant, self.t1, self.weights, self.solver),
+            lambda th: rollout_cost(reparam.apply(th, loop), x0, plant, self.t1, self.weights, self.solver,
+                                    noise_id),
             has_aux=True,
         )(theta)
         return {"cost": J, "grad": grad, "success": ok}
@@ -168,13 +175,14 @@ def map_states_per_device(fn, args, rows) -> dict:
     return {k: np.concatenate([np.asarray(o[k]) for o in outs]) for k in outs[0]}
 
 
-def tuner_programs(t1: float, x0s, checkpoints: int | None = None) -> dict:
+def tuner_programs(t1: float, x0s, checkpoints: int | None = None, loop_kind: str = "digital") -> dict:
     """mode -> (call, per-state fn, its args, its rows), through `tuning`; {} if it is absent.
 
     call() returns (value, grad or None). tuner_forward: `candidate_costs` of the starting gains; tuner:
     `batch_gradient` (forward mode); tuner_reverse: the same per-state cost, solve and robust mean, with
     reverse-mode gradients. fn(args, row) is the per-state program each device maps over its rows (for
-    its memory).
+    its memory). loop_kind: "digital", the cost of the tuner's default run (its default options: the 1 kHz
+    loop with sensor noise, one noise id per row); "continuous", the exact loop with CostWeights()'s weights.
     """
     try:
         from tuning.objective import (
@@ -186,6 +194,8 @@ def tuner_programs(t1: float, x0s, checkpoints: int | None = None) -> dict:
             candidate_costs,
             robust_mean,
         )
+        from tuning.optimize_gains import build_parser as tuner_parser
+        from tuning.optimize_gains import cost_weights
         from tuning.params import Reparam
     except ImportError:
         return {}
@@ -198,7 +208,11 @@ def tuner_programs(t1: float, x0s, checkpoints: int | None = None) -> dict:
     loop = paper_closed_loop("sfftac", reparam.base)
     batch = (np.asarray(x0s, np.float64), batch_of(paper_true_arm(), len(x0s)))  # the nominal true plant
     theta = reparam.start()
-    weights = CostWeights()
+    if loop_kind == "digital":
+        weights = cost_weights(tuner_parser().parse_args([]))
+        batch = (*batch, np.arange(len(x0s)))  # each row's own sensor noise
+    else:
+        weights = CostWeights()
     reverse_solver = dataclasses.replace(TRAIN_SOLVER, adjoint=diffrax.RecursiveCheckpointAdjoint(checkpoints))
     dynamic, static = split_loop(loop)
     reverse_fn = _ReverseStateGradient(t1, weights, reverse_solver, static)
@@ -210,7 +224,7 @@ def tuner_programs(t1: float, x0s, checkpoints: int | None = None) -> dict:
 
     def reverse_mode():
         out = map_states_per_device(reverse_fn, grad_args, batch)
-        g = robust_mean(out["cost"], out["grad"], out["success"])
+        g = robust_mean(out["cost"], out["grad"], out["success"], weights.tail, weights.tail_level)
         return g.cost, g.grad
 
     triples = (np.repeat(theta[None], len(x0s), axis=0), *batch)
@@ -311,7 +325,8 @@ def main(argv=None) -> int:
             value, grad = (result, None) if mode == "forward" else result
             rows.append(_row(t1, mode, args.batch, compile_s, times, value, grad, memory_bytes(compiled)))
         if "tuner" in args.modes:
-            for mode, (call, fn, fn_args, fn_rows) in tuner_programs(t1, np.asarray(x0s), args.checkpoints).items():
+            for mode, (call, fn, fn_args, fn_rows) in tuner_programs(t1, np.asarray(x0s), args.checkpoints,
+                                                                     args.tuner_loop).items():
                 start = time.perf_counter()
                 call()  # the first call compiles (tuning caches the compiled function)
                 first_s = time.perf_counter() - start
@@ -345,7 +360,7 @@ def main(argv=None) -> int:
     if "tuner" in args.modes and not tuner_programs(args.horizons[0], np.asarray(x0s)):
         print("tuner mode skipped: tuning.objective is not importable")
     config = {"horizons": args.horizons, "batch": args.batch, "solver": args.solver, "modes": args.modes,
-              "varpi2": args.varpi2, "cvodes_rtol": args.cvodes_rtol,
+              "varpi2": args.varpi2, "cvodes_rtol": args.cvodes_rtol, "tuner_loop": args.tuner_loop,
               "checkpoints": args.checkpoints, "seed": args.seed, "repeats": args.repeats, "tuned_keys": TUNED_KEYS,
               "cost": "mean ISE over the batch, paper loop, disturbance and saturation on",
               "x0": np.asarray(x0s)}

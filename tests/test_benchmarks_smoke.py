@@ -164,9 +164,9 @@ def test_gradient_cost(tmp_path):
 
 
 def test_gradient_cost_tuner_modes(tmp_path):
-    # The tuner's own value-and-gradient (forward mode) and the reverse-mode variant agree (their memory, a second
-    # compile of each program: test_per_device_memory). 0.2 s: over the first 0.05 s the torque is saturated and
-    # the gradient is 0.
+    # The tuner's own value-and-gradient (forward mode) and the reverse-mode variant agree, on the tuner's default
+    # loop and cost (1 kHz with sensor noise, the tail term; their memory, a second compile of each program:
+    # test_per_device_memory). 0.2 s: over the first 0.05 s the torque is saturated and the gradient is 0.
     rc, data = run(gradient_cost, tmp_path, "--horizons", 0.2, "--batch", 2, "--modes", "tuner", "--repeats", 1,
                    "--no-tuner-memory")
     assert rc == 0
@@ -174,8 +174,10 @@ def test_gradient_cost_tuner_modes(tmp_path):
     assert set(rows) == {"tuner_forward", "tuner", "tuner_reverse"}
     assert rows["tuner"]["value"] == pytest.approx(rows["tuner_forward"]["value"], rel=1e-9)
     assert np.max(np.abs(rows["tuner"]["grad"])) > 0
+    assert rows["tuner_reverse"]["value"] == pytest.approx(rows["tuner"]["value"], rel=1e-9)
     assert rows["tuner_reverse"]["grad_rel_diff_to_tuner"] < 1e-4
     assert all(r["memory_bytes"] == {} for r in rows.values())
+    assert data["config"]["tuner_loop"] == "digital"
 
 
 def test_per_device_memory():

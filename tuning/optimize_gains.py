@@ -264,13 +264,17 @@ def write_gains(out: Path, gains: dict, zeta: float, n: int = 2, controller: str
         write_json(out / "gains.json", {"controller": controller, **to_dict(params)})
 
 
+def cost_weights(args: argparse.Namespace) -> CostWeights:
+    """The cost's weights and the loop it is measured on (`--rate` and the sensor options), from the options."""
+    return CostWeights(args.w_time, args.w_band, args.w_effort, args.w_chatter, args.w_tv, args.w_tail,
+                       args.tail_level, digital_loop(args), args.seed, args.continuous_fraction)
+
+
 def run(args: argparse.Namespace) -> int:
     init, robot, reparam, certificate, bounds, method, config, state, out_arg = check_inputs(args)
     out = prepare_out_dir(out_arg)
     t_start = time.perf_counter()
-    digital = digital_loop(args)
-    weights = CostWeights(args.w_time, args.w_band, args.w_effort, args.w_chatter, args.w_tv, args.w_tail,
-                          args.tail_level, digital, args.seed, args.continuous_fraction)
+    weights = cost_weights(args)
     cls = get_controller(args.controller)
     u_max = np.asarray(robot.closed_loop(args.controller, init).controller.u_max, np.float64)
     spread = PlantSpread(args.plant_spread, args.payload)
