@@ -99,3 +99,30 @@ def test_a_mixed_batch_costs_each_row_on_its_own_loop():
     np.testing.assert_allclose(mixed.per_state_cost, [a.cost for a in alone], rtol=1e-12)
     np.testing.assert_allclose(mixed.grad, np.mean([a.grad for a in alone], axis=0), rtol=1e-10)
     assert alone[0].cost != pytest.approx(alone[1].cost, rel=1e-6)  # the two loops differ on these rows
+
+
+def test_a_digital_batch_vmapped_per_device_equals_one_row_at_a_time():
+    """The digital rows of a batch share one vmap per device (part_lanes): the costs and gradients equal those of
+    the rows mapped one at a time, and the candidates' costs those of the gradient's batch."""
+    from sfftac_jax.closed_loop import paper_closed_loop
+    from sfftac_jax.gains import SFFTACGains
+    from sfftac_jax.montecarlo import map_states, split_loop
+    from sfftac_jax.uncertainty import batch_of
+    from tuning.objective import CostWeights, StateGradient, batch_gradient, candidate_costs, part_lanes
+    from tuning.params import Reparam
+
+    rp, loop = Reparam(SFFTACGains()), paper_closed_loop()
+    x0s = np.array([[0.4, 1.2, 0.0, 0.0], [0.1, 1.6, 0.5, -0.5], [-1.0, 0.3, 0.2, 0.1], [2.0, -0.5, -0.3, 0.4],
+                    [0.7, 0.7, 0.0, 1.0]])
+    batch = (x0s, batch_of(loop.plant, 5), np.arange(5.0))
+    w = CostWeights(tv=0.01, tail=0.5, digital=DigitalLoop(rate=500, noise_q=1e-3, noise_qd=0.1))
+    theta, t1 = rp.start(), 0.2
+    assert part_lanes(w, 5) == -(-5 // len(jax.devices())) > 1 and part_lanes(w._replace(digital=None), 5) is None
+    vmapped = batch_gradient(theta, rp, batch, t1, w, loop)
+    dynamic, static = split_loop(loop)
+    one = map_states(StateGradient(t1, w, static=static), (np.asarray(theta), rp, dynamic), batch, lanes=None)
+    alone = robust_mean(one["cost"], one["grad"], one["success"], w.tail, w.tail_level)
+    np.testing.assert_allclose(vmapped.per_state_cost, alone.per_state_cost, rtol=1e-12)
+    np.testing.assert_allclose(vmapped.grad, alone.grad, rtol=1e-10)
+    assert vmapped.cost == pytest.approx(alone.cost, rel=1e-12)
+    assert candidate_costs(theta[None], rp, batch, t1, w, loop)[0] == pytest.approx(alone.cost, rel=1e-12)

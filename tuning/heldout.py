@@ -17,14 +17,12 @@ from sfftac_jax.batch import rollout_metrics
 from sfftac_jax.closed_loop import ClosedLoop
 from sfftac_jax.digital import DigitalLoop, digital_rollout_metrics, row_key
 from sfftac_jax.metrics import TOL
-from sfftac_jax.montecarlo import map_states, percentile_inf, split_loop
+from sfftac_jax.montecarlo import DIGITAL_LANES, map_states, percentile_inf, split_loop
 from sfftac_jax.robots import get_robot
 from sfftac_jax.simulate import ACCURATE
 
 from .objective import CostWeights, band_integrand, tail_mean
 
-DIGITAL_LANES = 16
-"""Held-out digital rollouts vmapped together per device (as montecarlo.DIGITAL_LANES)."""
 ARM_LANES = 8
 """Held-out rollouts vmapped together per device for a robot whose rollouts gain from it (Robot.vmapped_rollouts)."""
 HELDOUT_T1 = 10.0

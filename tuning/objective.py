@@ -45,7 +45,7 @@ from jaxtyping import Array, Float
 from sfftac_jax.closed_loop import ClosedLoop
 from sfftac_jax.digital import DigitalLoop, row_key, simulate_digital
 from sfftac_jax.metrics import TOL, ise, tracking_error
-from sfftac_jax.montecarlo import map_states, split_loop
+from sfftac_jax.montecarlo import DIGITAL_LANES, map_states, split_loop
 from sfftac_jax.plant import AbstractManipulator
 from sfftac_jax.simulate import SolverConfig, save_grid, simulate
 
@@ -101,15 +101,27 @@ def row_parts(n_rows: int, weights: CostWeights, b: int | None = None) -> list[t
     return [(w, idx) for w, idx in parts if idx.size]
 
 
+def part_lanes(weights: CostWeights, n_rows: int) -> int | None:
+    """Rows of a part vmapped together on each device (map_states' lanes). The rows of a digital part all run
+    the same fixed sample grid, so one vmap over a device's share loses nothing to lockstep, and it amortises
+    XLA's per-operation cost over the lanes (measured on the default run's 14 rows: the value and gradient
+    2.2x faster than one row at a time). A continuous part's adaptive solves differ in length: one at a time."""
+    share = -(-n_rows // len(jax.devices()))
+    if weights.digital is None or share <= 1:
+        return None
+    return min(share, DIGITAL_LANES)
+
+
 def _map_parts(make, args, rows: tuple, weights: CostWeights, b: int | None = None) -> dict:
     """map_states of make(weights of the part) over each part of `rows` (row_parts), reassembled in row order."""
     n_rows = len(rows[0])
     parts = row_parts(n_rows, weights, b)
     if len(parts) == 1:
-        return map_states(make(parts[0][0]), args, rows)
+        return map_states(make(parts[0][0]), args, rows, part_lanes(parts[0][0], n_rows))
     out = {}
     for w, idx in parts:
-        part = map_states(make(w), args, jax.tree.map(lambda a, idx=idx: np.asarray(a)[idx], rows))
+        part = map_states(make(w), args, jax.tree.map(lambda a, idx=idx: np.asarray(a)[idx], rows),
+                          part_lanes(w, idx.size))
         for key, value in part.items():
             value = np.asarray(value)
             if key not in out:
