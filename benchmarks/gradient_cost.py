@@ -144,17 +144,17 @@ class _ReverseStateGradient(NamedTuple):
         return {"cost": J, "grad": grad, "success": ok}
 
 
-def _mapped(fn):
+def _mapped(fn, lanes: int | None = None):
     # The class is part of the key: equal NamedTuples of different classes compare (and hash) equal.
-    return _mapped_cached(type(fn), fn)
+    return _mapped_cached(type(fn), fn, lanes)
 
 
 @functools.cache
-def _mapped_cached(kind: type, fn):
-    return jax.jit(lambda args, xs: jax.lax.map(lambda x0: fn(args, x0), xs))
+def _mapped_cached(kind: type, fn, lanes: int | None):
+    return jax.jit(lambda args, xs: jax.lax.map(lambda x0: fn(args, x0), xs, batch_size=lanes))
 
 
-def map_states_per_device(fn, args, rows) -> dict:
+def map_states_per_device(fn, args, rows, lanes: int | None = None) -> dict:
     """Like sfftac_jax.montecarlo.map_states (one state at a time on each device), but with one jitted call per
     device, each from its own thread, instead of shard_map: diffrax's reverse mode (equinox's
     closure_convert in the checkpointed loop) fails inside shard_map with check_vma=False. Threads, because
@@ -164,7 +164,7 @@ def map_states_per_device(fn, args, rows) -> dict:
     n = len(jax.tree.leaves(rows)[0])
     blocks = [jax.tree.map(lambda a, idx=idx: np.asarray(a, np.float64)[idx], rows)
               for idx in np.array_split(np.arange(n), len(devices))]
-    mapped = _mapped(fn)
+    mapped = _mapped(fn, lanes)
 
     def run(block_device):
         b, d = block_device
@@ -176,13 +176,14 @@ def map_states_per_device(fn, args, rows) -> dict:
 
 
 def tuner_programs(t1: float, x0s, checkpoints: int | None = None, loop_kind: str = "digital") -> dict:
-    """mode -> (call, per-state fn, its args, its rows), through `tuning`; {} if it is absent.
+    """mode -> (call, per-state fn, its args, its rows, lanes), through `tuning`; {} if it is absent.
 
     call() returns (value, grad or None). tuner_forward: `candidate_costs` of the starting gains; tuner:
     `batch_gradient` (forward mode); tuner_reverse: the same per-state cost, solve and robust mean, with
-    reverse-mode gradients. fn(args, row) is the per-state program each device maps over its rows (for
-    its memory). loop_kind: "digital", the cost of the tuner's default run (its default options: the 1 kHz
-    loop with sensor noise, one noise id per row); "continuous", the exact loop with CostWeights()'s weights.
+    reverse-mode gradients. fn(args, row) is the per-state program each device maps over its rows, `lanes`
+    of them vmapped together as the tuner does (`tuning.objective.part_lanes`), for its memory.
+    loop_kind: "digital", the cost of the tuner's default run (its default options: the 1 kHz loop with
+    sensor noise, one noise id per row); "continuous", the exact loop with CostWeights()'s weights.
     """
     try:
         from tuning.objective import (
@@ -192,6 +193,7 @@ def tuner_programs(t1: float, x0s, checkpoints: int | None = None, loop_kind: st
             StateGradient,
             batch_gradient,
             candidate_costs,
+            part_lanes,
             robust_mean,
         )
         from tuning.optimize_gains import build_parser as tuner_parser
@@ -216,6 +218,7 @@ def tuner_programs(t1: float, x0s, checkpoints: int | None = None, loop_kind: st
     reverse_solver = dataclasses.replace(TRAIN_SOLVER, adjoint=diffrax.RecursiveCheckpointAdjoint(checkpoints))
     dynamic, static = split_loop(loop)
     reverse_fn = _ReverseStateGradient(t1, weights, reverse_solver, static)
+    lanes = part_lanes(weights, len(x0s))  # the tuner's own: a device's digital rows in one vmap
     grad_args = (jnp.asarray(theta), reparam, dynamic)
 
     def forward_mode():
@@ -223,24 +226,24 @@ def tuner_programs(t1: float, x0s, checkpoints: int | None = None, loop_kind: st
         return g.cost, g.grad
 
     def reverse_mode():
-        out = map_states_per_device(reverse_fn, grad_args, batch)
+        out = map_states_per_device(reverse_fn, grad_args, batch, lanes)
         g = robust_mean(out["cost"], out["grad"], out["success"], weights.tail, weights.tail_level)
         return g.cost, g.grad
 
     triples = (np.repeat(theta[None], len(x0s), axis=0), *batch)
     return {
         "tuner_forward": (lambda: (candidate_costs(theta[None], reparam, batch, t1, weights, loop)[0], None),
-                          CandidateCost(t1, weights, static=static), (reparam, dynamic), triples),
-        "tuner": (forward_mode, StateGradient(t1, weights, static=static), grad_args, batch),
-        "tuner_reverse": (reverse_mode, reverse_fn, grad_args, batch),
+                          CandidateCost(t1, weights, static=static), (reparam, dynamic), triples, lanes),
+        "tuner": (forward_mode, StateGradient(t1, weights, static=static), grad_args, batch, lanes),
+        "tuner_reverse": (reverse_mode, reverse_fn, grad_args, batch, lanes),
     }
 
 
-def per_device_memory(fn, args, rows) -> dict:
+def per_device_memory(fn, args, rows, lanes: int | None = None) -> dict:
     """XLA's buffer sizes of the program one device runs: fn mapped over its share of the rows."""
     n = len(jax.tree.leaves(rows)[0])
     share = jax.tree.map(lambda a: np.asarray(a, dtype=np.float64)[: -(-n // len(jax.devices()))], rows)
-    return memory_bytes(_mapped(fn).lower(args, share).compile())
+    return memory_bytes(_mapped(fn, lanes).lower(args, share).compile())
 
 
 def programs(loop, t1: float, solver: SolverConfig, modes: list[str], checkpoints: int | None = None) -> dict:
@@ -325,13 +328,13 @@ def main(argv=None) -> int:
             value, grad = (result, None) if mode == "forward" else result
             rows.append(_row(t1, mode, args.batch, compile_s, times, value, grad, memory_bytes(compiled)))
         if "tuner" in args.modes:
-            for mode, (call, fn, fn_args, fn_rows) in tuner_programs(t1, np.asarray(x0s), args.checkpoints,
+            for mode, (call, fn, fn_args, fn_rows, lanes) in tuner_programs(t1, np.asarray(x0s), args.checkpoints,
                                                                      args.tuner_loop).items():
                 start = time.perf_counter()
                 call()  # the first call compiles (tuning caches the compiled function)
                 first_s = time.perf_counter() - start
                 times, (value, grad) = timed(call, args.repeats, args.budget)
-                memory = per_device_memory(fn, fn_args, fn_rows) if args.memory else {}
+                memory = per_device_memory(fn, fn_args, fn_rows, lanes) if args.memory else {}
                 rows.append(_row(t1, mode, args.batch, first_s - min(times), times, value, grad, memory))
         if "cvodes" in args.modes:
             from .model_casadi import ise_value_and_gradient
