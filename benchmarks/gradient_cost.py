@@ -7,19 +7,19 @@
 
 The cost is the tuner's core objective, mean ISE over a batch of initial states (the paper's two cases
 first, then draws from the Monte-Carlo default distribution), as a function of the 12 tuned gains.
-Modes: `forward` the value alone; `reverse` jax.value_and_grad through diffrax's
-RecursiveCheckpointAdjoint (reverse mode, checkpointed); `forward_mode` jax.jacfwd through
-diffrax.ForwardMode (one tangent per gain); `tuner` the tuner's own batch value-and-gradient,
-`tuning.objective.batch_gradient` (its cost J, its solve and varpi2 floor, forward-mode, one state
-at a time per device), with `tuner_forward` = `tuning.objective.candidate_costs` of the same batch
-and gains as its forward cost, and `tuner_reverse` the same per-state cost and robust mean with
-reverse-mode gradients (all three only when `tuning` is importable; by default on the tuner's default loop and
-cost, the 1 kHz digital loop with sensor noise, `--tuner-loop continuous` for the exact loop); `cvodes` the same
-mean ISE and its gradient by CasADi + CVODES (BDF, Newton) forward sensitivities, `Function.map` over one thread
-per core (benchmarks/model_casadi.py), at rtol = atol = --cvodes-rtol; its row gives the gradient's relative
-difference to forward_mode's and forward_mode's time as a multiple of it (`x_cvodes`). Memory is XLA's buffer
-assignment for the compiled program (arguments + outputs + temporaries, `Compiled.memory_analysis()`), i.e. the
-program allocates; for the tuner modes, of the program one device runs over its share of the batch.
+Modes: `forward` the value alone; `reverse` jax.value_and_grad through diffrax's RecursiveCheckpointAdjoint
+(reverse mode, checkpointed); `forward_mode` jax.jacfwd through diffrax.ForwardMode (one tangent per gain);
+`tuner` the tuner's own batch value-and-gradient, `tuning.objective.batch_gradient` (its cost J, its solve and
+varpi2 floor, forward-mode, one state at a time per device on the continuous loop, a device's rows in one vmap
+on the digital loop), with `tuner_forward` = `tuning.objective.candidate_costs` of the same batch and gains as
+its forward cost, and `tuner_reverse` the same per-state cost and robust mean with reverse-mode gradients (all
+three only when `tuning` is importable; by default on the tuner's default loop and cost, the 1 kHz digital loop
+with sensor noise, `--tuner-loop continuous` for the exact loop); `cvodes` the same mean ISE and its gradient by
+CasADi + CVODES (BDF, Newton) forward sensitivities, `Function.map` over one thread per core
+(benchmarks/model_casadi.py), at rtol = atol = --cvodes-rtol; its row gives the gradient's relative difference
+to forward_mode's and forward_mode's time as a multiple of it (`x_cvodes`). Memory is XLA's buffer assignment
+for the compiled program (arguments + outputs + temporaries, `Compiled.memory_analysis()`), i.e. the program
+allocates; for the tuner modes, of the program one device runs over its share of the batch.
 The fraction of finite gradient entries is reported (the gradient hazard of docs/tuning.md).
 --checkpoints sets RecursiveCheckpointAdjoint's checkpoint count for the reverse modes (default diffrax's,
 about log2(max_steps), which re-runs steps in the backward pass; more checkpoints trade memory for fewer
@@ -155,7 +155,7 @@ def _mapped_cached(kind: type, fn, lanes: int | None):
 
 
 def map_states_per_device(fn, args, rows, lanes: int | None = None) -> dict:
-    """Like sfftac_jax.montecarlo.map_states (one state at a time on each device), but with one jitted call per
+    """Like sfftac_jax.montecarlo.map_states (`lanes` states at a time on each device), but with one jitted call per
     device, each from its own thread, instead of shard_map: diffrax's reverse mode (equinox's
     closure_convert in the checkpointed loop) fails inside shard_map with check_vma=False. Threads, because
     calls dispatched from one thread ran one after the other on the CPU devices (measured: 13.7x forward
