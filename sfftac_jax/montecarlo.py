@@ -68,6 +68,12 @@ DIGITAL_LANES = 16
 """Digital rollouts vmapped together per device (`sfftac_jax.digital`): a fixed grid, so no lane waits for
 another; measured in docs/digital.md."""
 
+
+def digital_lanes(per_device: int) -> int:
+    """Lanes for a device's share of digital rollouts: all of them in one vmap, at most DIGITAL_LANES."""
+    return min(DIGITAL_LANES, per_device)
+
+
 ROLLOUTS_PER_LANE = 4
 """On a CPU the queue gives each lane at least this many rollouts of its block: with fewer, the
 lanes run in near lockstep. Measured on 2 devices: 64 states ran at 9.3 rollouts/s with 8 lanes
@@ -289,7 +295,7 @@ def run_rollouts(
     chunk = n_dev * math.ceil(min(chunk, n) / n_dev)
     per_device = chunk // n_dev
     if lanes is None:
-        lanes = min(DIGITAL_LANES, per_device) if digital is not None else default_lanes(mesh, per_device, engine)
+        lanes = digital_lanes(per_device) if digital is not None else default_lanes(mesh, per_device, engine)
     else:
         lanes = min(lanes, per_device)
 

@@ -45,7 +45,7 @@ from jaxtyping import Array, Float
 from sfftac_jax.closed_loop import ClosedLoop
 from sfftac_jax.digital import DigitalLoop, row_key, simulate_digital
 from sfftac_jax.metrics import TOL, ise, tracking_error
-from sfftac_jax.montecarlo import DIGITAL_LANES, map_states, split_loop
+from sfftac_jax.montecarlo import digital_lanes, map_states, split_loop
 from sfftac_jax.plant import AbstractManipulator
 from sfftac_jax.simulate import SolverConfig, save_grid, simulate
 
@@ -109,7 +109,7 @@ def part_lanes(weights: CostWeights, n_rows: int) -> int | None:
     share = -(-n_rows // len(jax.devices()))
     if weights.digital is None or share <= 1:
         return None
-    return min(share, DIGITAL_LANES)
+    return digital_lanes(share)
 
 
 def _map_parts(make, args, rows: tuple, weights: CostWeights, b: int | None = None) -> dict:
