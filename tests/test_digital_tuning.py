@@ -126,3 +126,50 @@ def test_a_digital_batch_vmapped_per_device_equals_one_row_at_a_time():
     np.testing.assert_allclose(vmapped.grad, alone.grad, rtol=1e-10)
     assert vmapped.cost == pytest.approx(alone.cost, rel=1e-12)
     assert candidate_costs(theta[None], rp, batch, t1, w, loop)[0] == pytest.approx(alone.cost, rel=1e-12)
+
+
+def test_robust_mean_adds_the_torque_variation_hinge_on_the_digital_rows():
+    from tuning.objective import CostWeights, tv_cap_penalty
+
+    w = CostWeights(digital=DigitalLoop(rate=500), tv_cap=2.0, w_tv_cap=3.0)
+    assert tv_cap_penalty(1.9, w) == (0.0, 0.0)  # free below the cap
+    assert tv_cap_penalty(3.0, w) == pytest.approx((3.0 * 0.5**2, 2 * 3.0 * 0.5 / 2.0))
+    assert tv_cap_penalty(3.0, w._replace(digital=None)) == (0.0, 0.0)  # no digital loop, no cap
+    cost, grad = np.array([1.0, 4.0, 2.0]), np.array([[1.0, 0.0], [0.0, 1.0], [2.0, 0.0]])
+    tv, tv_grad = np.array([2.0, 9.0, 4.0]), np.array([[1.0, 1.0], [5.0, 5.0], [0.0, 2.0]])
+    digital = np.array([True, False, True])  # row 1 is continuous: its tv is not averaged
+    bg = robust_mean(cost, grad, np.ones(3, bool), cap=(w, tv, tv_grad, digital))
+    value, slope = tv_cap_penalty(3.0, w)  # mean tv over rows 0 and 2
+    assert bg.cost == pytest.approx(cost.mean() + value)
+    np.testing.assert_allclose(bg.grad, grad.mean(axis=0) + slope * tv_grad[[0, 2]].mean(axis=0))
+
+
+def test_the_capped_batch_gradient_matches_central_differences_of_its_cost():
+    """--tv-cap: the batch gradient with the hinge active (the tv gradient carried beside J's through the same
+    forward-mode pass) against central differences of the candidates' cost of the same rows and noise."""
+    from sfftac_jax.closed_loop import paper_closed_loop
+    from sfftac_jax.gains import SFFTACGains
+    from sfftac_jax.uncertainty import batch_of
+    from tuning.objective import CostWeights, batch_gradient, candidate_costs, rollout_terms
+    from tuning.params import Reparam
+
+    gains = SFFTACGains(varpi2=0.03)  # a smooth boundary layer, as test_digital's gradient check
+    rp, loop = Reparam(gains), paper_closed_loop("sfftac", gains)
+    x0s = np.array([[0.4, 1.2, 0.0, 0.0], [0.1, 1.6, 0.5, -0.5]])
+    batch = (x0s, batch_of(loop.plant, 2), np.array([0.0, 1.0]))
+    w = CostWeights(digital=DigitalLoop(rate=1000, noise_q=1e-4, noise_qd=1e-2))  # the mixed batch's mask:
+    t1 = 0.3  # test_robust_mean_adds_the_torque_variation_hinge_on_the_digital_rows
+    theta = rp.start() + 0.1  # off theta = 0, where k1 = lo exp(|theta|) has its kink (tuning/params.py)
+    tv = [float(rollout_terms(rp.apply(theta, loop), x0s[i], loop.plant, t1, w, noise_id=float(i))[0]["tv"])
+          for i in range(2)]
+    w = w._replace(tv_cap=0.5 * np.mean(tv), w_tv_cap=1.0)  # the hinge active: w (tv / cap - 1)^2 = 1
+    bg = batch_gradient(theta, rp, batch, t1, w, loop)
+    assert bg.cost == pytest.approx(np.mean(bg.per_state_cost) + 1.0, rel=1e-9)
+    assert candidate_costs(theta[None], rp, batch, t1, w, loop)[0] == pytest.approx(bg.cost, rel=1e-12)
+    rng = np.random.default_rng(0)
+    directions = np.stack([bg.grad / np.linalg.norm(bg.grad), rng.standard_normal(theta.size)])
+    h = 1e-5
+    steps = np.concatenate([theta + h * directions, theta - h * directions])
+    costs = candidate_costs(steps, rp, batch, t1, w, loop)
+    fd = (costs[:2] - costs[2:]) / (2 * h)
+    np.testing.assert_allclose(directions @ bg.grad, fd, rtol=1e-5)  # the hinge's gradient dominates J's here

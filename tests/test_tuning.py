@@ -360,6 +360,7 @@ def snapshot(folder):
         (["--max-t-max", "10"], "the starting gains' T_max = 17.57 s (zeta = 0.5) already exceeds"),
         (["--bound", "{not an npz}"], "is not a readable bound.npz"),
         (["--rate", "continuous", "--continuous-fraction", "0.5"], "with --rate continuous every row is continuous"),
+        (["--rate", "continuous", "--tv-cap", "1.2"], "--rate continuous has none"),
     ],
 )
 def test_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, extra, message):
@@ -398,6 +399,8 @@ def test_zero_iterations_or_batch_is_a_usage_error(tmp_path, capsys, flag):
         (["--payload", "a:b"], "must be numbers"),
         (["--continuous-fraction", "1"], "must lie in [0, 1), got 1"),
         (["--continuous-fraction", "-0.5"], "--continuous-fraction"),
+        (["--tv-cap", "0"], "--tv-cap"),
+        (["--w-tv-cap", "nan"], "--w-tv-cap"),
     ],
 )
 def test_bad_certificate_and_plant_flags_are_usage_errors(tmp_path, capsys, extra, message):

@@ -52,6 +52,19 @@ class Evaluator:
         self.controller = controller
         self.lanes = heldout.robot_lanes(robot)
         self.t = save_grid(t1, SAVE_DT)
+        self.set_weights = {name: weights for name in self.sets}
+
+    def cap_torque_variation(self, ratio: float, weight: float, reference) -> dict:
+        """Give each digital set the torque-variation hinge at `ratio` times the mean tv of the `reference`
+        parameters on it (weight `weight`); returns {set: that cap [1/s]}."""
+        loop, caps = self.loop(reference), {}
+        for name, digital in self.digital.items():
+            if digital is None:
+                continue
+            metrics = heldout.evaluate(loop, self.sets[name], self.t1, digital, self.noise_seed, lanes=self.lanes)
+            caps[name] = ratio * heldout.mean_tv(metrics, self.u_max)
+            self.set_weights[name] = self.weights._replace(tv_cap=caps[name], w_tv_cap=weight)
+        return caps
 
     def loop(self, params, controller: str | None = None):
         """The robot's loop under `controller` (default: the one tuned) with `params` (another controller's
@@ -69,7 +82,7 @@ class Evaluator:
             metrics = heldout.evaluate(loop, batch, self.t1, self.digital[name], self.noise_seed, lanes=self.lanes)
             if name == "nominal":
                 metrics, traces = heldout.split_paper_cases(metrics, self.robot)
-            stats[name] = heldout.statistics(metrics, self.weights, self.t1, self.u_max)
+            stats[name] = heldout.statistics(metrics, self.set_weights[name], self.t1, self.u_max)
             settle[name], ise[name] = metrics["settle_time"], metrics["ise"]
         cost = float(np.mean([s["heldout_cost"] for s in stats.values()]))
         return {"cost": cost, "stats": stats, "settle": settle, "ise": ise, "traces": traces}

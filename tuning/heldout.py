@@ -21,7 +21,7 @@ from sfftac_jax.montecarlo import DIGITAL_LANES, map_states, percentile_inf, spl
 from sfftac_jax.robots import get_robot
 from sfftac_jax.simulate import ACCURATE
 
-from .objective import CostWeights, band_integrand, tail_mean
+from .objective import CostWeights, band_integrand, tail_mean, tv_cap_penalty
 
 ARM_LANES = 8
 """Held-out rollouts vmapped together per device for a robot whose rollouts gain from it (Robot.vmapped_rollouts)."""
@@ -96,15 +96,23 @@ def row_costs(metrics: dict, weights: CostWeights, t1: float = HELDOUT_T1, u_max
     return per_state
 
 
+def mean_tv(metrics: dict, u_max=30.0) -> float:
+    """The set's mean torque variation, normalised as the cost's tv term (sum |du|_1 / (t1 n u_max)) [1/s]."""
+    n = np.shape(metrics["max_abs_u"])[1]
+    return float(np.mean(metrics["torque_variation"])) / (n * float(np.mean(u_max)))
+
+
 def heldout_cost(metrics: dict, weights: CostWeights, t1: float = HELDOUT_T1, u_max=30.0) -> float:
-    """mean + w_tail * CVaR of the row costs (`row_costs`) over the set; inf if any rollout failed or is
-    non-finite."""
+    """mean + w_tail * CVaR of the row costs (`row_costs`) over the set (+ the torque-variation hinge on a
+    digital set, when `weights` has a cap); inf if any rollout failed or is non-finite."""
     per_state = row_costs(metrics, weights, t1, u_max)
     if not (np.all(metrics["success"]) and np.all(np.isfinite(per_state))):
         return math.inf
     total = float(np.mean(per_state))
     if weights.tail > 0:
         total += weights.tail * tail_mean(per_state, weights.tail_level)[0]
+    if weights.capped and "torque_variation" in metrics:
+        total += tv_cap_penalty(mean_tv(metrics, u_max), weights)[0]
     return total
 
 

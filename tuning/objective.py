@@ -24,7 +24,10 @@ measurements instead, so that one objective sees the digital loop's noise and th
 settling.
 
 The batch cost is mean(J) + w_tail * CVaR_a(J) over the rows whose gradient is kept (`robust_mean`):
-CVaR_a is the mean of the worst ceil(a B) of the B rows, the tail that a mean alone neglects.
+CVaR_a is the mean of the worst ceil(a B) of the B rows, the tail that a mean alone neglects. With a
+torque-variation cap (`CostWeights.tv_cap` > 0) it adds the hinge w_tv_cap * max(0, mean(tv) / tv_cap - 1)^2
+on the mean tv of the batch's digital rows: a constraint, free below the cap, where the linear w_tv * tv
+charges every reduction of the chattering against the tracking (docs/tuning.md).
 Gradients are forward-mode sensitivities (`jax.jacfwd` through diffrax.ForwardMode) of the
 Tsit5 solve at rtol = atol = 1e-9: with 13 parameters they took 1.25x the wall time of reverse
 mode (RecursiveCheckpointAdjoint) on a measured batch but compiled in half the time (23 s against
@@ -79,6 +82,23 @@ class CostWeights(NamedTuple):
     digital: DigitalLoop | None = None
     noise_seed: int = 0
     continuous_fraction: float = 0.0
+    tv_cap: float = 0.0  # the cap on the mean normalised tv of a batch's digital rows [1/s]; 0: none
+    w_tv_cap: float = 0.0  # the weight of its hinge
+
+    @property
+    def capped(self) -> bool:
+        """Whether the torque-variation hinge is on (a digital loop, a cap and a weight)."""
+        return self.digital is not None and self.tv_cap > 0 and self.w_tv_cap > 0
+
+
+def tv_cap_penalty(mean_tv: float, weights: CostWeights) -> tuple[float, float]:
+    """(w_tv_cap * max(0, mean_tv / tv_cap - 1)^2, its derivative in mean_tv); (0, 0) when the cap is off."""
+    if not weights.capped:
+        return 0.0, 0.0
+    if not np.isfinite(mean_tv):
+        return np.inf, 0.0
+    excess = max(0.0, mean_tv / weights.tv_cap - 1.0)
+    return weights.w_tv_cap * excess**2, 2.0 * weights.w_tv_cap * excess / weights.tv_cap
 
 
 def continuous_rows(b: int, fraction: float) -> np.ndarray:
@@ -110,6 +130,14 @@ def part_lanes(weights: CostWeights, n_rows: int) -> int | None:
     if weights.digital is None or share <= 1:
         return None
     return digital_lanes(share)
+
+
+def digital_rows(n_rows: int, weights: CostWeights, b: int | None = None) -> np.ndarray:
+    """(n_rows,) bool: the rows that run on the digital loop (those the torque-variation cap averages)."""
+    mask = np.zeros(n_rows, bool)
+    for w, idx in row_parts(n_rows, weights, b):
+        mask[idx] = w.digital is not None
+    return mask
 
 
 def _map_parts(make, args, rows: tuple, weights: CostWeights, b: int | None = None) -> dict:
@@ -172,20 +200,28 @@ def tail_mean(values: np.ndarray, level: float) -> tuple[float, np.ndarray]:
     return float(values[worst].mean()), worst
 
 
-def rollout_cost(
+def rollout_terms(
     loop: ClosedLoop, x0, plant: AbstractManipulator, t1: float, weights: CostWeights,
     solver: SolverConfig = TRAIN_SOLVER, noise_id=0,
 ):
-    """(J, success) of one rollout of `loop` (a robot's loop under the controller being tuned, disturbance and
-    saturation on) around the true plant `plant` (the controller keeps the robot's nominal model); on the
-    digital loop of `weights.digital` with the noise of `noise_id` if it is set."""
+    """(cost_terms, success) of one rollout of `loop` (a robot's loop under the controller being tuned,
+    disturbance and saturation on) around the true plant `plant` (the controller keeps the robot's nominal
+    model); on the digital loop of `weights.digital` with the noise of `noise_id` if it is set."""
     loop = loop.with_plant(plant)
     if weights.digital is None:
         traj, tv = simulate(loop, x0, t1, solver=solver), 0.0
     else:
         traj, tv = simulate_digital(loop, x0, t1, weights.digital, row_key(weights.noise_seed, noise_id))
-    J = combine(cost_terms(traj.t, traj.z1, traj.u, loop.controller.u_max, tv), weights)
-    return J, traj.success
+    return cost_terms(traj.t, traj.z1, traj.u, loop.controller.u_max, tv), traj.success
+
+
+def rollout_cost(
+    loop: ClosedLoop, x0, plant: AbstractManipulator, t1: float, weights: CostWeights,
+    solver: SolverConfig = TRAIN_SOLVER, noise_id=0,
+):
+    """(J, success) of one rollout (see `rollout_terms`)."""
+    terms, success = rollout_terms(loop, x0, plant, t1, weights, solver, noise_id)
+    return combine(terms, weights), success
 
 
 class StateGradient(NamedTuple):
@@ -202,6 +238,16 @@ class StateGradient(NamedTuple):
         loop = eqx.combine(dynamic, self.static)
         x0, plant, *rest = row  # (x0, plant) or (x0, plant, noise id)
         noise_id = rest[0] if rest else 0
+
+        if self.weights.capped:  # J and tv, and both gradients (the same tangents)
+            def f(th):
+                terms, ok = rollout_terms(reparam.apply(th, loop), x0, plant, self.t1, self.weights, self.solver,
+                                          noise_id)
+                out = jnp.stack([combine(terms, self.weights), terms["tv"]])
+                return out, (out, ok)
+
+            jac, (out, ok) = jax.jacfwd(f, has_aux=True)(theta)
+            return {"cost": out[0], "grad": jac[0], "tv": out[1], "tv_grad": jac[1], "success": ok}
 
         def f(th):
             J, ok = rollout_cost(reparam.apply(th, loop), x0, plant, self.t1, self.weights, self.solver, noise_id)
@@ -228,8 +274,8 @@ class CandidateCost(NamedTuple):
         loop = eqx.combine(dynamic, self.static)
         theta, x0, plant, *rest = row
         noise_id = rest[0] if rest else 0
-        J, ok = rollout_cost(reparam.apply(theta, loop), x0, plant, self.t1, self.weights, self.solver, noise_id)
-        return {"cost": J, "success": ok}
+        terms, ok = rollout_terms(reparam.apply(theta, loop), x0, plant, self.t1, self.weights, self.solver, noise_id)
+        return {"cost": combine(terms, self.weights), "tv": terms["tv"], "success": ok}
 
 
 class BatchGradient(NamedTuple):
@@ -242,11 +288,13 @@ class BatchGradient(NamedTuple):
 
 
 def robust_mean(
-    cost: np.ndarray, grad: np.ndarray, success: np.ndarray, tail: float = 0.0, tail_level: float = 0.25
+    cost: np.ndarray, grad: np.ndarray, success: np.ndarray, tail: float = 0.0, tail_level: float = 0.25,
+    cap: tuple | None = None,
 ) -> BatchGradient:
     """Cost mean(J) + tail * CVaR_tail_level(J) and its gradient over the states whose rollout succeeded and
     whose gradient is finite with relative sensitivity <= MAX_RELATIVE_SENSITIVITY; zero gradient and inf
-    cost if none."""
+    cost if none. cap = (weights, tv (B,), tv_grad (B, P), digital rows (B,) bool) adds the torque-variation
+    hinge (`tv_cap_penalty`) on the mean tv of the kept digital rows."""
     cost, grad = np.asarray(cost, np.float64), np.asarray(grad, np.float64)
     finite = np.isfinite(cost) & np.all(np.isfinite(grad), axis=1) & np.asarray(success, bool)
     with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
@@ -259,6 +307,12 @@ def robust_mean(
     if tail > 0:
         cvar, worst = tail_mean(kept_cost, tail_level)
         total, total_grad = total + tail * cvar, total_grad + tail * kept_grad[worst].mean(axis=0)
+    if cap is not None and cap[0].capped:
+        weights, tv, tv_grad, digital = cap
+        rows = keep & np.asarray(digital, bool)
+        if rows.any():
+            value, slope = tv_cap_penalty(float(np.mean(np.asarray(tv)[rows])), weights)
+            total, total_grad = total + value, total_grad + slope * np.asarray(tv_grad, np.float64)[rows].mean(axis=0)
     return BatchGradient(total, total_grad, int((~keep).sum()), cost)
 
 
@@ -270,7 +324,13 @@ def batch_gradient(theta, reparam: Reparam, batch: tuple, t1: float, weights: Co
     dynamic, static = split_loop(loop)
     out = _map_parts(lambda w: StateGradient(t1, w, static=static), (jnp.asarray(theta), reparam, dynamic),
                      tuple(batch), weights)
-    return robust_mean(out["cost"], out["grad"], out["success"], weights.tail, weights.tail_level)
+    cap = None
+    if weights.capped:  # a continuous part has no tv: zeros, masked out
+        n_rows, n_p = len(batch[0]), np.size(theta)
+        tv = out.get("tv", np.zeros(n_rows))
+        tv_grad = out.get("tv_grad", np.zeros((n_rows, n_p)))
+        cap = (weights, tv, tv_grad, digital_rows(n_rows, weights))
+    return robust_mean(out["cost"], out["grad"], out["success"], weights.tail, weights.tail_level, cap)
 
 
 def candidate_costs(thetas, reparam: Reparam, batch: tuple, t1: float, weights: CostWeights, loop: ClosedLoop
@@ -291,4 +351,8 @@ def candidate_costs(thetas, reparam: Reparam, batch: tuple, t1: float, weights: 
     total = np.mean(cost, axis=1)
     if weights.tail > 0:
         total = total + weights.tail * np.array([tail_mean(c, weights.tail_level)[0] for c in cost])
+    if weights.capped:
+        digital = digital_rows(b, weights)
+        tv = np.asarray(out["tv"], np.float64).reshape(k, b)[:, digital]
+        total = total + np.array([tv_cap_penalty(float(np.mean(row)), weights)[0] for row in tv])
     return total

@@ -64,7 +64,7 @@ from . import checkpoint, gap, heldout  # noqa: E402
 from .certificate import Certificate, NoCertificate  # noqa: E402
 from .evaluation import Evaluator, optimality_gaps, robustness_checks  # noqa: E402
 from .methods import METHODS, make_method  # noqa: E402
-from .objective import CostWeights  # noqa: E402
+from .objective import CostWeights, digital_rows  # noqa: E402
 from .params import VARPI2_FLOOR, Reparam, parse_freeze  # noqa: E402
 from .report import HISTORY_COLUMNS, history_csv, history_row, print_summary, write_outputs  # noqa: E402
 
@@ -76,6 +76,11 @@ TRAIN_NOISE = (1e-3, 0.1)
 
 PLANT_KEY = 1
 """Training plants of iteration k use key fold_in(fold_in(PRNGKey(seed), k), PLANT_KEY)."""
+
+TV_CAP_WEIGHT = 20.0
+"""--w-tv-cap's default: at 1.1x the cap the hinge costs 0.2, at 1.5x 5, against held-out costs of 20-40."""
+TV_REFERENCE_BATCHES = 4
+"""--tv-cap's training reference: the default parameters' mean tv over the digital rows of iterations 1..4."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -123,6 +128,12 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--w-chatter", type=nonnegative_float, default=0.0, help="weight of sum |du/u_max|^2 / n (0)")
     g.add_argument("--w-tv", type=nonnegative_float, default=0.006,
                    help="weight of the digital loop's torque variation, sum |du|_1 / (t1 n u_max) (0.006)")
+    g.add_argument("--tv-cap", type=positive_float, default=None, metavar="RATIO",
+                   help="on the digital loop: a hinge on the batch's mean torque variation above RATIO times the "
+                        "controller's default parameters' (measured at the start on the first training batches, "
+                        "and on each digital held-out set for the selection); default: no cap")
+    g.add_argument("--w-tv-cap", type=positive_float, default=TV_CAP_WEIGHT,
+                   help=f"weight of that hinge, w * max(0, tv / cap - 1)^2 ({TV_CAP_WEIGHT:g})")
     g.add_argument("--w-tail", type=nonnegative_float, default=0.5,
                    help="weight of CVaR, the mean cost of the worst --tail-level of the batch's rows (0.5)")
     g.add_argument("--tail-level", type=tail_level, default=0.25, help="the tail's fraction, in (0, 1] (0.25)")
@@ -179,6 +190,7 @@ def configuration(args: argparse.Namespace, init, free: tuple[str, ...], max_t_m
         "w_tail": args.w_tail,
         "tail_level": args.tail_level,
         **({"continuous_fraction": args.continuous_fraction} if args.continuous_fraction else {}),
+        **({"tv_cap": args.tv_cap, "w_tv_cap": args.w_tv_cap} if args.tv_cap is not None else {}),
         "digital": None if digital_loop(args) is None else digital_loop(args).describe(),
         "heldout_noise_seed": args.heldout_noise_seed,
         "heldout": args.heldout,
@@ -205,6 +217,8 @@ def check_inputs(args: argparse.Namespace):
     """Everything that can be wrong with the command line, before anything is written."""
     if args.rate is None and (args.noise_q, args.noise_qd) == TRAIN_NOISE:
         args.noise_q, args.noise_qd = 0.0, 0.0  # the continuous loop has exact measurements
+    if args.rate is None and args.tv_cap is not None:
+        raise UsageError("--tv-cap caps the digital loop's torque variation; --rate continuous has none")
     if args.rate is None and args.continuous_fraction:
         raise UsageError("--continuous-fraction mixes continuous rows into a digital loop's batch; with "
                          "--rate continuous every row is continuous already")
@@ -270,6 +284,21 @@ def cost_weights(args: argparse.Namespace) -> CostWeights:
                        args.tail_level, digital_loop(args), args.seed, args.continuous_fraction)
 
 
+def training_tv_reference(args: argparse.Namespace, robot, params, spread: PlantSpread, weights: CostWeights) -> float:
+    """The mean normalised torque variation of `params` over the digital rows of the training batches of
+    iterations 1..TV_REFERENCE_BATCHES, on the training loop and horizon, with the training noise."""
+    tvs = []
+    loop = robot.closed_loop(args.controller, params)
+    for k in range(1, TV_REFERENCE_BATCHES + 1):
+        x0s, plants, ids = training_batch(args.seed, k, args.batch, spread, args.robot)
+        rows = np.flatnonzero(digital_rows(len(x0s), weights))
+        take = jax.tree.map(lambda a: np.asarray(a)[rows], (x0s, plants))
+        m = heldout.evaluate(loop, take, args.horizon, weights.digital, args.seed, noise_ids=ids[rows])
+        tvs.append(np.asarray(m["torque_variation"], np.float64))
+    u_max = np.asarray(loop.controller.u_max, np.float64)
+    return float(np.mean(np.concatenate(tvs))) / (robot.n * float(np.mean(u_max)))
+
+
 def run(args: argparse.Namespace) -> int:
     init, robot, reparam, certificate, bounds, method, config, state, out_arg = check_inputs(args)
     out = prepare_out_dir(out_arg)
@@ -288,6 +317,15 @@ def run(args: argparse.Namespace) -> int:
     train_loop = robot.closed_loop(args.controller, reparam.base)  # the rollouts' loop; theta sets its free keys
     name = args.controller
     say = tqdm.write
+    if args.tv_cap is not None:
+        reference = cls.params_class()
+        say(f"--tv-cap {args.tv_cap:g}: the default parameters' torque variation on the training batches and the "
+            f"held-out digital sets ...")
+        cap = args.tv_cap * training_tv_reference(args, robot, reference, spread, weights)
+        weights = weights._replace(tv_cap=cap, w_tv_cap=args.w_tv_cap)
+        caps = evaluate.cap_torque_variation(args.tv_cap, args.w_tv_cap, reference)
+        say(f"  caps on the normalised torque variation: training {cap:.4g} /s, "
+            + ", ".join(f"{k} {v:.4g} /s" for k, v in caps.items()))
 
     if state is None:
         write_gains(out, to_dict(init), args.zeta, robot.n, name)  # valid best-so-far from the start
