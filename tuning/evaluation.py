@@ -76,15 +76,20 @@ class Evaluator:
         return jax.tree.map(lambda a: np.asarray(a)[: self.n_heldout], self.sets[name])
 
     def __call__(self, params, controller: str | None = None) -> dict:
-        stats, settle, ise, traces = {}, {}, {}, None
+        stats, settle, ise, traces, costs = {}, {}, {}, None, []
         loop = self.loop(params, controller)
         for name, batch in self.sets.items():
             metrics = heldout.evaluate(loop, batch, self.t1, self.digital[name], self.noise_seed, lanes=self.lanes)
             if name == "nominal":
                 metrics, traces = heldout.split_paper_cases(metrics, self.robot)
-            stats[name] = heldout.statistics(metrics, self.set_weights[name], self.t1, self.u_max)
+            stats[name] = heldout.statistics(metrics, self.weights, self.t1, self.u_max)
             settle[name], ise[name] = metrics["settle_time"], metrics["ise"]
-        cost = float(np.mean([s["heldout_cost"] for s in stats.values()]))
+            # The selection cost carries a set's torque-variation hinge (cap_torque_variation); its statistics,
+            # which the deployment check shares, do not.
+            w = self.set_weights[name]
+            costs.append(heldout.heldout_cost(metrics, w, self.t1, self.u_max) if w.capped
+                         else stats[name]["heldout_cost"])
+        cost = float(np.mean(costs))
         return {"cost": cost, "stats": stats, "settle": settle, "ise": ise, "traces": traces}
 
 
