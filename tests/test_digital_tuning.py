@@ -173,3 +173,20 @@ def test_the_capped_batch_gradient_matches_central_differences_of_its_cost():
     costs = candidate_costs(steps, rp, batch, t1, w, loop)
     fd = (costs[:2] - costs[2:]) / (2 * h)
     np.testing.assert_allclose(directions @ bg.grad, fd, rtol=1e-5)  # the hinge's gradient dominates J's here
+
+
+def test_the_heldout_cost_adds_the_hinge_on_the_sets_mean_torque_variation():
+    from tuning import heldout
+    from tuning.objective import CostWeights, tv_cap_penalty
+
+    t1 = 1.0
+    err = np.abs(np.random.default_rng(0).standard_normal((3, 101))) * 0.1
+    metrics = {"err": err, "ise": np.array([1.0, 2.0, 3.0]), "success": np.ones(3, bool),
+               "max_abs_u": np.full((3, 2), 30.0), "torque_variation": np.array([600.0, 1200.0, 1800.0])}
+    w = CostWeights(digital=DigitalLoop(rate=500))
+    assert heldout.mean_tv(metrics, 30.0) == pytest.approx(1200.0 / 60.0)
+    capped = w._replace(tv_cap=10.0, w_tv_cap=4.0)  # mean tv 20 /s: twice the cap
+    plain = heldout.heldout_cost(metrics, w, t1)
+    assert heldout.heldout_cost(metrics, capped, t1) == pytest.approx(plain + 4.0)
+    assert tv_cap_penalty(20.0, capped)[0] == pytest.approx(4.0)
+    assert heldout.heldout_cost(metrics, w._replace(tv_cap=25.0, w_tv_cap=4.0), t1) == pytest.approx(plain)
