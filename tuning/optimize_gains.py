@@ -292,7 +292,7 @@ def training_tv_reference(args: argparse.Namespace, robot, params, spread: Plant
     for k in range(1, TV_REFERENCE_BATCHES + 1):
         x0s, plants, ids = training_batch(args.seed, k, args.batch, spread, args.robot)
         rows = np.flatnonzero(digital_rows(len(x0s), weights))
-        take = jax.tree.map(lambda a: np.asarray(a)[rows], (x0s, plants))
+        take = jax.tree.map(lambda a, rows=rows: np.asarray(a)[rows], (x0s, plants))
         m = heldout.evaluate(loop, take, args.horizon, weights.digital, args.seed, noise_ids=ids[rows])
         tvs.append(np.asarray(m["torque_variation"], np.float64))
     u_max = np.asarray(loop.controller.u_max, np.float64)
