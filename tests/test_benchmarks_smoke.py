@@ -205,8 +205,10 @@ def test_accuracy(tmp_path):
 
 
 def test_profile_step(tmp_path):
+    # --step-sample 0: the 10 s step counts would compile two more solves (~25 s of the suite); the tiers' 10 s
+    # solves are tested in test_reference_solution.py and test_rosenbrock.py.
     rc, data = run(profile_step, tmp_path, "--evals", 20, "--widths", "1,2", "--steps-t1", 0.05, "--repeats", 1,
-                   "--step-sample", 1)
+                   "--step-sample", 0)
     assert rc == 0
     rows = {r["what"]: r for r in data["results"]}
     assert {"vector field, batch 1", "vector field, vmap width 2", "float64 exp, per element of 4096"} <= set(rows)
@@ -214,9 +216,7 @@ def test_profile_step(tmp_path):
     solves = [r for r in data["results"] if r["what"].startswith(("Tsit5 step", "STIFF"))]
     assert len(solves) == 6 and all(r["steps"] > 0 for r in solves)
     assert sum(data["vector_field_hlo"]["transcendental_ops"].values()) > 0
-    for tier in ("accurate", "stiff"):
-        counts = data["step_counts"][tier]
-        assert counts["n"] == 1 and counts["min"] == counts["max"] == counts["mean"] > 1000
+    assert data["step_counts"] is None
 
 
 def test_tuner_reads_histories(tmp_path):

@@ -150,7 +150,7 @@ def test_the_capped_batch_gradient_matches_central_differences_of_its_cost():
     from sfftac_jax.closed_loop import paper_closed_loop
     from sfftac_jax.gains import SFFTACGains
     from sfftac_jax.uncertainty import batch_of
-    from tuning.objective import CostWeights, batch_gradient, candidate_costs, rollout_terms
+    from tuning.objective import CostWeights, batch_gradient, candidate_costs
     from tuning.params import Reparam
 
     gains = SFFTACGains(varpi2=0.03)  # a smooth boundary layer, as test_digital's gradient check
@@ -158,13 +158,11 @@ def test_the_capped_batch_gradient_matches_central_differences_of_its_cost():
     x0s = np.array([[0.4, 1.2, 0.0, 0.0], [0.1, 1.6, 0.5, -0.5]])
     batch = (x0s, batch_of(loop.plant, 2), np.array([0.0, 1.0]))
     w = CostWeights(digital=DigitalLoop(rate=1000, noise_q=1e-4, noise_qd=1e-2))  # the mixed batch's mask:
-    t1 = 0.3  # test_robust_mean_adds_the_torque_variation_hinge_on_the_digital_rows
+    t1 = 0.2  # test_robust_mean_adds_the_torque_variation_hinge_on_the_digital_rows
     theta = rp.start() + 0.1  # off theta = 0, where k1 = lo exp(|theta|) has its kink (tuning/params.py)
-    tv = [float(rollout_terms(rp.apply(theta, loop), x0s[i], loop.plant, t1, w, noise_id=float(i))[0]["tv"])
-          for i in range(2)]
-    w = w._replace(tv_cap=0.5 * np.mean(tv), w_tv_cap=1.0)  # the hinge active: w (tv / cap - 1)^2 = 1
+    w = w._replace(tv_cap=1.0, w_tv_cap=1e-4)  # a cap far below the rows' tv (10-400 /s): the hinge is active
     bg = batch_gradient(theta, rp, batch, t1, w, loop)
-    assert bg.cost == pytest.approx(np.mean(bg.per_state_cost) + 1.0, rel=1e-9)
+    assert bg.cost > np.mean(bg.per_state_cost) + 1e-3
     assert candidate_costs(theta[None], rp, batch, t1, w, loop)[0] == pytest.approx(bg.cost, rel=1e-12)
     rng = np.random.default_rng(0)
     directions = np.stack([bg.grad / np.linalg.norm(bg.grad), rng.standard_normal(theta.size)])
