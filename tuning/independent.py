@@ -127,8 +127,9 @@ def run(args: argparse.Namespace) -> int:
     sets = {"nominal": (x0s, batch_of(robot.true_arm, args.n))}
     if not spread.is_nominal:
         sets["uncertain"] = (x0s, sample_plants(jax.random.PRNGKey(args.plant_seed), args.n, spread, robot.true_arm))
-    params = {"before": SFFTACGains(), "after": after, "nsftsmc": SFFTACGains()}
     u_max = float(after.u_max)
+    paper = SFFTACGains(u_max=u_max)  # the paper's gains at the checked gains' torque limit (and NSFTSMC's)
+    params = {"before": paper, "after": after, "nsftsmc": paper}
     weights = CostWeights()
     stats = {label: {} for label in params}
     metrics = {label: {} for label in params}
