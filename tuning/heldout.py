@@ -91,15 +91,19 @@ def row_costs(metrics: dict, weights: CostWeights, t1: float = HELDOUT_T1, u_max
     band = np.trapezoid(band_integrand(err), t, axis=1)
     per_state = metrics["ise"] + weights.time * itae + weights.band * band
     if "torque_variation" in metrics and weights.tv > 0:
-        n = np.shape(metrics["max_abs_u"])[1]
-        per_state = per_state + weights.tv * metrics["torque_variation"] / (n * float(np.mean(u_max)))
+        per_state = per_state + weights.tv * normalised_tv(metrics, u_max)
     return per_state
 
 
-def mean_tv(metrics: dict, u_max=30.0) -> float:
-    """The set's mean torque variation, normalised as the cost's tv term (sum |du|_1 / (t1 n u_max)) [1/s]."""
+def normalised_tv(metrics: dict, u_max=30.0) -> np.ndarray:
+    """Each row's torque variation as the cost's tv term, sum |du|_1 / (t1 n u_max) [1/s]."""
     n = np.shape(metrics["max_abs_u"])[1]
-    return float(np.mean(metrics["torque_variation"])) / (n * float(np.mean(u_max)))
+    return np.asarray(metrics["torque_variation"], np.float64) / (n * float(np.mean(u_max)))
+
+
+def mean_tv(metrics: dict, u_max=30.0) -> float:
+    """The set's mean normalised torque variation (`normalised_tv`) [1/s]."""
+    return float(np.mean(normalised_tv(metrics, u_max)))
 
 
 def heldout_cost(metrics: dict, weights: CostWeights, t1: float = HELDOUT_T1, u_max=30.0) -> float:

@@ -289,14 +289,14 @@ def training_tv_reference(args: argparse.Namespace, robot, params, spread: Plant
     iterations 1..TV_REFERENCE_BATCHES, on the training loop and horizon, with the training noise."""
     tvs = []
     loop = robot.closed_loop(args.controller, params)
+    u_max = np.asarray(loop.controller.u_max, np.float64)
     for k in range(1, TV_REFERENCE_BATCHES + 1):
         x0s, plants, ids = training_batch(args.seed, k, args.batch, spread, args.robot)
         rows = np.flatnonzero(digital_rows(len(x0s), weights))
         take = jax.tree.map(lambda a, rows=rows: np.asarray(a)[rows], (x0s, plants))
         m = heldout.evaluate(loop, take, args.horizon, weights.digital, args.seed, noise_ids=ids[rows])
-        tvs.append(np.asarray(m["torque_variation"], np.float64))
-    u_max = np.asarray(loop.controller.u_max, np.float64)
-    return float(np.mean(np.concatenate(tvs))) / (robot.n * float(np.mean(u_max)))
+        tvs.append(heldout.normalised_tv(m, u_max))
+    return float(np.mean(np.concatenate(tvs)))
 
 
 def run(args: argparse.Namespace) -> int:
