@@ -19,16 +19,21 @@ def _sig(x, p):
     return ca.if_else(x == 0, 0, ca.sign(x) * ca.exp(p * ca.log(ca.fabs(x) + (x == 0))))
 
 
-def _arm_terms(arm, q, qd):
+def _trig(q):
+    """cos q1, cos q2, sin q2, cos(q1 + q2): what the arm's terms need of q."""
+    return ca.cos(q[0]), ca.cos(q[1]), ca.sin(q[1]), ca.cos(q[0] + q[1])
+
+
+def _arm_terms(arm, trig, qd):
     l1, l2, m1, m2, J1, J2, g = (arm[i] for i in range(7))
-    c2, s2 = ca.cos(q[1]), ca.sin(q[1])
+    c1, c2, s2, c12 = trig
     m12 = m2 * l2**2 + m2 * l1 * l2 * c2
     m11 = (m1 + m2) * l1**2 + m2 * l2**2 + 2 * m2 * l1 * l2 * c2 + J1
     m22 = m2 * l2**2 + J2
     h = m2 * l1 * l2 * s2
     cqd = ca.vertcat(-h * qd[1] * qd[0] - h * (qd[0] + qd[1]) * qd[1], h * qd[0] * qd[0])
-    g2 = m2 * l2 * g * ca.cos(q[0] + q[1])
-    G = ca.vertcat((m1 + m2) * l1 * g * ca.cos(q[0]) + g2, g2)
+    g2 = m2 * l2 * g * c12
+    G = ca.vertcat((m1 + m2) * l1 * g * c1 + g2, g2)
     return (m11, m12, m22), cqd, G
 
 
@@ -38,11 +43,11 @@ def _solve2(M, b):
     return ca.vertcat(m22 * b[0] - m12 * b[1], m11 * b[1] - m12 * b[0]) / det
 
 
-def vector_field_sx(t, x, P):
-    """dx/dt (7,) as an SX expression of the scalar t, the state x (7,) and the parameters P (33,)."""
+def control_sx(t, q, qd, th, eta, P, trig=None):
+    """SFFTAC's law at (t, q, qd, theta_hat, eta): (u (2,) saturated, theta_hat', eta' (2,)) as SX expressions;
+    `trig` of q (default: computed here; the continuous loop shares the plant's)."""
     k1, k2, k3, l1, l2, l3, g1, g2, c1, c2, c3, c4, w1, w2, s1, s2, s3, s4, umax = (P[i] for i in range(19))
-    true_arm, nominal_arm = P[19:26], P[26:33]
-    q, qd, th, eta = x[0:2], x[2:4], x[4], x[5:7]
+    nominal_arm = P[26:33]
 
     e1, e4 = ca.exp(-t), ca.exp(-4 * t)
     q_d = ca.vertcat(1.25 - 1.4 * e1 + 0.35 * e4, 1.25 + e1 - 0.25 * e4)
@@ -54,7 +59,7 @@ def vector_field_sx(t, x, P):
     alpha = -(abar**2) * z1 / ca.sqrt(z1**2 * abar**2 + w1**2)
     z2 = qd - alpha - qd_d - eta
 
-    M0, C0qd, G0 = _arm_terms(nominal_arm, q, qd)
+    M0, C0qd, G0 = _arm_terms(nominal_arm, _trig(q) if trig is None else trig, qd)
     F = _solve2(M0, -C0qd - G0) - qdd_d
     Z = ca.vertcat(q, qd)
     Phi = s1 / (s2 + ca.exp(-Z / s3)) + s4
@@ -66,12 +71,22 @@ def vector_field_sx(t, x, P):
     v = -ca.vertcat(m11 * rho[0] + m12 * rho[1], m12 * rho[0] + m22 * rho[1])
     eta_dot = -eta + _solve2(M0, umax * ca.tanh(v / umax) - v)
     th_dot = c2 * ca.sumsqr(z2) * PhiPhi / (2 * c1**2) - c3 * th - c4 * _sig(th, g2)
+    return ca.fmin(ca.fmax(v, -umax), umax), th_dot, eta_dot
 
-    u = ca.fmin(ca.fmax(v, -umax), umax)
+
+def plant_sx(t, q, qd, u, P, trig=None):
+    """qdd (2,) of the true arm under the torque u plus the disturbance d(t), as an SX expression."""
     d = 0.5 * ca.sin(200 * np.pi * t) + ca.vertcat(2 * ca.sin(t), ca.cos(2 * t))
-    M, Cqd, G = _arm_terms(true_arm, q, qd)
-    qdd = _solve2(M, u + d - Cqd - G)
-    return ca.vertcat(qd, qdd, th_dot, eta_dot)
+    M, Cqd, G = _arm_terms(P[19:26], _trig(q) if trig is None else trig, qd)
+    return _solve2(M, u + d - Cqd - G)
+
+
+def vector_field_sx(t, x, P):
+    """dx/dt (7,) as an SX expression of the scalar t, the state x (7,) and the parameters P (33,)."""
+    q, qd, th, eta = x[0:2], x[2:4], x[4], x[5:7]
+    trig = _trig(q)
+    u, th_dot, eta_dot = control_sx(t, q, qd, th, eta, P, trig)
+    return ca.vertcat(qd, plant_sx(t, q, qd, u, P, trig), th_dot, eta_dot)
 
 
 def vector_field_function() -> ca.Function:
@@ -159,3 +174,77 @@ def ise_value_and_gradient(x0s: np.ndarray, P: np.ndarray, t1: float, tuned: lis
         return float(J0), np.asarray(fwd(g0, J0, np.eye(len(tuned)))).ravel()
 
     return value_and_gradient
+
+
+def digital_sample_function(rate: int, substeps: int, noise_q: float, noise_qd: float) -> ca.Function:
+    """One sample of the digital loop of docs/digital.md (no delay, measured velocity, forward Euler adaptive
+    states): (x (7,), t, eps (4,) = the standard normal draws for q then qd, P) -> (x one sample later, u held),
+    the plant by `substeps` classical RK4 steps with u held."""
+    ts = 1.0 / rate
+    dt = ts / substeps
+    x, t, e, P = ca.SX.sym("x", N_STATE), ca.SX.sym("t"), ca.SX.sym("eps", 4), ca.SX.sym("P", N_PARAM)
+    u, th_dot, eta_dot = control_sx(t, x[0:2] + noise_q * e[0:2], x[2:4] + noise_qd * e[2:4], x[4], x[5:7], P)
+
+    def f(s, y):
+        return ca.vertcat(y[2:4], plant_sx(s, y[0:2], y[2:4], u, P))
+
+    y = x[0:4]
+    for i in range(substeps):
+        s = t + i * dt
+        k1 = f(s, y)
+        k2 = f(s + 0.5 * dt, y + 0.5 * dt * k1)
+        k3 = f(s + 0.5 * dt, y + 0.5 * dt * k2)
+        k4 = f(s + dt, y + dt * k3)
+        y = y + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    return ca.Function("sample", [x, t, e, P], [ca.vertcat(y, x[4:7] + ts * ca.vertcat(th_dot, eta_dot)), u])
+
+
+def digital_block_function(rate: int, substeps: int, noise_q: float, noise_qd: float, samples: int) -> ca.Function:
+    """`samples` samples of `digital_sample_function` inlined into one SX function, with the torque variation
+    carried: (x (7,), u_prev (2,), tv, t, eps (4, samples), P) -> (x, u_prev, tv) `samples` samples later."""
+    sample = digital_sample_function(rate, substeps, noise_q, noise_qd)
+    x, u_prev, tv, t = ca.SX.sym("x", N_STATE), ca.SX.sym("u_prev", 2), ca.SX.sym("tv"), ca.SX.sym("t")
+    e, P = ca.SX.sym("eps", 4, samples), ca.SX.sym("P", N_PARAM)
+    y, up, acc = x, u_prev, tv
+    for j in range(samples):
+        y, u = sample(y, t + j / rate, e[:, j], P)
+        acc = acc + ca.sum1(ca.fabs(u - up))
+        up = u
+    return ca.Function("block", [x, u_prev, tv, t, e, P], [y, up, acc])
+
+
+def digital_program(rate: int, substeps: int, per_save: int, n_samples: int, noise_q: float, noise_qd: float,
+                    n_rows: int, threads: int = 2, jit: bool = False):
+    """run(x0s (B, 4), eps (B, K + 1, 2, 2), P) -> (q on the save grid (B, N, 2), torque variation sums (B,)) of
+    the digital rollouts with the draws eps, K = n_samples = (N - 1) per_save, B = n_rows: one save interval's
+    `per_save` samples as one SX function (`digital_block_function`), `mapaccum` over the N - 1 intervals,
+    `map`ped over the rows on `threads` threads; then the last sample's torque. Building it is the compile:
+    with jit, the block function is compiled to C by CasADi's `jit` (gcc -O3 -march=native, needs a compiler)."""
+    B, n_blocks = n_rows, n_samples // per_save
+    block = digital_block_function(rate, substeps, noise_q, noise_qd, per_save)
+    if jit:
+        opts = {"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O3", "-march=native"]}}
+        block = ca.Function("block_c", block.sx_in(), block.call(block.sx_in()), opts)
+    sample = digital_sample_function(rate, substeps, noise_q, noise_qd).map(B, "thread", threads)
+    rollout = block.mapaccum("rollout", n_blocks, 3).map(B, "thread", threads)  # x, u_prev and tv accumulate
+
+    def run(x0s, eps, P):
+        E = eps.reshape(B, n_samples + 1, 4)
+        X0 = np.hstack([x0s, np.zeros((B, 3))]).T
+        P_B = np.repeat(P[:, None], B, axis=1)
+        u0 = np.asarray(sample(X0, 0.0, E[:, 0].T, P_B)[1])  # (2, B): u_0 opens the sum
+        T = np.tile(np.arange(n_blocks) * per_save / rate, B)[None, :]
+        blocks = E[:, :n_samples].reshape(B, n_blocks, per_save, 4)
+        E_b = np.transpose(blocks, (3, 0, 1, 2)).reshape(4, B * n_blocks * per_save)
+        xs, us, tvs = rollout(X0, u0, np.zeros((1, B)), T, E_b, P_B)
+        xs = np.asarray(xs).reshape(N_STATE, B, n_blocks)
+        us = np.asarray(us).reshape(2, B, n_blocks)
+        # The last sample (t_K) counts only through its torque: the torque variation's final |u_K - u_K-1|.
+        u_last = np.asarray(sample(xs[:, :, -1], n_samples / rate, E[:, -1].T, P_B)[1])
+        tv = np.asarray(tvs).reshape(B, n_blocks)[:, -1] + np.sum(np.abs(u_last - us[:, :, -1]), axis=0)
+        q = np.empty((B, n_blocks + 1, 2))
+        q[:, 0] = x0s[:, :2]
+        q[:, 1:] = np.transpose(xs[0:2], (1, 2, 0))
+        return q, tv
+
+    return run

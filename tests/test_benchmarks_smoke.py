@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from benchmarks import accuracy, gradient_cost, profile_step, robots, side_by_side, throughput, tuner
+from benchmarks import accuracy, digital, gradient_cost, profile_step, robots, side_by_side, throughput, tuner
 from benchmarks.model_casadi import cvodes_final_states, vector_field_function
 from benchmarks.model_numba import lsoda_final_states, rk4_batch
 from benchmarks.model_numba import vector_field as numba_vector_field
@@ -33,7 +33,8 @@ def run(module, tmp_path, *argv):
     return rc, data
 
 
-@pytest.mark.parametrize("module", [throughput, side_by_side, gradient_cost, accuracy, tuner, profile_step, robots])
+@pytest.mark.parametrize("module", [throughput, side_by_side, gradient_cost, accuracy, tuner, profile_step, robots,
+                                    digital])
 def test_help(module, capsys):
     with pytest.raises(SystemExit) as e:
         module.main(["--help"])
@@ -89,6 +90,30 @@ def test_numba_rk4_matches_the_project_rk4():
     traj = simulate(loop, x0, 0.1, solver=SolverConfig(solver=RK4(), dt=1e-3))
     y = rk4_batch(np.concatenate([x0, np.zeros(3)])[None], loop_parameters(loop), 0.1, 100)
     np.testing.assert_allclose(y[0, :2], np.asarray(traj.q[-1]), rtol=0, atol=1e-12)
+
+
+def test_digital_peers_compute_the_projects_rollouts(tmp_path):
+    # The Numba and CasADi digital loops against the project's, row by row, with the project's noise: over 0.3 s
+    # (before round-off is amplified) the same q grid, ISE and torque variation. The jit method needs gcc.
+    rc, data = run(digital, tmp_path, "--n", 3, "--t1", 0.3, "--repeats", 1, "--methods", "project,numba,casadi",
+                   "--casadi-subset", 2)
+    # (--casadi-subset cuts the virtual machine's rows only)
+    assert rc == 0
+    rows = {r["method"].split()[0].rstrip(","): r for r in data["results"]}
+    assert set(rows) == {"project", "Numba", "CasADi"} and rows["CasADi"]["states_run"] == 2
+    for name in ("Numba", "CasADi"):
+        r = rows[name]
+        assert r["max_abs_q_final_diff_rad"] < 1e-9 and r["max_rel_ise_diff"] < 1e-9
+        assert r["max_rel_torque_variation_diff"] < 1e-9
+        assert r["project_speedup"] == pytest.approx(rows["project"]["rollouts_per_s"] / r["rollouts_per_s"])
+    assert data["config"]["samples_per_rollout"] == 301 and data["config"]["substeps"] == 2
+
+
+def test_digital_refuses_a_rate_off_the_save_grid(tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        digital.main(["--rate", "250", "--out", str(tmp_path / "x.json")])
+    assert e.value.code == 2 and "multiple of 100 Hz" in capsys.readouterr().err
+    assert not (tmp_path / "x.json").exists()
 
 
 def test_throughput(tmp_path):
