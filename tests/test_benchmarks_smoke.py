@@ -192,7 +192,8 @@ def test_gradient_cost_tuner_modes(tmp_path):
     # The tuner's own value-and-gradient (forward mode) and the reverse-mode variant agree, on the tuner's default
     # loop and cost (1 kHz with sensor noise, the tail term; their memory, a second compile of each program:
     # test_per_device_memory). 0.2 s: over the first 0.05 s the torque is saturated and the gradient is 0.
-    rc, data = run(gradient_cost, tmp_path, "--horizons", 0.2, "--batch", 2, "--modes", "tuner", "--repeats", 1,
+    # One row: the reverse-mode program compiles once per device that has rows (~30 s each).
+    rc, data = run(gradient_cost, tmp_path, "--horizons", 0.2, "--batch", 1, "--modes", "tuner", "--repeats", 1,
                    "--no-tuner-memory")
     assert rc == 0
     rows = {r["mode"]: r for r in data["results"]}
