@@ -86,6 +86,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--step-sample", type=int, default=128, metavar="N",
                    help="count the accepted ACCURATE steps of 10 s rollouts from every 8th of 8N default draws "
                         "(default 128, i.e. of the 1024 side-by-side states; 0 skips)")
+    p.add_argument("--no-stiff", dest="stiff", action="store_false",
+                   help="skip the STIFF (Rodas5P) rows and step counts (their compiles are most of a short run)")
     p.add_argument("--trace", metavar="DIR", help="write a jax.profiler trace of one 10 s rollout here")
     add_common_args(p, "profile_step")
     return p
@@ -141,7 +143,7 @@ def main(argv=None) -> int:
         seconds = cpu_best(lambda vf=vf, grid=grid: _solve(vf, y, ts, loop, grid), args.repeats)
         rows.append({"what": f"Tsit5 step: {name}", "steps": steps, "us": 1e6 * seconds / steps})
     stiff = STIFF.solver
-    for name, grid in [("SFFTAC solve, no grid", False), ("SFFTAC solve with the grid", True)]:
+    for name, grid in [("SFFTAC solve, no grid", False), ("SFFTAC solve with the grid", True)] if args.stiff else []:
         steps = int(_solve(sfftac, y, ts, loop, grid, stiff, STIFF.rtol)[0])
         seconds = cpu_best(lambda grid=grid: _solve(sfftac, y, ts, loop, grid, stiff, STIFF.rtol), args.repeats)
         rows.append({"what": f"STIFF (Rodas5P {STIFF.rtol:g}) step: {name}", "steps": steps,
@@ -155,7 +157,7 @@ def main(argv=None) -> int:
     if args.step_sample > 0:
         x0s = np.asarray(sample_initial_states(jax.random.PRNGKey(args.seed), 8 * args.step_sample))[::8]
         step_counts = {}
-        for tier, solver in (("accurate", ACCURATE), ("stiff", STIFF)):
+        for tier, solver in (("accurate", ACCURATE), ("stiff", STIFF))[: 2 if args.stiff else 1]:
             count = jax.jit(lambda xs, solver=solver: jax.lax.map(
                 lambda x0: simulate(paper_closed_loop(), x0, 10.0, solver=solver).num_steps, xs))
             steps = np.asarray(count(x0s))

@@ -232,15 +232,16 @@ def test_accuracy(tmp_path):
 
 def test_profile_step(tmp_path):
     # --step-sample 0: the 10 s step counts would compile two more solves (~25 s of the suite); the tiers' 10 s
-    # solves are tested in test_reference_solution.py and test_rosenbrock.py.
+    # solves are tested in test_reference_solution.py and test_rosenbrock.py. --no-stiff: the STIFF rows are the
+    # same timed solve with another solver (~15 s of compiles).
     rc, data = run(profile_step, tmp_path, "--evals", 20, "--widths", "1,2", "--steps-t1", 0.05, "--repeats", 1,
-                   "--step-sample", 0)
+                   "--step-sample", 0, "--no-stiff")
     assert rc == 0
     rows = {r["what"]: r for r in data["results"]}
     assert {"vector field, batch 1", "vector field, vmap width 2", "float64 exp, per element of 4096"} <= set(rows)
     assert all(r["us"] > 0 for r in rows.values())
     solves = [r for r in data["results"] if r["what"].startswith(("Tsit5 step", "STIFF"))]
-    assert len(solves) == 6 and all(r["steps"] > 0 for r in solves)
+    assert len(solves) == 4 and all(r["steps"] > 0 for r in solves)
     assert sum(data["vector_field_hlo"]["transcendental_ops"].values()) > 0
     assert data["step_counts"] is None
 

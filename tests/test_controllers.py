@@ -207,7 +207,7 @@ def test_a_new_controller_runs_through_simulate_montecarlo_and_the_tuner(damper,
     out = tmp_path / "tune"
     assert optimize_gains.main(["--controller", "test-damper", "--iters", "1", "--batch", "1", "--horizon", "0.3",
                                 "--heldout", "2", "--heldout-t1", "0.5", "--eval-every", "1", "--no-deployment",
-                                "--rate", "continuous", "--out", str(out)]) == 0
+                                "--test", "0", "--rate", "continuous", "--out", str(out)]) == 0
     gains = json.loads((out / "gains.json").read_text())
     assert gains["controller"] == "test-damper" and set(gains) == {"controller", "kd", "u_max"}
     report = json.loads((out / "report.json").read_text())

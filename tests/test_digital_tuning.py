@@ -31,7 +31,25 @@ def test_robust_mean_adds_the_tail_and_its_gradient():
 
 DIGITAL = ["--iters", "1", "--batch", "1", "--horizon", "0.3", "--heldout", "2", "--heldout-t1", "0.5",
            "--eval-every", "1", "--rate", "500", "--noise-q", "1e-3", "--noise-qd", "0.1", "--w-tv", "0.01",
-           "--w-tail", "0.5", "--adversary", "1"]  # fmt: skip
+           "--w-tail", "0.5", "--adversary", "1",
+           "--test", "2", "--test-seed", "1000", "--test-plant-seed", "2000", "--test-noise-seed", "3000"]  # fmt: skip
+# The test set drawn with the held-out set's seeds is the held-out set: its fresh scores must equal the report's.
+
+
+def assert_close(got, want, rel=1e-9):
+    """Equal JSON trees, numbers to `rel` (inf and None exactly)."""
+    if isinstance(want, dict):
+        assert set(got) == set(want)
+        for k in want:
+            assert_close(got[k], want[k], rel)
+    elif isinstance(want, list):
+        assert len(got) == len(want)
+        for g, w in zip(got, want, strict=True):
+            assert_close(g, w, rel)
+    elif isinstance(want, float) and math.isfinite(want):
+        assert got == pytest.approx(want, rel=rel, abs=1e-300)
+    else:
+        assert got == want
 
 
 def test_a_digital_run_reports_its_sets_the_deployment_and_the_worst_plant(tmp_path, monkeypatch):
@@ -66,6 +84,17 @@ def test_a_digital_run_reports_its_sets_the_deployment_and_the_worst_plant(tmp_p
             assert dep["after"][cond][plants]["n"] == 2
     assert "1khz_noise_1e-3_uncertain_torque_variation_ratio" in dep["targets"]
     assert all(isinstance(t["met"], bool) for t in dep["targets"].values())
+    test = report["test"]  # every target scored again by tuning.evaluation.score_targets
+    assert set(test["targets"]) == set(report["targets"]) | set(dep["targets"]) and test["of"] == len(test["targets"])
+    assert test["met"] == sum(t["met"] for t in test["targets"].values())
+    # (the nominal held-out set also rolls out the paper cases: another vmap width, so equal to round-off)
+    for label in ("before", "after", "nsftsmc"):
+        for name in ("nominal", "uncertain"):
+            assert_close(test["statistics"][label]["continuous"][name], report[label][name])
+    for label in ("before", "after"):
+        assert_close(test["statistics"][label]["1khz_noise_1e-3"], dep[label]["1khz_noise_1e-3"])
+    assert {k: v["met"] for k, v in test["targets"].items()} == {**{k: v["met"] for k, v in report["targets"].items()},
+                                                                 **{k: v["met"] for k, v in dep["targets"].items()}}
     (case,) = report["worst_plants"]["cases"]
     assert case["worst_cost"] >= case["centre_cost"]  # the search keeps the worst point it saw
     assert all(0.8 - 1e-12 <= f <= 1.2 + 1e-12 for f in case["worst_factors"])

@@ -40,8 +40,8 @@ HARD_STATES = np.array(
 FINE = SolverConfig(solver=diffrax.Tsit5(), rtol=1e-12, atol=1e-12, dt=1e-5, max_steps=2_000_000)
 
 QUICK = ["--iters", "2", "--batch", "1", "--horizon", str(HORIZON), "--heldout", "2", "--heldout-t1", "2",
-         "--eval-every", "1", "--checkpoint-every", "1", "--no-deployment",
-         "--rate", "continuous"]  # fmt: skip; the digital default: tests/test_digital_tuning.py
+         "--eval-every", "1", "--checkpoint-every", "1", "--no-deployment", "--test", "0",
+         "--rate", "continuous"]  # fmt: skip; the digital default and the test set: tests/test_digital_tuning.py
 QUICK_GROUP = pytest.mark.xdist_group("tuner_quick")
 """The tests that run QUICK's programs share one worker: the module's quick_run fixture runs once, and its
 compiles serve the others."""
@@ -401,6 +401,9 @@ def test_zero_iterations_or_batch_is_a_usage_error(tmp_path, capsys, flag):
         (["--continuous-fraction", "-0.5"], "--continuous-fraction"),
         (["--tv-cap", "0"], "--tv-cap"),
         (["--w-tv-cap", "nan"], "--w-tv-cap"),
+        (["--test", "-1"], "--test"),
+        (["--test-seed", "-1"], "--test-seed"),
+        (["--test-noise-seed", str(2**32)], "--test-noise-seed"),
     ],
 )
 def test_bad_certificate_and_plant_flags_are_usage_errors(tmp_path, capsys, extra, message):

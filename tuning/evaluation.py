@@ -6,13 +6,14 @@ sets (ACCURATE solve), `targets` checks the issue's targets, `optimality_gaps` c
 
 import jax
 import numpy as np
+from tqdm import tqdm
 
 from sfftac_jax.bounds import DEFAULT_ZETA, t_max
 from sfftac_jax.controllers import get_controller
 from sfftac_jax.gains import SFFTACGains
 from sfftac_jax.robots import get_robot
 from sfftac_jax.simulate import SAVE_DT, save_grid
-from sfftac_jax.uncertainty import PlantSpread, batch_of
+from sfftac_jax.uncertainty import PlantSpread, batch_of, sample_plants
 
 from . import deployment, gap, heldout
 from .objective import CostWeights
@@ -138,6 +139,58 @@ def targets(before: dict, after: dict, nsftsmc: dict, after_t_max: float | None,
                 "met": bool(a["settle_time_p95"] <= TARGET_P95_UNCERTAIN),
             }
     return out
+
+
+def score_targets(robot: str, controller: str, before, after, sets: dict, t1: float, noise_seed: int, u_max,
+                  weights: CostWeights, conditions: tuple | None = None, desc: str = "targets"):
+    """Every target of the report on `sets` = {"nominal": (x0s, plants)[, "uncertain": ...]}, scored afresh:
+    `targets` on the continuous loop for `before` and `after` (parameters of `controller`) and NSFTSMC (the
+    paper's parameters at before's u_max), and `deployment.deployment_targets` for each of `conditions` (row i's
+    noise keyed fold_in(PRNGKey(noise_seed), i), the same for every controller). Returns (statistics {label:
+    {condition or None: {set: heldout.statistics}}}, targets, per-row metrics {label: {set or (condition, set):
+    metrics}}). conditions: names of deployment.CONDITIONS (default all)."""
+    conditions = tuple(deployment.CONDITIONS) if conditions is None else conditions
+    arm = get_robot(robot)
+    cls = get_controller(controller)
+    params = {"before": (controller, before), "after": (controller, after), "nsftsmc": ("nsftsmc", before)}
+    jobs = [(label, None, name) for label in params for name in sets]
+    jobs += [(label, cond, name) for label in ("before", "after") for cond in conditions for name in sets]
+    stats, metrics = {label: {} for label in params}, {label: {} for label in params}
+    for label, cond, name in tqdm(jobs, desc=desc, unit="set"):
+        loop = arm.closed_loop(*params[label])
+        digital = None if cond is None else deployment.CONDITIONS[cond]
+        m = heldout.evaluate(loop, sets[name], t1, digital, noise_seed, lanes=heldout.robot_lanes(robot))
+        metrics[label][name if cond is None else (cond, name)] = m
+        stats[label].setdefault(cond, {})[name] = heldout.statistics(m, weights, t1, u_max)
+    found = targets(stats["before"][None], stats["after"][None], stats["nsftsmc"][None],
+                    t_max(after, DEFAULT_ZETA, arm.n) if cls.certified else None, u_max, arm.n)
+    if conditions:
+        found.update(deployment.deployment_targets(*({c: stats[label][c] for c in conditions}
+                                                     for label in ("before", "after"))))
+    return stats, found, metrics
+
+
+def score_test_set(args, robot, state: dict, spread: PlantSpread, weights: CostWeights, u_max) -> dict:
+    """The report's "test" section: every target scored once, after the run, on --test fresh states (and plants,
+    and sensor noise) that neither the training nor the best-so-far selection saw (the held-out set is the
+    selection set, so its numbers are those of the selection)."""
+    cls = get_controller(args.controller)
+    init, after = cls.params_from_dict(state["config"]["init"]), cls.params_from_dict(state["best"]["gains"])
+    x0s = heldout.heldout_states(args.test_seed, args.test, args.robot)
+    sets = {"nominal": (x0s, batch_of(robot.true_arm, args.test))}
+    if not spread.is_nominal:
+        sets["uncertain"] = (x0s, sample_plants(jax.random.PRNGKey(args.test_plant_seed), args.test, spread,
+                                                robot.true_arm))
+    conditions = () if args.no_deployment else tuple(deployment.CONDITIONS)
+    stats, found, _ = score_targets(args.robot, args.controller, init, after, sets, args.heldout_t1,
+                                    args.test_noise_seed, u_max, weights, conditions, desc="test set")
+    return {
+        "n": args.test, "seed": args.test_seed, "plant_seed": args.test_plant_seed if "uncertain" in sets else None,
+        "noise_seed": args.test_noise_seed, "t1": args.heldout_t1,
+        "statistics": {label: {("continuous" if c is None else c): s for c, s in st.items()}
+                       for label, st in stats.items()},
+        "targets": found, "met": sum(t["met"] for t in found.values()), "of": len(found),
+    }
 
 
 def optimality_gaps(evaluate: Evaluator, bounds: list[dict], state: dict, nsftsmc: dict) -> tuple[dict, list]:

@@ -23,9 +23,7 @@ import math  # noqa: E402
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
-from tqdm import tqdm  # noqa: E402
 
-from sfftac_jax.bounds import DEFAULT_ZETA, t_max  # noqa: E402
 from sfftac_jax.cli import (  # noqa: E402
     add_plant_arguments,
     positive_float,
@@ -43,11 +41,8 @@ from sfftac_jax.simulate import SAVE_DT, save_grid  # noqa: E402
 from sfftac_jax.uncertainty import PlantSpread, batch_of, sample_plants  # noqa: E402
 
 from . import deployment, heldout  # noqa: E402
-from .evaluation import targets  # noqa: E402
+from .evaluation import score_targets  # noqa: E402
 from .objective import CostWeights  # noqa: E402
-
-CONTROLLERS = {"before": "sfftac", "after": "sfftac", "nsftsmc": "nsftsmc"}
-"""The rows of the check: the paper's gains, the given gains, NSFTSMC with the paper's parameters."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -129,24 +124,8 @@ def run(args: argparse.Namespace) -> int:
         sets["uncertain"] = (x0s, sample_plants(jax.random.PRNGKey(args.plant_seed), args.n, spread, robot.true_arm))
     u_max = float(after.u_max)
     paper = SFFTACGains(u_max=u_max)  # the paper's gains at the checked gains' torque limit (and NSFTSMC's)
-    params = {"before": paper, "after": after, "nsftsmc": paper}
-    weights = CostWeights()
-    stats = {label: {} for label in params}
-    metrics = {label: {} for label in params}
-    jobs = [(label, None, name) for label in params for name in sets]
-    jobs += [(label, cond, name) for label in ("before", "after") for cond in deployment.CONDITIONS for name in sets]
-    for label, cond, name in tqdm(jobs, desc="independent check", unit="set"):
-        loop = robot.closed_loop(CONTROLLERS[label], params[label])
-        digital = None if cond is None else deployment.CONDITIONS[cond]
-        m = heldout.evaluate(loop, sets[name], args.t1, digital, args.noise_seed, lanes=heldout.robot_lanes("two-link"))
-        key = name if cond is None else (cond, name)
-        metrics[label][key] = m
-        stats[label].setdefault(cond, {})[name] = heldout.statistics(m, weights, args.t1, u_max)
-    continuous = {label: s[None] for label, s in stats.items()}
-    found = targets(continuous["before"], continuous["after"], continuous["nsftsmc"],
-                    t_max(after, DEFAULT_ZETA), u_max)
-    digital = {label: {c: stats[label][c] for c in deployment.CONDITIONS} for label in ("before", "after")}
-    found.update(deployment.deployment_targets(digital["before"], digital["after"]))
+    stats, found, metrics = score_targets("two-link", "sfftac", paper, after, sets, args.t1, args.noise_seed, u_max,
+                                          CostWeights(), desc="independent check")
     add_intervals(found, metrics, args.bootstrap)
     met = sum(t["met"] for t in found.values())
     write_json(out / "targets.json", {

@@ -62,7 +62,7 @@ from sfftac_jax.uncertainty import PlantSpread, sample_plants  # noqa: E402
 
 from . import checkpoint, gap, heldout  # noqa: E402
 from .certificate import Certificate, NoCertificate  # noqa: E402
-from .evaluation import Evaluator, optimality_gaps, robustness_checks  # noqa: E402
+from .evaluation import Evaluator, optimality_gaps, robustness_checks, score_test_set  # noqa: E402
 from .methods import METHODS, make_method  # noqa: E402
 from .objective import CostWeights, digital_rows  # noqa: E402
 from .params import VARPI2_FLOOR, Reparam, parse_freeze  # noqa: E402
@@ -160,6 +160,13 @@ def build_parser() -> argparse.ArgumentParser:
     h.add_argument("--no-deployment", action="store_true",
                    help="skip the deployment check (tuning.deployment.CONDITIONS) and the worst-plant search")
     h.add_argument("--eval-every", type=positive_int, default=5, help="held-out evaluation period, iterations (5)")
+    t = p.add_argument_group("test set (scored once, after the run: report.json's test section)")
+    t.add_argument("--test", type=nonnegative_int, default=64, metavar="N",
+                   help="fresh test states, never used for training or selection; every target is scored on them "
+                        "for the starting and the tuned parameters and NSFTSMC (default 64; 0: off)")
+    t.add_argument("--test-seed", type=seed_int, default=4000, help="seed of the test states (4000)")
+    t.add_argument("--test-plant-seed", type=seed_int, default=4100, help="seed of the test plants (4100)")
+    t.add_argument("--test-noise-seed", type=seed_int, default=4200, help="seed of the test sets' sensor noise (4200)")
     h.add_argument("--checkpoint-every", type=positive_int, default=5, help="checkpoint period, iterations (5)")
     return p
 
@@ -399,14 +406,23 @@ def run(args: argparse.Namespace) -> int:
     for note in gap_notes:
         say(f"note: {note}")
     checks = {} if args.no_deployment else robustness_checks(args, robot, state, evaluate, spread, say, nsftsmc)
+    if args.test > 0:
+        say(f"scoring every target once on {args.test} test states (seed {args.test_seed}), which neither the "
+            f"training nor the selection saw ...")
+        checks = {**checks, "test": score_test_set(args, robot, state, spread, weights, u_max)}
     wall = wall0 + time.perf_counter() - t_start
     write_outputs(out, args, robot, state, nsftsmc, gaps, evaluate.t, wall, gap_notes, checks)
     checkpoint.save(out, dict(state, wall_s=wall))
     print_summary(out, state, nsftsmc, gaps, args.zeta, robot.n, cls)
-    if checks:
+    if "deployment" in checks:
         goals = checks["deployment"]["targets"]
         missed = [k for k, v in goals.items() if not v["met"]]
         print(f"deployment targets (report.json: deployment): {len(goals) - len(missed)} of {len(goals)} met"
+              + (f"; missed: {', '.join(missed)}" if missed else ""))
+    if "test" in checks:
+        test = checks["test"]
+        missed = [k for k, v in test["targets"].items() if not v["met"]]
+        print(f"every target on the {test['n']} test states (report.json: test): {test['met']} of {test['of']} met"
               + (f"; missed: {', '.join(missed)}" if missed else ""))
     return 0
 
