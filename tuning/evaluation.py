@@ -170,22 +170,21 @@ def score_targets(robot: str, controller: str, before, after, sets: dict, t1: fl
     return stats, found, metrics
 
 
-def score_test_set(args, robot, state: dict, spread: PlantSpread, weights: CostWeights, u_max) -> dict:
-    """The report's "test" section: every target scored once, after the run, on --test fresh states (and plants,
-    and sensor noise) that neither the training nor the best-so-far selection saw (the held-out set is the
-    selection set, so its numbers are those of the selection)."""
+def score_test_set(args, n: int, robot, state: dict, spread: PlantSpread, weights: CostWeights, u_max) -> dict:
+    """The report's "test" section: every target scored once, after the run, on n fresh states (and plants, and
+    sensor noise; seeds --test-seed, --test-plant-seed, --test-noise-seed) that neither the training nor the
+    best-so-far selection saw (the held-out set is the selection set, so its numbers are those of the selection)."""
     cls = get_controller(args.controller)
     init, after = cls.params_from_dict(state["config"]["init"]), cls.params_from_dict(state["best"]["gains"])
-    x0s = heldout.heldout_states(args.test_seed, args.test, args.robot)
-    sets = {"nominal": (x0s, batch_of(robot.true_arm, args.test))}
+    x0s = heldout.heldout_states(args.test_seed, n, args.robot)
+    sets = {"nominal": (x0s, batch_of(robot.true_arm, n))}
     if not spread.is_nominal:
-        sets["uncertain"] = (x0s, sample_plants(jax.random.PRNGKey(args.test_plant_seed), args.test, spread,
-                                                robot.true_arm))
+        sets["uncertain"] = (x0s, sample_plants(jax.random.PRNGKey(args.test_plant_seed), n, spread, robot.true_arm))
     conditions = () if args.no_deployment else tuple(deployment.CONDITIONS)
     stats, found, _ = score_targets(args.robot, args.controller, init, after, sets, args.heldout_t1,
                                     args.test_noise_seed, u_max, weights, conditions, desc="test set")
     return {
-        "n": args.test, "seed": args.test_seed, "plant_seed": args.test_plant_seed if "uncertain" in sets else None,
+        "n": n, "seed": args.test_seed, "plant_seed": args.test_plant_seed if "uncertain" in sets else None,
         "noise_seed": args.test_noise_seed, "t1": args.heldout_t1,
         "statistics": {label: {("continuous" if c is None else c): s for c, s in st.items()}
                        for label, st in stats.items()},

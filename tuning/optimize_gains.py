@@ -160,14 +160,14 @@ def build_parser() -> argparse.ArgumentParser:
     h.add_argument("--no-deployment", action="store_true",
                    help="skip the deployment check (tuning.deployment.CONDITIONS) and the worst-plant search")
     h.add_argument("--eval-every", type=positive_int, default=5, help="held-out evaluation period, iterations (5)")
+    h.add_argument("--checkpoint-every", type=positive_int, default=5, help="checkpoint period, iterations (5)")
     t = p.add_argument_group("test set (scored once, after the run: report.json's test section)")
-    t.add_argument("--test", type=nonnegative_int, default=64, metavar="N",
+    t.add_argument("--test", type=nonnegative_int, default=None, metavar="N",
                    help="fresh test states, never used for training or selection; every target is scored on them "
-                        "for the starting and the tuned parameters and NSFTSMC (default 64; 0: off)")
+                        "for the starting and the tuned parameters and NSFTSMC (default: as many as --heldout; 0: off)")
     t.add_argument("--test-seed", type=seed_int, default=4000, help="seed of the test states (4000)")
     t.add_argument("--test-plant-seed", type=seed_int, default=4100, help="seed of the test plants (4100)")
     t.add_argument("--test-noise-seed", type=seed_int, default=4200, help="seed of the test sets' sensor noise (4200)")
-    h.add_argument("--checkpoint-every", type=positive_int, default=5, help="checkpoint period, iterations (5)")
     return p
 
 
@@ -406,10 +406,12 @@ def run(args: argparse.Namespace) -> int:
     for note in gap_notes:
         say(f"note: {note}")
     checks = {} if args.no_deployment else robustness_checks(args, robot, state, evaluate, spread, say, nsftsmc)
-    if args.test > 0:
-        say(f"scoring every target once on {args.test} test states (seed {args.test_seed}), which neither the "
+    n_test = args.heldout if args.test is None else args.test
+    if n_test > 0:
+        say(f"scoring every target once on {n_test} test states (seed {args.test_seed}), which neither the "
             f"training nor the selection saw ...")
-        checks = {**checks, "test": score_test_set(args, robot, state, spread, weights, u_max)}
+        # The sets' statistics with the held-out sets' weights (without a --tv-cap hinge, as theirs).
+        checks = {**checks, "test": score_test_set(args, n_test, robot, state, spread, evaluate.weights, u_max)}
     wall = wall0 + time.perf_counter() - t_start
     write_outputs(out, args, robot, state, nsftsmc, gaps, evaluate.t, wall, gap_notes, checks)
     checkpoint.save(out, dict(state, wall_s=wall))
