@@ -192,13 +192,14 @@ def test_the_capped_batch_gradient_matches_central_differences_of_its_cost():
     w = w._replace(tv_cap=1.0, w_tv_cap=1e-4)  # a cap far below the rows' tv (10-400 /s): the hinge is active
     bg = batch_gradient(theta, rp, batch, t1, w, loop)
     assert bg.cost > np.mean(bg.per_state_cost) + 1e-3
-    assert candidate_costs(theta[None], rp, batch, t1, w, loop)[0] == pytest.approx(bg.cost, rel=1e-12)
     rng = np.random.default_rng(0)
     directions = np.stack([bg.grad / np.linalg.norm(bg.grad), rng.standard_normal(theta.size)])
     h = 1e-5
-    steps = np.concatenate([theta + h * directions, theta - h * directions])
-    costs = candidate_costs(steps, rp, batch, t1, w, loop)
-    fd = (costs[:2] - costs[2:]) / (2 * h)
+    # One candidate batch (one compile): the point itself, then the four steps.
+    costs = candidate_costs(np.concatenate([theta[None], theta + h * directions, theta - h * directions]), rp, batch,
+                            t1, w, loop)
+    assert costs[0] == pytest.approx(bg.cost, rel=1e-12)
+    fd = (costs[1:3] - costs[3:]) / (2 * h)
     np.testing.assert_allclose(directions @ bg.grad, fd, rtol=1e-5)  # the hinge's gradient dominates J's here
 
 

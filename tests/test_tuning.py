@@ -39,7 +39,7 @@ HARD_STATES = np.array(
 )
 FINE = SolverConfig(solver=diffrax.Tsit5(), rtol=1e-12, atol=1e-12, dt=1e-5, max_steps=2_000_000)
 
-QUICK = ["--iters", "2", "--batch", "1", "--horizon", str(HORIZON), "--heldout", "2", "--heldout-t1", "2",
+QUICK = ["--iters", "2", "--batch", "1", "--horizon", str(HORIZON), "--heldout", "2", "--heldout-t1", "1",
          "--eval-every", "1", "--checkpoint-every", "1", "--no-deployment", "--test", "0",
          "--rate", "continuous"]  # fmt: skip; the digital default and the test set: tests/test_digital_tuning.py
 QUICK_GROUP = pytest.mark.xdist_group("tuner_quick")
@@ -203,7 +203,7 @@ def bound_file(tmp_path_factory):
 def quick_run(tmp_path_factory, bound_file):
     out = tmp_path_factory.mktemp("tuned")
     # The shipped 10 s bounds hold the same rows (held-out seeds 1000, 2000) but at another horizon than
-    # --heldout-t1 2: they must be passed over (with a note) for the fixture's bound of the right horizon.
+    # --heldout-t1 1: they must be passed over (with a note) for the fixture's bound of the right horizon.
     shipped = [arg for p in gap.DEFAULT_BOUND_FILES for arg in ("--bound", str(p))]
     assert optimize_gains.main(QUICK + shipped + ["--bound", str(bound_file), "--out", str(out)]) == 0
     return out
