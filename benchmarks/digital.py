@@ -44,7 +44,7 @@ from sfftac_jax.montecarlo import run_rollouts  # noqa: E402
 from sfftac_jax.reference import PaperReference  # noqa: E402
 from sfftac_jax.simulate import SAVE_DT, save_grid  # noqa: E402
 
-from .common import add_common_args, check_out, save, table  # noqa: E402
+from .common import add_common_args, check_out, save, table, timed  # noqa: E402
 from .model_numpy import loop_parameters  # noqa: E402
 
 METHODS = ("project", "numba", "casadi", "casadi_jit")
@@ -69,7 +69,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--noise-qd", type=float, default=0.1, help="std of the qd noise [rad/s] (default 0.1)")
     p.add_argument("--noise-seed", type=int, default=0, help="seed of the sensor noise (default 0)")
     p.add_argument("--methods", type=method_list, default=list(METHODS),
-                   help=f"comma-separated, any of {','.join(METHODS)} (default all)")
+                   help=f"comma-separated, any of {','.join(METHODS)} (default all; the project always runs: it "
+                        "is every comparison's reference)")
     p.add_argument("--casadi-subset", type=positive_int, default=None,
                    help="rows run through CasADi's virtual machine (default all n); its time is extrapolated")
     p.add_argument("--threads", type=positive_int, default=None,
@@ -82,15 +83,6 @@ def _row(method, setting, states_run, n, times, compile_s=None) -> dict:
     best = min(times)
     return {"method": method, "setting": setting, "states_run": states_run, "run_s": times, "best_s": best,
             "compile_s": compile_s, "rollouts_per_s": states_run / best, "extrapolated_s": best * n / states_run}
-
-
-def _timed(fn, repeats):
-    times, out = [], None
-    for _ in range(repeats):
-        start = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - start)
-    return times, out
 
 
 def _agreement(qs, tv, t1, project) -> dict:
@@ -154,7 +146,7 @@ def main(argv=None) -> int:
         start = time.perf_counter()
         digital_batch(x0s[:2], eps[:2, :3], P, args.rate, substeps, 1, args.noise_q, args.noise_qd)
         compile_s = time.perf_counter() - start
-        times, (qs, tv) = _timed(lambda: digital_batch(x0s, eps, P, args.rate, substeps, per_save, args.noise_q,
+        times, (qs, tv) = timed(lambda: digital_batch(x0s, eps, P, args.rate, substeps, per_save, args.noise_q,
                                                        args.noise_qd), args.repeats)
         row = _row("Numba, prange", f"{setting}; {numba.get_num_threads()} threads", args.n, args.n, times,
                    compile_s)
@@ -171,7 +163,7 @@ def main(argv=None) -> int:
         program = digital_program(args.rate, substeps, per_save, n_samples - 1, args.noise_q, args.noise_qd, b,
                                   threads, jit)
         compile_s = time.perf_counter() - start  # building the functions (and, with jit, gcc)
-        times, (qs, tv) = _timed(lambda b=b, program=program: program(x0s[:b], eps[:b], P), args.repeats)
+        times, (qs, tv) = timed(lambda b=b, program=program: program(x0s[:b], eps[:b], P), args.repeats)
         name = "CasADi, C code (jit, gcc -O3 -march=native)" if jit else "CasADi SX virtual machine"
         row = _row(f"{name}, mapaccum + map", f"{setting}; {threads} threads", b, args.n, times, compile_s)
         rows.append({**row, **_agreement(qs, tv, args.t1, project)})
