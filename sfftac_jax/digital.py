@@ -139,7 +139,7 @@ def sensor_noise(digital: DigitalLoop, key: jax.Array, n_samples: int, n: int) -
 def _plant_rhs(loop: ClosedLoop, t, y, u):
     n = loop.n
     q, qd = y[:n], y[n:]
-    return jnp.concatenate([qd, loop.plant.forward_dynamics(q, qd, u + loop.disturbance(t))])
+    return jnp.concatenate([qd, loop.plant.forward_dynamics_scalar(q, qd, u + loop.disturbance(t))])
 
 
 def _rk4(loop: ClosedLoop, t, y, u, h: float, substeps: int):

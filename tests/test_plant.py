@@ -48,6 +48,26 @@ def test_matrices_match_numpy_model(kind, q1, q2, qd1, qd2, tau1, tau2):
     np.testing.assert_allclose(np.asarray(arm.forward_dynamics(q, qd, tau)), qdd, rtol=1e-11, atol=1e-11)
 
 
+_both = jax.jit(jax.vmap(lambda arm, q, qd, tau: (arm.forward_dynamics(q, qd, tau),
+                                                  arm.forward_dynamics_scalar(q, qd, tau))))
+
+
+def test_the_digital_loops_scalar_dynamics_equal_forward_dynamics():
+    """forward_dynamics_scalar (the digital loop's plant) is forward_dynamics written out: the same numbers, on
+    random arms (a vmapped batch of plants, as the uncertain sets run) and states; and the generic fallback."""
+    key = jax.random.split(jax.random.PRNGKey(0), 4)
+    n = 256
+    scale = jax.random.uniform(key[0], (n, 6), minval=0.2, maxval=3.0)
+    arms = TwoLinkArm(l1=scale[:, 0], l2=scale[:, 1], m1=scale[:, 2], m2=scale[:, 3], J1=scale[:, 4], J2=scale[:, 5],
+                      g=jnp.full(n, 9.8))
+    q, qd, tau = (jax.random.uniform(k, (n, 2), minval=-10.0, maxval=10.0) for k in key[1:])
+    full, scalar = _both(arms, q, qd, tau)
+    np.testing.assert_allclose(np.asarray(scalar), np.asarray(full), rtol=1e-14, atol=1e-14)
+    from sfftac_jax.plant import AbstractManipulator
+
+    assert TwoLinkArm.forward_dynamics_scalar is not AbstractManipulator.forward_dynamics_scalar
+
+
 @settings(max_examples=60, deadline=None)
 @given(arm=random_arm, q1=angles, q2=angles, b1=rates, b2=rates)
 def test_mass_matrix_symmetric_positive_definite(arm, q1, q2, b1, b2):
