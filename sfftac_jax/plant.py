@@ -176,7 +176,8 @@ class TwoLinkArm(AbstractManipulator):
     def forward_dynamics_scalar(self, q, qd, tau):
         # mass_matrix, bias and solve_mass's terms and Cramer's rule, in their order, without the small arrays they
         # stack (M, C qd + G): each stack is an XLA kernel of its own on a CPU, and the RK4 substeps of the digital
-        # loop call this 8 times a sample (+22 % rollouts/s there, the same results bit for bit). Not used in the
+        # loop call this 8 times a sample (+22 % rollouts/s there; the same numbers to 1e-14, bit for bit on the paper's
+        # plant, not always on sampled plants, whose parameters XLA combines in another order). Not used in the
         # continuous loop's vector field, where XLA shares these terms with the controller's and the stacked form
         # measured faster (STIFF 29.6 against 25.2 rollouts/s).
         c2 = jnp.cos(q[1])
