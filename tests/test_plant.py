@@ -54,7 +54,8 @@ _both = jax.jit(jax.vmap(lambda arm, q, qd, tau: (arm.forward_dynamics(q, qd, ta
 
 def test_the_digital_loops_scalar_dynamics_equal_forward_dynamics():
     """forward_dynamics_scalar (the digital loop's plant) is forward_dynamics written out: the same numbers, on
-    random arms (a vmapped batch of plants, as the uncertain sets run) and states; and the generic fallback."""
+    random arms (a vmapped batch of plants, as the uncertain sets run) and states. The two-link arm overrides
+    the generic fallback (forward_dynamics itself, for every other arm)."""
     key = jax.random.split(jax.random.PRNGKey(0), 4)
     n = 256
     scale = jax.random.uniform(key[0], (n, 6), minval=0.2, maxval=3.0)
