@@ -137,6 +137,19 @@ def int_list(text: str) -> list[int]:
     return values
 
 
+def choice_list(choices: Sequence[str], what: str) -> Callable[[str], list[str]]:
+    """An argparse type: 'a,b' -> ['a', 'b'], each one of `choices` (a `what`, e.g. "mode")."""
+
+    def parse(text: str) -> list[str]:
+        names = [m.strip() for m in text.split(",") if m.strip()]
+        bad = [m for m in names if m not in choices]
+        if bad or not names:
+            raise argparse.ArgumentTypeError(f"unknown {what}(s) {bad}; choose from {','.join(choices)}")
+        return names
+
+    return parse
+
+
 def add_common_args(parser: argparse.ArgumentParser, name: str) -> None:
     parser.add_argument(
         "--out", type=Path, default=RESULTS_DIR / f"{name}.json", metavar="FILE.json",

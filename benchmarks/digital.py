@@ -44,17 +44,10 @@ from sfftac_jax.montecarlo import run_rollouts  # noqa: E402
 from sfftac_jax.reference import PaperReference  # noqa: E402
 from sfftac_jax.simulate import SAVE_DT, save_grid  # noqa: E402
 
-from .common import add_common_args, check_out, save, table, timed  # noqa: E402
+from .common import add_common_args, check_out, choice_list, save, table, timed  # noqa: E402
 from .model_numpy import loop_parameters  # noqa: E402
 
 METHODS = ("project", "numba", "casadi", "casadi_jit")
-
-
-def method_list(text: str) -> list[str]:
-    methods = [m.strip() for m in text.split(",") if m.strip()]
-    if not methods or any(m not in METHODS for m in methods):
-        raise argparse.ArgumentTypeError(f"{text!r}: choose from {', '.join(METHODS)}")
-    return methods
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -68,7 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--noise-q", type=float, default=1e-3, help="std of the q noise [rad] (default 1e-3)")
     p.add_argument("--noise-qd", type=float, default=0.1, help="std of the qd noise [rad/s] (default 0.1)")
     p.add_argument("--noise-seed", type=int, default=0, help="seed of the sensor noise (default 0)")
-    p.add_argument("--methods", type=method_list, default=list(METHODS),
+    p.add_argument("--methods", type=choice_list(METHODS, "method"), default=list(METHODS),
                    help=f"comma-separated, any of {','.join(METHODS)} (default all; the project always runs: it "
                         "is every comparison's reference)")
     p.add_argument("--casadi-subset", type=positive_int, default=None,

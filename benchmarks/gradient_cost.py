@@ -52,7 +52,7 @@ from sfftac_jax.initial_states import sample_initial_states  # noqa: E402
 from sfftac_jax.metrics import ise  # noqa: E402
 from sfftac_jax.simulate import SolverConfig, as_traced, simulate  # noqa: E402
 
-from .common import SOLVERS, add_common_args, check_out, float_list, save, table, timed  # noqa: E402
+from .common import SOLVERS, add_common_args, check_out, choice_list, float_list, save, table, timed  # noqa: E402
 from .model_numpy import loop_parameters  # noqa: E402
 
 TUNED_KEYS = ("k1", "k2", "k3", "lambda1", "lambda2", "lambda3", "gamma1", "gamma2", "c1", "c2", "c3", "c4")
@@ -60,14 +60,7 @@ TUNED_KEYS = ("k1", "k2", "k3", "lambda1", "lambda2", "lambda3", "gamma1", "gamm
 
 MODES = ("forward", "reverse", "forward_mode", "tuner", "cvodes")
 TUNER_MODES = ("tuner_forward", "tuner")
-
-
-def mode_list(text: str) -> list[str]:
-    modes = [m.strip() for m in text.split(",") if m.strip()]
-    bad = [m for m in modes if m not in MODES]
-    if bad or not modes:
-        raise argparse.ArgumentTypeError(f"unknown mode(s) {bad}; choose from {','.join(MODES)}")
-    return modes
+mode_list = choice_list(MODES, "mode")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -199,10 +199,10 @@ def digital_sample_function(rate: int, substeps: int, noise_q: float, noise_qd: 
     return ca.Function("sample", [x, t, e, P], [ca.vertcat(y, x[4:7] + ts * ca.vertcat(th_dot, eta_dot)), u])
 
 
-def digital_block_function(rate: int, substeps: int, noise_q: float, noise_qd: float, samples: int) -> ca.Function:
-    """`samples` samples of `digital_sample_function` inlined into one SX function, with the torque variation
-    carried: (x (7,), u_prev (2,), tv, t, eps (4, samples), P) -> (x, u_prev, tv) `samples` samples later."""
-    sample = digital_sample_function(rate, substeps, noise_q, noise_qd)
+def digital_block_function(sample: ca.Function, rate: int, samples: int) -> ca.Function:
+    """`samples` calls of `sample` (a `digital_sample_function` at `rate`) inlined into one SX function, with the
+    torque variation carried: (x (7,), u_prev (2,), tv, t, eps (4, samples), P) -> (x, u_prev, tv) `samples`
+    samples later."""
     x, u_prev, tv, t = ca.SX.sym("x", N_STATE), ca.SX.sym("u_prev", 2), ca.SX.sym("tv"), ca.SX.sym("t")
     e, P = ca.SX.sym("eps", 4, samples), ca.SX.sym("P", N_PARAM)
     y, up, acc = x, u_prev, tv
@@ -221,11 +221,12 @@ def digital_program(rate: int, substeps: int, per_save: int, n_samples: int, noi
     `map`ped over the rows on `threads` threads; then the last sample's torque. Building it is the compile:
     with jit, the block function is compiled to C by CasADi's `jit` (gcc -O3 -march=native, needs a compiler)."""
     B, n_blocks = n_rows, n_samples // per_save
-    block = digital_block_function(rate, substeps, noise_q, noise_qd, per_save)
+    one = digital_sample_function(rate, substeps, noise_q, noise_qd)
+    block = digital_block_function(one, rate, per_save)
     if jit:
         opts = {"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O3", "-march=native"]}}
         block = ca.Function("block_c", block.sx_in(), block.call(block.sx_in()), opts)
-    sample = digital_sample_function(rate, substeps, noise_q, noise_qd).map(B, "thread", threads)
+    sample = one.map(B, "thread", threads)
     rollout = block.mapaccum("rollout", n_blocks, 3).map(B, "thread", threads)  # x, u_prev and tv accumulate
 
     def run(x0s, eps, P):

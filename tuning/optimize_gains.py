@@ -417,16 +417,17 @@ def run(args: argparse.Namespace) -> int:
     checkpoint.save(out, dict(state, wall_s=wall))
     print_summary(out, state, nsftsmc, gaps, args.zeta, robot.n, cls)
     if "deployment" in checks:
-        goals = checks["deployment"]["targets"]
-        missed = [k for k, v in goals.items() if not v["met"]]
-        print(f"deployment targets (report.json: deployment): {len(goals) - len(missed)} of {len(goals)} met"
-              + (f"; missed: {', '.join(missed)}" if missed else ""))
+        print(f"deployment targets (report.json: deployment): {met_line(checks['deployment']['targets'])}")
     if "test" in checks:
-        test = checks["test"]
-        missed = [k for k, v in test["targets"].items() if not v["met"]]
-        print(f"every target on the {test['n']} test states (report.json: test): {test['met']} of {test['of']} met"
-              + (f"; missed: {', '.join(missed)}" if missed else ""))
+        print(f"every target on the {checks['test']['n']} test states (report.json: test): "
+              f"{met_line(checks['test']['targets'])}")
     return 0
+
+
+def met_line(goals: dict) -> str:
+    """'k of n met' and the missed targets' names, of {name: {..., "met": bool}}."""
+    missed = [k for k, v in goals.items() if not v["met"]]
+    return f"{len(goals) - len(missed)} of {len(goals)} met" + (f"; missed: {', '.join(missed)}" if missed else "")
 
 
 def _with_wall(state: dict, t_start: float) -> dict:
