@@ -134,14 +134,11 @@ class SearchSet:
     def statistics(self, params, controller: str = "sfftac", digital: bool = True) -> dict:
         """{None (continuous) or condition: {set: heldout.statistics}} of a controller's parameters."""
         loop = get_robot("two-link").closed_loop(controller, params)
-        conditions = [None, *deployment.CONDITIONS] if digital else [None]
-        out = {}
-        for cond in conditions:
-            out[cond] = {}
-            for name, batch in self.sets.items():
-                m = heldout.evaluate(loop, batch, self.t1, None if cond is None else deployment.CONDITIONS[cond],
-                                     self.noise_seed)
-                out[cond][name] = heldout.statistics(m, CostWeights(), self.t1, float(params.u_max))
+        u_max = float(params.u_max)
+        out = {None: {name: heldout.statistics(heldout.evaluate(loop, batch, self.t1), CostWeights(), self.t1, u_max)
+                      for name, batch in self.sets.items()}}
+        if digital:
+            out.update(deployment.evaluate_conditions(loop, self.sets, self.t1, CostWeights(), self.noise_seed, u_max))
         return out
 
     def score(self, gains: SFFTACGains) -> dict:
