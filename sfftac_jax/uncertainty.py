@@ -106,6 +106,20 @@ def sample_plants(
     return plants.scaled(factors, payload)  # NumPy in, NumPy leaves out (host arrays, as batch_of's)
 
 
+def sample_heavy_plants(
+    key: jax.Array, n: int, spread: PlantSpread, nominal: AbstractManipulator | None = None
+) -> AbstractManipulator:
+    """n plants from the heavy half of the box of `spread`: every factor from U[1, 1 + S] and the payload from
+    U[(lo + hi) / 2, hi], drawn as `sample_plants` draws (one half of `key` each). The tail of the uncertain
+    plants, where gravity takes most of the torque limit (tuning.frontier's hard set)."""
+    nominal = paper_true_arm() if nominal is None else nominal
+    k_scale, k_payload = jax.random.split(key)
+    lo, hi = spread.payload
+    factors = np.asarray(jax.random.uniform(k_scale, (n, nominal.box_size), jnp.float64, 1.0, 1.0 + spread.spread))
+    payload = np.asarray(jax.random.uniform(k_payload, (n,), jnp.float64, 0.5 * (lo + hi), hi))
+    return batch_of(nominal, n).scaled(factors, payload)
+
+
 def scaled_plant(nominal: AbstractManipulator, factors, payload) -> AbstractManipulator:
     """One true plant inside the uncertainty box, differentiably (jnp): `nominal` with the fields a spread
     scales times `factors` (two-link: m1, m2, J1, J2; an arm from a URDF: every link's inertia) and `payload`

@@ -6,6 +6,7 @@ import math
 from pathlib import Path
 
 import jax
+import numpy as np
 import pytest
 
 from sfftac_jax.bounds import DEFAULT_ZETA, gains_with_certificate, t_max
@@ -14,7 +15,7 @@ from sfftac_jax.gains import SFFTACGains
 from sfftac_jax.io import write_json
 from sfftac_jax.parameters import to_dict
 from sfftac_jax.robots import get_robot
-from sfftac_jax.uncertainty import PlantSpread, batch_of, sample_plants
+from sfftac_jax.uncertainty import PlantSpread, batch_of, sample_heavy_plants, sample_plants
 from tuning import frontier, heldout
 from tuning.evaluation import PAPER_T_MAX, score_targets
 from tuning.objective import CostWeights
@@ -40,6 +41,15 @@ def test_margin_is_the_fraction_of_the_limit_to_spare(name, target, want):
     assert (got >= 0) == target["met"]
 
 
+def test_ranking_puts_targets_first_then_the_hard_set_then_the_margin():
+    def score(met, hard, m):
+        return {"met": met, "hard": None if hard is None else {"n_not_settled": hard}, "min_margin": m}
+
+    order = [score(22, 3, 0.5), score(22, 0, -0.1), score(21, 0, 0.9), score(22, 0, 0.2), score(22, None, 0.1)]
+    ranked = sorted(order, key=frontier.rank_key, reverse=True)
+    assert ranked == [order[3], order[4], order[1], order[0], order[2]]
+
+
 def test_candidates_are_certified_and_begin_with_the_starts():
     starts = [load_params(GAINS, "sfftac")[1], SFFTACGains()]
     drawn = frontier.draw_candidates(starts, 7, 0.3, seed=0)
@@ -59,8 +69,10 @@ def test_a_search_scores_every_target_as_the_independent_check_does(tmp_path, ca
     out = tmp_path / "fr"
     seeds = ["--seed", "5000", "--plant-seed", "6000", "--noise-seed", "7000"]
     again = ["--rescore-seed", "5000", "--rescore-plant-seed", "6000", "--rescore-noise-seed", "7000"]
+    hard = ["--hard", "2", "--hard-seed", "5", "--hard-plant-seed", "6", "--rescore-hard-seed", "5",
+            "--rescore-hard-plant-seed", "6"]
     argv = ["--starts", f"{GAINS},{paper}", "--candidates", "3", "--n", "3", *seeds, "--top", "2", "--rescore", "3",
-            *again, "--t1", "0.5", "--out", str(out)]
+            *again, *hard, "--t1", "0.5", "--out", str(out)]
     assert frontier.main(argv) == 0
     assert "best: #" in capsys.readouterr().out
     got = json.loads((out / "frontier.json").read_text())
@@ -84,6 +96,13 @@ def test_a_search_scores_every_target_as_the_independent_check_does(tmp_path, ca
     assert all(t["ratio"] == pytest.approx(1.0, rel=1e-12)
                for t in got["rows"][1]["search"]["targets"].values() if "ratio" in t)
 
+    # the hard set: tuning.independent's definition of settling on heavy plants drawn with its seeds
+    heavy = sample_heavy_plants(jax.random.PRNGKey(6), 2, PlantSpread(0.2, (0.0, 0.5)))
+    hard_rows = (heldout.heldout_states(5, 2), heavy)
+    settle = heldout.evaluate(get_robot("two-link").closed_loop("sfftac", tuned), hard_rows, 0.5)["settle_time"]
+    assert search["hard"]["n"] == 2 and search["hard"]["n_not_settled"] == int((~np.isfinite(settle)).sum())
+    assert got["search_set"]["hard"]["seed"] == 5 and got["references"]["search"]["paper_hard"]["n"] == 2
+
     assert len(got["rescored"]) == 2 and got["best"] in got["rescored"]
     for r in (got["rows"][i] for i in got["rescored"]):
         assert r["rescore"]["targets"] == r["search"]["targets"]
@@ -92,6 +111,7 @@ def test_a_search_scores_every_target_as_the_independent_check_does(tmp_path, ca
     with open(out / "frontier.csv") as f:
         rows = list(csv.DictReader(f))
     assert [int(r["met"]) for r in rows] == [r["search"]["met"] for r in got["rows"]]
+    assert [int(r["hard_not_settled"]) for r in rows] == [r["search"]["hard"]["n_not_settled"] for r in got["rows"]]
     assert (out / "frontier.png").stat().st_size > 0
 
 

@@ -16,6 +16,7 @@ from sfftac_jax.uncertainty import (
     parse_payload,
     plant_row,
     plants_to_arrays,
+    sample_heavy_plants,
     sample_plants,
 )
 
@@ -43,6 +44,21 @@ def test_sampled_plants_lie_in_their_ranges_and_fill_them():
         np.testing.assert_array_equal(p[f], getattr(true, f))
     # independent factors: m1 and J1 uncorrelated
     assert abs(np.corrcoef(p["m1"], p["J1"])[0, 1]) < 0.05
+
+
+def test_heavy_plants_fill_the_heavy_half_of_the_box():
+    n, spread = 4000, PlantSpread(0.2, (0.1, 0.5))
+    p = plants_to_arrays(sample_heavy_plants(jax.random.PRNGKey(1), n, spread), prefix="")
+    true = paper_true_arm()
+    for f in ("m1", "J1", "J2"):
+        r = p[f] / getattr(true, f)
+        assert r.min() >= 1.0 and r.max() <= 1.2 and r.min() < 1.01 and r.max() > 1.19
+    # m2 = 0.5 * U[1, 1.2] + U[0.3, 0.5]: in [0.8, 1.1], with the mean 0.55 + 0.4
+    assert p["m2"].min() >= 0.8 and p["m2"].max() <= 1.1 and p["m2"].mean() == pytest.approx(0.95, abs=0.01)
+    for f in ("l1", "l2", "g"):
+        np.testing.assert_array_equal(p[f], getattr(true, f))
+    again = plants_to_arrays(sample_heavy_plants(jax.random.PRNGKey(1), n, spread), prefix="")
+    np.testing.assert_array_equal(again["m1"], p["m1"])
 
 
 @pytest.mark.parametrize("bad", [-0.01, 1.0, 1.5, float("nan")])

@@ -162,12 +162,20 @@ def score_targets(robot: str, controller: str, before, after, sets: dict, t1: fl
         m = heldout.evaluate(loop, sets[name], t1, digital, noise_seed, lanes=heldout.robot_lanes(robot))
         metrics[label][name if cond is None else (cond, name)] = m
         stats[label].setdefault(cond, {})[name] = heldout.statistics(m, weights, t1, u_max)
-    found = targets(stats["before"][None], stats["after"][None], stats["nsftsmc"][None],
-                    t_max(after, DEFAULT_ZETA, arm.n) if cls.certified else None, u_max, arm.n)
-    if conditions:
-        found.update(deployment.deployment_targets(*({c: stats[label][c] for c in conditions}
-                                                     for label in ("before", "after"))))
+    found = all_targets(stats["before"], stats["after"], stats["nsftsmc"][None],
+                        t_max(after, DEFAULT_ZETA, arm.n) if cls.certified else None, u_max, conditions, arm.n)
     return stats, found, metrics
+
+
+def all_targets(before: dict, after: dict, nsftsmc: dict, after_t_max, u_max, conditions: tuple, n_joints: int = 2):
+    """The report's targets from statistics {None (continuous) or condition: {set: heldout.statistics}} of the
+    reference (`before`) and the tuned parameters (`after`) and NSFTSMC's continuous {set: statistics}:
+    `targets` on the continuous loop and `deployment.deployment_targets` for each of `conditions`."""
+    found = targets(before[None], after[None], nsftsmc, after_t_max, u_max, n_joints)
+    if conditions:
+        found.update(deployment.deployment_targets({c: before[c] for c in conditions},
+                                                   {c: after[c] for c in conditions}))
+    return found
 
 
 def score_test_set(args, n: int, robot, state: dict, spread: PlantSpread, weights: CostWeights, u_max) -> dict:

@@ -8,12 +8,15 @@ the endpoints of tuner runs): each a start's theta (`tuning.params.Reparam`, the
 onto the certificate T_max <= 17.57 s (`tuning.certificate`). Every candidate is scored on a search set of
 --n states (and as many uncertain plants, and sensor noise) on every target of the tuner's report with the
 report's definitions (`tuning.evaluation.targets`, `tuning.deployment.deployment_targets`; the paper's gains
-and NSFTSMC are the references, scored once on the same rows). Candidates are ranked by targets met, then by
-their smallest normalised margin over the graded targets (`margin`, `graded`: the ratios, percentiles and
-steady-state errors); the --top best are scored again on a second, larger set of --rescore states with seeds
-of their own, and the best there is DIR/best.json, so that the choice is not the search set's best draw.
+and NSFTSMC are the references, scored once on the same rows), and, with --hard N, on a hard set of N states
+on plants from the heavy half of the box (`sfftac_jax.uncertainty.sample_heavy_plants`, continuous loop),
+where the rare uncertain pair that never settles lives (a search set of 64 rarely holds one). Candidates are
+ranked by targets met, then by the hard set's pairs that never settle, then by their smallest normalised
+margin over the graded targets (`margin`, `graded`: the ratios, percentiles and steady-state errors); the
+--top best are scored again on a second, larger set of --rescore states (and --hard hard ones) with seeds of
+their own, and the best there is DIR/best.json, so that the choice is not the search set's best draw.
 
-The seeds (8000-8700 by default) are disjoint from the tuner's training (0..), held-out (1000-3000) and test
+The seeds (8000-8900 by default) are disjoint from the tuner's training (0..), held-out (1000-3000) and test
 (4000-4200) sets and from `tuning.independent`'s (5000-7000), which is the check to run on DIR/best.json.
 
 Writes DIR/frontier.json, DIR/frontier.csv, DIR/frontier.png and DIR/best.json (atomically; fields in
@@ -37,6 +40,7 @@ from sfftac_jax.bounds import DEFAULT_ZETA, gains_with_certificate, t_max  # noq
 from sfftac_jax.cli import (  # noqa: E402
     UsageError,
     add_plant_arguments,
+    nonnegative_int,
     positive_float,
     positive_int,
     run_reporting_errors,
@@ -47,11 +51,11 @@ from sfftac_jax.gains import SFFTACGains  # noqa: E402
 from sfftac_jax.io import prepare_out_dir, save_figure, write_json, write_text  # noqa: E402
 from sfftac_jax.parameters import to_dict  # noqa: E402
 from sfftac_jax.robots import get_robot  # noqa: E402
-from sfftac_jax.uncertainty import PlantSpread, batch_of, sample_plants  # noqa: E402
+from sfftac_jax.uncertainty import PlantSpread, batch_of, sample_heavy_plants, sample_plants  # noqa: E402
 
 from . import deployment, heldout  # noqa: E402
 from .certificate import Certificate  # noqa: E402
-from .evaluation import PAPER_T_MAX, targets  # noqa: E402
+from .evaluation import PAPER_T_MAX, all_targets  # noqa: E402
 from .objective import CostWeights  # noqa: E402
 from .params import VARPI2_FLOOR, Reparam  # noqa: E402
 
@@ -81,11 +85,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=seed_int, default=8000, help="search states' seed (8000)")
     p.add_argument("--plant-seed", type=seed_int, default=8100, help="search plants' seed (8100)")
     p.add_argument("--noise-seed", type=seed_int, default=8200, help="search noise's seed (8200)")
+    p.add_argument("--hard", type=nonnegative_int, default=0,
+                   help="states of a hard set on heavy plants, ranked on after the targets (default 0: none)")
+    p.add_argument("--hard-seed", type=seed_int, default=8300, help="hard states' seed (8300)")
+    p.add_argument("--hard-plant-seed", type=seed_int, default=8400, help="hard plants' seed (8400)")
     p.add_argument("--top", type=positive_int, default=8, help="best candidates scored again (default 8)")
     p.add_argument("--rescore", type=positive_int, default=256, help="states of the second set (default 256)")
     p.add_argument("--rescore-seed", type=seed_int, default=8500, help="second set's states' seed (8500)")
     p.add_argument("--rescore-plant-seed", type=seed_int, default=8600, help="second set's plants' seed (8600)")
     p.add_argument("--rescore-noise-seed", type=seed_int, default=8700, help="second set's noise's seed (8700)")
+    p.add_argument("--rescore-hard-seed", type=seed_int, default=8800, help="second hard set's states' seed (8800)")
+    p.add_argument("--rescore-hard-plant-seed", type=seed_int, default=8900,
+                   help="second hard set's plants' seed (8900)")
     p.add_argument("--t1", type=positive_float, default=heldout.HELDOUT_T1, help="horizon [s] (10, the report's)")
     add_plant_arguments(p, spread=0.2, payload="0:0.5")
     return p
@@ -118,18 +129,36 @@ def graded(name: str) -> bool:
 
 
 class SearchSet:
-    """Rows (states, nominal and uncertain plants, noise) and the references' statistics on them."""
+    """Rows (states, nominal and uncertain plants, noise; the hard set's states on heavy plants) and the
+    references' statistics on them."""
 
     def __init__(self, n: int, seed: int, plant_seed: int, noise_seed: int, spread: PlantSpread, t1: float,
-                 paper: SFFTACGains):
+                 paper: SFFTACGains, hard: int = 0, hard_seeds: tuple[int, int] = (8300, 8400)):
         arm = get_robot("two-link")
         x0s = heldout.heldout_states(seed, n)
         self.sets = {"nominal": (x0s, batch_of(arm.true_arm, n))}
         if not spread.is_nominal:
             self.sets["uncertain"] = (x0s, sample_plants(jax.random.PRNGKey(plant_seed), n, spread, arm.true_arm))
+        self.hard_set = None
+        if hard and not spread.is_nominal:
+            self.hard_set = (heldout.heldout_states(hard_seeds[0], hard),
+                             sample_heavy_plants(jax.random.PRNGKey(hard_seeds[1]), hard, spread, arm.true_arm))
         self.n, self.seeds, self.t1, self.noise_seed = n, (seed, plant_seed, noise_seed), t1, noise_seed
+        self.hard, self.hard_seeds = (hard if self.hard_set else 0), hard_seeds
         self.paper = self.statistics(paper)
         self.nsftsmc = self.statistics(paper, "nsftsmc", digital=False)
+        self.paper_hard = self.hard_statistics(paper)
+
+    def hard_statistics(self, params) -> dict | None:
+        """The hard set on the continuous loop: pairs that never settle within t1, and the slowest settling
+        time of the others (None without a hard set)."""
+        if self.hard_set is None:
+            return None
+        loop = get_robot("two-link").closed_loop("sfftac", params)
+        settle = np.asarray(heldout.evaluate(loop, self.hard_set, self.t1)["settle_time"], np.float64)
+        settled = np.isfinite(settle)
+        return {"n": self.hard, "n_not_settled": int((~settled).sum()),
+                "settle_time_max_of_settled": float(settle[settled].max()) if settled.any() else None}
 
     def statistics(self, params, controller: str = "sfftac", digital: bool = True) -> dict:
         """{None (continuous) or condition: {set: heldout.statistics}} of a controller's parameters."""
@@ -144,20 +173,28 @@ class SearchSet:
     def score(self, gains: SFFTACGains) -> dict:
         """Every target of gains on this set, each with its margin, and the counts."""
         stats = self.statistics(gains)
-        found = targets(self.paper[None], stats[None], self.nsftsmc[None], t_max(gains, DEFAULT_ZETA),
-                        float(gains.u_max))
-        found.update(deployment.deployment_targets({c: self.paper[c] for c in deployment.CONDITIONS},
-                                                   {c: stats[c] for c in deployment.CONDITIONS}))
+        found = all_targets(self.paper, stats, self.nsftsmc[None], t_max(gains, DEFAULT_ZETA), float(gains.u_max),
+                            tuple(deployment.CONDITIONS))
         for name, t in found.items():
             t["margin"] = margin(name, t)
         missed = [k for k, t in found.items() if not t["met"]]
         return {"targets": found, "met": len(found) - len(missed), "of": len(found), "missed": missed,
                 "min_margin": min(t["margin"] for k, t in found.items() if graded(k)),
+                "hard": self.hard_statistics(gains),
                 "statistics": {("continuous" if c is None else c): s for c, s in stats.items()}}
 
     def describe(self) -> dict:
+        hard = ({"n": self.hard, "seed": self.hard_seeds[0], "plant_seed": self.hard_seeds[1],
+                 "plants": "heavy half of the box: factors U[1, 1 + spread], payload U[(lo + hi) / 2, hi]"}
+                if self.hard else None)
         return {"n": self.n, "seed": self.seeds[0], "plant_seed": self.seeds[1] if "uncertain" in self.sets else None,
-                "noise_seed": self.seeds[2], "t1": self.t1}
+                "noise_seed": self.seeds[2], "t1": self.t1, "hard": hard}
+
+
+def rank_key(score: dict) -> tuple:
+    """Larger is better: targets met, then fewer hard pairs that never settle, then the smallest graded margin."""
+    hard = score["hard"]["n_not_settled"] if score["hard"] else 0
+    return score["met"], -hard, score["min_margin"]
 
 
 def draw_candidates(starts: list[SFFTACGains], count: int, sigma: float, seed: int) -> list[tuple[str, SFFTACGains]]:
@@ -184,7 +221,7 @@ def draw_candidates(starts: list[SFFTACGains], count: int, sigma: float, seed: i
     return out
 
 
-CSV_COLUMNS = ("index", "origin", "met", "of", "min_margin", *CONTESTED, "missed")
+CSV_COLUMNS = ("index", "origin", "met", "of", "hard_not_settled", "min_margin", *CONTESTED, "missed")
 
 
 def csv_text(rows: list[dict]) -> str:
@@ -194,8 +231,10 @@ def csv_text(rows: list[dict]) -> str:
     for r in rows:
         t = r["search"]["targets"]
         value = {k: t[k].get("ratio", t[k].get("after")) for k in CONTESTED}
-        w.writerow([r["index"], r["origin"], r["search"]["met"], r["search"]["of"], f"{r['search']['min_margin']:.6g}",
-                    *(f"{value[k]:.6g}" for k in CONTESTED), " ".join(r["search"]["missed"])])
+        hard = r["search"]["hard"]["n_not_settled"] if r["search"]["hard"] else ""
+        w.writerow([r["index"], r["origin"], r["search"]["met"], r["search"]["of"], hard,
+                    f"{r['search']['min_margin']:.6g}", *(f"{value[k]:.6g}" for k in CONTESTED),
+                    " ".join(r["search"]["missed"])])
     return buf.getvalue()
 
 
@@ -251,20 +290,21 @@ def run(args: argparse.Namespace) -> int:
     print(f"drawing {args.candidates} certified candidates around {len(starts)} start(s) ...")
     candidates = draw_candidates(starts, args.candidates, args.sigma, args.draw_seed)
     print(f"scoring the paper's gains and NSFTSMC on the search set ({args.n} states) ...")
-    search = SearchSet(args.n, args.seed, args.plant_seed, args.noise_seed, spread, args.t1, paper)
+    search = SearchSet(args.n, args.seed, args.plant_seed, args.noise_seed, spread, args.t1, paper, args.hard,
+                       (args.hard_seed, args.hard_plant_seed))
     rows = []
     for i, (origin, gains) in enumerate(tqdm(candidates, desc="candidates", unit="cand")):
         rows.append({"index": i, "origin": origin, "gains": to_dict(gains), "t_max": t_max(gains, DEFAULT_ZETA),
                      "search": search.score(gains)})
-    ranked = sorted(rows, key=lambda r: (-r["search"]["met"], -r["search"]["min_margin"]))
+    ranked = sorted(rows, key=lambda r: rank_key(r["search"]), reverse=True)
     top = ranked[: args.top]
     print(f"scoring the best {len(top)} again on {args.rescore} states of their own ...")
     second = SearchSet(args.rescore, args.rescore_seed, args.rescore_plant_seed, args.rescore_noise_seed, spread,
-                       args.t1, paper)
+                       args.t1, paper, args.hard, (args.rescore_hard_seed, args.rescore_hard_plant_seed))
     for r in tqdm(top, desc="rescore", unit="cand"):
         gains = SFFTACGains(**{k: v for k, v in r["gains"].items()})
         r["rescore"] = second.score(gains)
-    best = max(top, key=lambda r: (r["rescore"]["met"], r["rescore"]["min_margin"]))
+    best = max(top, key=lambda r: rank_key(r["rescore"]))
     for r in ranked[args.top:]:  # the statistics behind the targets, kept for the rescored candidates only
         del r["search"]["statistics"]
     best_gains = SFFTACGains(**best["gains"])
@@ -272,8 +312,9 @@ def run(args: argparse.Namespace) -> int:
         "starts": paths, "candidates": args.candidates, "sigma": args.sigma, "draw_seed": args.draw_seed,
         "plants": spread.describe(get_robot("two-link").true_arm) if not spread.is_nominal else None,
         "search_set": search.describe(), "rescore_set": second.describe(),
-        "references": {"search": {"paper": search.paper, "nsftsmc": search.nsftsmc},
-                       "rescore": {"paper": second.paper, "nsftsmc": second.nsftsmc}},
+        "references": {"search": {"paper": search.paper, "nsftsmc": search.nsftsmc, "paper_hard": search.paper_hard},
+                       "rescore": {"paper": second.paper, "nsftsmc": second.nsftsmc,
+                                   "paper_hard": second.paper_hard}},
         "rows": rows, "rescored": [r["index"] for r in top], "best": best["index"],
     })
     write_text(out / "frontier.csv", csv_text(rows))
@@ -283,8 +324,10 @@ def run(args: argparse.Namespace) -> int:
     print("targets met on the search set: " + ", ".join(f"{k}: {c}" for k, c in enumerate(counts) if c))
     for r in top:
         s, q = r["search"], r["rescore"]
+        hard = (f", hard set {s['hard']['n_not_settled']} / {q['hard']['n_not_settled']} never settle"
+                if s["hard"] else "")
         print(f"#{r['index']} ({r['origin']}): {s['met']} of {s['of']} on the search set, {q['met']} on the second "
-              f"set (min margin {q['min_margin']:+.3f}); missed there: {', '.join(q['missed']) or 'none'}")
+              f"set (min margin {q['min_margin']:+.3f}){hard}; missed there: {', '.join(q['missed']) or 'none'}")
     print(f"best: #{best['index']}; wrote {out}: frontier.json, frontier.csv, frontier.png, best.json")
     return 0
 
