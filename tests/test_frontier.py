@@ -127,3 +127,9 @@ def test_bad_starts_exit_2_and_write_nothing(tmp_path, capsys):
         err = capsys.readouterr().err.strip()
         assert message in err and len(err.splitlines()) == 1
         assert not out.exists()
+    nominal = ["--hard", "8", "--plant-spread", "0", "--payload", "0:0"]
+    for starts, message in [(str(GAINS), "the heavy half of the uncertainty box")]:
+        assert frontier.main(["--starts", starts, *nominal, "--out", str(out)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert message in err and len(err.splitlines()) == 1
+        assert not out.exists()

@@ -284,8 +284,11 @@ def run(args: argparse.Namespace) -> int:
         if t_max(s, DEFAULT_ZETA) > PAPER_T_MAX * (1 + 1e-9):
             raise UsageError(f"--starts: {path} is not certified (T_max {t_max(s, DEFAULT_ZETA):.4g} s > "
                              f"{PAPER_T_MAX:.4g} s at zeta = {DEFAULT_ZETA})")
-    out = prepare_out_dir(args.out)
     spread = PlantSpread(args.plant_spread, args.payload)
+    if args.hard and spread.is_nominal:
+        raise UsageError("--hard: the hard set's plants are the heavy half of the uncertainty box; give a box "
+                         "(--plant-spread > 0 or --payload LO:HI with HI > 0) or --hard 0")
+    out = prepare_out_dir(args.out)
     paper = SFFTACGains(u_max=u_max.pop())
     print(f"drawing {args.candidates} certified candidates around {len(starts)} start(s) ...")
     candidates = draw_candidates(starts, args.candidates, args.sigma, args.draw_seed)
