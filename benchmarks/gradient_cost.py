@@ -218,6 +218,13 @@ def tuner_programs(t1: float, x0s, checkpoints: int | None = None, loop_kind: st
         g = batch_gradient(theta, reparam, batch, t1, weights, loop)
         return g.cost, g.grad
 
+    direct_fn = StateGradient(t1, weights, static=static, plant_jacobian=False)
+
+    def direct_mode():
+        out = map_states_per_device(direct_fn, grad_args, batch, lanes)
+        g = robust_mean(out["cost"], out["grad"], out["success"], weights.tail, weights.tail_level)
+        return g.cost, g.grad
+
     def reverse_mode():
         out = map_states_per_device(reverse_fn, grad_args, batch, lanes)
         g = robust_mean(out["cost"], out["grad"], out["success"], weights.tail, weights.tail_level)
@@ -228,6 +235,7 @@ def tuner_programs(t1: float, x0s, checkpoints: int | None = None, loop_kind: st
         "tuner_forward": (lambda: (candidate_costs(theta[None], reparam, batch, t1, weights, loop)[0], None),
                           CandidateCost(t1, weights, static=static), (reparam, dynamic), triples, lanes),
         "tuner": (forward_mode, StateGradient(t1, weights, static=static), grad_args, batch, lanes),
+        "tuner_direct": (direct_mode, direct_fn, grad_args, batch, lanes),
         "tuner_reverse": (reverse_mode, reverse_fn, grad_args, batch, lanes),
     }
 

@@ -33,6 +33,7 @@ import numpy as np
 
 from .batch import trajectory_metrics
 from .closed_loop import ClosedLoop
+from .jacobian_jvp import through_jacobian
 from .metrics import TOL
 from .simulate import SAVE_DT, Trajectory, as_traced, save_grid
 
@@ -136,46 +137,60 @@ def sensor_noise(digital: DigitalLoop, key: jax.Array, n_samples: int, n: int) -
     return jax.random.normal(key, (n_samples, 2, n), jnp.float64)
 
 
-def _plant_rhs(loop: ClosedLoop, t, y, u):
-    n = loop.n
+def _plant_rhs(plant, disturbance, t, y, u):
+    n = y.shape[0] // 2
     q, qd = y[:n], y[n:]
-    return jnp.concatenate([qd, loop.plant.forward_dynamics_scalar(q, qd, u + loop.disturbance(t))])
+    return jnp.concatenate([qd, plant.forward_dynamics_scalar(q, qd, u + disturbance(t))])
 
 
-def _rk4(loop: ClosedLoop, t, y, u, h: float, substeps: int):
+def _rk4(plant, disturbance, t, y, u, h: float, substeps: int):
     """The plant with the torque u held over [t, t + h], in `substeps` classical RK4 steps."""
     dt = h / substeps
 
     def step(i, y):
         s = t + i * dt
-        k1 = _plant_rhs(loop, s, y, u)
-        k2 = _plant_rhs(loop, s + 0.5 * dt, y + 0.5 * dt * k1, u)
-        k3 = _plant_rhs(loop, s + 0.5 * dt, y + 0.5 * dt * k2, u)
-        k4 = _plant_rhs(loop, s + dt, y + dt * k3, u)
+        k1 = _plant_rhs(plant, disturbance, s, y, u)
+        k2 = _plant_rhs(plant, disturbance, s + 0.5 * dt, y + 0.5 * dt * k1, u)
+        k3 = _plant_rhs(plant, disturbance, s + 0.5 * dt, y + 0.5 * dt * k2, u)
+        k4 = _plant_rhs(plant, disturbance, s + dt, y + dt * k3, u)
         return y + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
     return jax.lax.fori_loop(0, substeps, step, y) if substeps > 1 else step(0, y)
 
 
+def plant_tick(loop: ClosedLoop, t, y, u, h: float, substeps: int, jacobian: bool = False):
+    """The true plant of `loop` over one tick of length h (`_rk4`); with `jacobian`, its forward-mode tangents
+    go through the tick's Jacobian in (y, u) (`jacobian_jvp`): the same values, cheaper with more than 3n
+    tangents (one per tuned gain)."""
+    if not jacobian:
+        return _rk4(loop.plant, loop.disturbance, t, y, u, h, substeps)
+    return through_jacobian(lambda p, y, u: _rk4(p[0], p[1], p[2], y, u, h, substeps),
+                            (loop.plant, loop.disturbance, t), y, u)
+
+
 def simulate_digital(
-    loop: ClosedLoop, x0, t1: float = 10.0, digital: DigitalLoop | None = None, key=None, *, save_dt: float = SAVE_DT
+    loop: ClosedLoop, x0, t1: float = 10.0, digital: DigitalLoop | None = None, key=None, *, save_dt: float = SAVE_DT,
+    plant_jacobian: bool = False,
 ) -> tuple[Trajectory, jax.Array]:
     """(trajectory on the saved grid, torque variation per second) of `loop` under `digital` from x0 = [q, qd].
 
     The saved u is the torque held at each grid time, v and z2 those of the latest sample. The torque
     variation is sum over joints and samples k >= 1 of |u_k - u_(k-1)| / t1 [N m / s], u_k the torque
-    applied from t_k. key: the sensor-noise key (default PRNGKey(0)). Never raises on a diverging
-    rollout: check `Trajectory.success`.
+    applied from t_k. key: the sensor-noise key (default PRNGKey(0)). plant_jacobian: forward-mode tangents
+    through the plant go through each tick's Jacobian (`plant_tick`; the same values, for gradients with
+    respect to more parameters than 3n). Never raises on a diverging rollout: check `Trajectory.success`.
     """
     if digital is None:
         raise DigitalError("simulate_digital needs a DigitalLoop")
     a, b, n_save = digital.grid(t1, save_dt)
     key = jax.random.PRNGKey(0) if key is None else key
-    return _simulate_digital(as_traced(loop), jnp.asarray(x0, jnp.float64), key, digital, a, b, n_save, float(t1))
+    return _simulate_digital(as_traced(loop), jnp.asarray(x0, jnp.float64), key, digital, a, b, n_save, float(t1),
+                             bool(plant_jacobian))
 
 
 @eqx.filter_jit
-def _simulate_digital(loop: ClosedLoop, x0, key, digital: DigitalLoop, a: int, b: int, n_save: int, t1: float):
+def _simulate_digital(loop: ClosedLoop, x0, key, digital: DigitalLoop, a: int, b: int, n_save: int, t1: float,
+                      plant_jacobian: bool = False):
     n = loop.n
     ts = digital.ts
     h = ts / a
@@ -231,7 +246,7 @@ def _simulate_digital(loop: ClosedLoop, x0, key, digital: DigitalLoop, a: int, b
                     theta_hat=theta_hat)
 
     def advance(c, m):
-        return dict(c, y=_rk4(loop, m * h, c["y"], c["u"], h, substeps))
+        return dict(c, y=plant_tick(loop, m * h, c["y"], c["u"], h, substeps, plant_jacobian))
 
     def save_interval(c, j):
         m0 = j * b

@@ -3,6 +3,7 @@ of its definition, common random numbers, gradients with the noise held fixed, v
 
 import json
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -77,6 +78,28 @@ def test_gradient_with_the_noise_fixed_matches_central_differences():
     h = 1e-5
     fd = [(float(cost(theta.at[i].add(h))) - float(cost(theta.at[i].add(-h)))) / (2 * h) for i in range(2)]
     np.testing.assert_allclose(grad, fd, rtol=1e-4, atol=1e-8)
+
+
+def test_plant_jacobian_tangents_equal_the_direct_ones():
+    """plant_jacobian (what the tuner uses) changes how tangents cross the plant, not the numbers: with respect
+    to gains (tangents through every tick) and to the true plant's masses (the rule's direct branch) at once,
+    against jacfwd without it, which the central differences above check."""
+    digital = DigitalLoop(rate=1000, noise_q=1e-4, noise_qd=1e-2)
+    base = S.paper_closed_loop("sfftac", S.SFFTACGains(varpi2=0.03))
+
+    def cost(theta, jacobian):
+        g = S.SFFTACGains(k2=jnp.exp(theta[0]), lambda1=jnp.exp(theta[1]), varpi2=0.03)
+        plant = eqx.tree_at(lambda p: (p.m1, p.m2), base.plant, (theta[2], theta[3]))
+        loop = S.paper_closed_loop("sfftac", g).with_plant(plant)
+        traj, tv = simulate_digital(loop, CASE1, 0.2, digital, row_key(0, 5), plant_jacobian=jacobian)
+        return jnp.stack([ise(traj.t, traj.z1), traj.q[-1, 0], 1e-4 * tv])
+
+    theta = jnp.array([np.log(2.0), 0.0, 1.2, 0.9])
+    np.testing.assert_array_equal(np.asarray(cost(theta, True)), np.asarray(cost(theta, False)))
+    with_jacobian = np.asarray(jax.jacfwd(lambda th: cost(th, True))(theta))
+    direct = np.asarray(jax.jacfwd(lambda th: cost(th, False))(theta))
+    assert np.all(np.abs(direct) > 0)  # every entry is exercised
+    np.testing.assert_allclose(with_jacobian, direct, rtol=1e-9, atol=1e-13)
 
 
 def test_montecarlo_rows_equal_lone_rollouts():

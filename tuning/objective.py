@@ -202,16 +202,18 @@ def tail_mean(values: np.ndarray, level: float) -> tuple[float, np.ndarray]:
 
 def rollout_terms(
     loop: ClosedLoop, x0, plant: AbstractManipulator, t1: float, weights: CostWeights,
-    solver: SolverConfig = TRAIN_SOLVER, noise_id=0,
+    solver: SolverConfig = TRAIN_SOLVER, noise_id=0, plant_jacobian: bool = False,
 ):
     """(cost_terms, success) of one rollout of `loop` (a robot's loop under the controller being tuned,
     disturbance and saturation on) around the true plant `plant` (the controller keeps the robot's nominal
-    model); on the digital loop of `weights.digital` with the noise of `noise_id` if it is set."""
+    model); on the digital loop of `weights.digital` with the noise of `noise_id` if it is set (plant_jacobian:
+    `simulate_digital`'s, for forward-mode gradients)."""
     loop = loop.with_plant(plant)
     if weights.digital is None:
         traj, tv = simulate(loop, x0, t1, solver=solver), 0.0
     else:
-        traj, tv = simulate_digital(loop, x0, t1, weights.digital, row_key(weights.noise_seed, noise_id))
+        traj, tv = simulate_digital(loop, x0, t1, weights.digital, row_key(weights.noise_seed, noise_id),
+                                    plant_jacobian=plant_jacobian)
     return cost_terms(traj.t, traj.z1, traj.u, loop.controller.u_max, tv), traj.success
 
 
@@ -232,17 +234,20 @@ class StateGradient(NamedTuple):
     weights: CostWeights
     solver: SolverConfig = TRAIN_SOLVER
     static: object = None  # the loop's static half (sfftac_jax.montecarlo.split_loop)
+    plant_jacobian: bool | None = None  # tangents through the digital plant's Jacobian; None: when P > 3n
 
     def __call__(self, args, row):
         theta, reparam, dynamic = args
         loop = eqx.combine(dynamic, self.static)
         x0, plant, *rest = row  # (x0, plant) or (x0, plant, noise id)
         noise_id = rest[0] if rest else 0
+        # One tangent per gain: through the digital plant's Jacobian (3n directions) when there are more gains.
+        jac = jnp.size(theta) > 3 * loop.n if self.plant_jacobian is None else self.plant_jacobian
 
         if self.weights.capped:  # J and tv, and both gradients (the same tangents)
             def f(th):
                 terms, ok = rollout_terms(reparam.apply(th, loop), x0, plant, self.t1, self.weights, self.solver,
-                                          noise_id)
+                                          noise_id, jac)
                 out = jnp.stack([combine(terms, self.weights), terms["tv"]])
                 return out, (out, ok)
 
@@ -250,7 +255,9 @@ class StateGradient(NamedTuple):
             return {"cost": out[0], "grad": jac[0], "tv": out[1], "tv_grad": jac[1], "success": ok}
 
         def f(th):
-            J, ok = rollout_cost(reparam.apply(th, loop), x0, plant, self.t1, self.weights, self.solver, noise_id)
+            terms, ok = rollout_terms(reparam.apply(th, loop), x0, plant, self.t1, self.weights, self.solver,
+                                      noise_id, jac)
+            J = combine(terms, self.weights)
             return J, (J, ok)
 
         grad, (J, ok) = jax.jacfwd(f, has_aux=True)(theta)
