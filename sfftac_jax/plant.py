@@ -46,9 +46,9 @@ class AbstractManipulator(eqx.Module):
         return M @ x
 
     def solve_mass(self, M: Float[Array, "n n"], b: Float[Array, " n"]) -> Float[Array, " n"]:
-        """M^-1 b for a mass matrix M of this arm. Subclasses may override with a closed form
-        (a batched LAPACK call per 2x2 system dominates a vmapped rollout on a CPU)."""
-        return jnp.linalg.solve(M, b)
+        """M^-1 b for a mass matrix M of this arm: `spd_solve` (a batched LAPACK call per small system dominates
+        a vmapped rollout on a CPU). Subclasses may override with a closed form."""
+        return spd_solve(M, b)
 
     def min_mass_eigenvalue(self, M: Float[Array, "n n"]) -> Float[Array, ""]:
         """lambda_min(M), so that ||M^-1||_2 = 1 / lambda_min(M) for the SPD M."""
@@ -109,6 +109,37 @@ class AbstractManipulator(eqx.Module):
         """The same arm computed by an independent implementation (the check and the benchmark baseline of
         a faster one), or None where the arm has none."""
         return None
+
+
+UNROLLED_SOLVE_MAX = 8
+"""Largest n for which `spd_solve` writes its Cholesky factorisation out on scalars."""
+
+
+def spd_solve(M: Float[Array, "n n"], b: Float[Array, " n"]) -> Float[Array, " n"]:
+    """M^-1 b for a symmetric positive definite M, by a Cholesky factorisation written out on its scalars.
+
+    For the small mass matrices of an arm, a LAPACK solve is one library call per matrix, which under vmap
+    on a CPU costs more than the arithmetic; the factorisation written out (n^3 / 6 multiply-adds, two
+    triangular substitutions) becomes a few fused, vectorised loops. Cholesky without pivoting is backward
+    stable for SPD matrices, which every mass matrix is. Larger n falls back to `jnp.linalg.solve`.
+    """
+    n = M.shape[-1]
+    if n > UNROLLED_SOLVE_MAX:
+        return jnp.linalg.solve(M, b)
+    L = [[None] * n for _ in range(n)]
+    inv_diag = [None] * n
+    for j in range(n):
+        d = jnp.sqrt(M[j, j] - sum((L[j][k] ** 2 for k in range(j)), 0.0))
+        inv_diag[j] = 1.0 / d
+        for i in range(j + 1, n):
+            L[i][j] = (M[i, j] - sum((L[i][k] * L[j][k] for k in range(j)), 0.0)) * inv_diag[j]
+    y = [None] * n
+    for i in range(n):  # L y = b
+        y[i] = (b[i] - sum((L[i][k] * y[k] for k in range(i)), 0.0)) * inv_diag[i]
+    x = [None] * n
+    for i in reversed(range(n)):  # L^T x = y
+        x[i] = (y[i] - sum((L[k][i] * x[k] for k in range(i + 1, n)), 0.0)) * inv_diag[i]
+    return jnp.stack(x)
 
 
 def casadi_mass_matrix(ca, p: dict[str, float], q):
