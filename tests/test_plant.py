@@ -6,10 +6,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import numpy_reference as ref
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from sfftac_jax.plant import TwoLinkArm, paper_nominal_arm, paper_true_arm
+from sfftac_jax.plant import TwoLinkArm, paper_nominal_arm, paper_true_arm, spd_solve
 
 ARMS = {"true": (paper_true_arm(), ref.TRUE_MASSES), "nominal": (paper_nominal_arm(), ref.NOMINAL_MASSES)}
 
@@ -144,3 +145,27 @@ def test_energy_conserved_without_input(kind, q1, q2, qd1, qd2):
     assert np.all(np.isfinite(E))
     # A wrong Coriolis entry or gravity sign drifts E by O(1) within a fraction of a second.
     np.testing.assert_allclose(E, E[0], rtol=0, atol=1e-8 * (1.0 + abs(E[0])))
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 6, 8, 9])
+def test_spd_solve_matches_numpy_on_ill_conditioned_spd_matrices(n):
+    """The written-out Cholesky solve (every arm's solve_mass) against NumPy's LU solve, on SPD matrices with
+    condition numbers up to 1e8, vmapped, and its forward-mode derivative against NumPy's d(M^-1 b) =
+    M^-1 (db - dM M^-1 b); n = 9 takes the LAPACK fallback."""
+    rng = np.random.default_rng(n)
+    Ms, bs, dMs, dbs = [], [], [], []
+    for cond in (1.0, 1e3, 1e8):
+        Q, _ = np.linalg.qr(rng.normal(size=(n, n)))
+        Ms.append(Q @ np.diag(np.geomspace(1.0, 1.0 / cond, n)) @ Q.T)
+        bs.append(rng.normal(size=n))
+        dM = rng.normal(size=(n, n))
+        dMs.append(dM + dM.T)
+        dbs.append(rng.normal(size=n))
+    Ms, bs, dMs, dbs = map(np.array, (Ms, bs, dMs, dbs))
+    x, dx = jax.vmap(lambda M, b, dM, db: jax.jvp(spd_solve, (M, b), (dM, db)))(Ms, bs, dMs, dbs)
+    for i in range(len(Ms)):
+        want = np.linalg.solve(Ms[i], bs[i])
+        want_d = np.linalg.solve(Ms[i], dbs[i] - dMs[i] @ want)
+        cond = np.linalg.cond(Ms[i])
+        np.testing.assert_allclose(x[i], want, rtol=0, atol=1e-15 * cond * np.abs(want).max() * 10)
+        np.testing.assert_allclose(dx[i], want_d, rtol=0, atol=1e-15 * cond**2 * np.abs(want_d).max() * 10)
