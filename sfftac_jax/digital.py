@@ -143,8 +143,19 @@ def _plant_rhs(plant, disturbance, t, y, u):
     return jnp.concatenate([qd, plant.forward_dynamics_scalar(q, qd, u + disturbance(t))])
 
 
+_RK4_C = (0.0, 0.5, 0.5, 1.0)
+_RK4_B = (1.0 / 6.0, 2.0 / 6.0, 2.0 / 6.0, 1.0 / 6.0)
+
+
 def _rk4(plant, disturbance, t, y, u, h: float, substeps: int):
-    """The plant with the torque u held over [t, t + h], in `substeps` classical RK4 steps."""
+    """The plant with the torque u held over [t, t + h], in `substeps` classical RK4 steps.
+
+    An arm with closed-form dynamics (`AbstractManipulator.closed_form`, the two-link arm) has its four stages
+    written out, which XLA fuses best. Any other arm's stages run as a loop over the tableau, so that the
+    program holds one copy of its dynamics instead of four: on the PUMA 560 (a URDF's CRBA and RNEA, ~3 000
+    scalar operations per evaluation) that cut the compile of the tuner's 1 kHz gradient from 202 to 121 s
+    and ran 10 % faster; on the two-link arm the loop made the gradient 25 % slower (a probe, 2026-12-18).
+    """
     dt = h / substeps
 
     def step(i, y):
@@ -155,6 +166,21 @@ def _rk4(plant, disturbance, t, y, u, h: float, substeps: int):
         k4 = _plant_rhs(plant, disturbance, s + dt, y + dt * k3, u)
         return y + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
+    def rolled_step(i, y):
+        s = t + i * dt
+
+        def stage(carry, cb):  # stage i: k_i = f(s + c_i dt, y + c_i dt k_(i-1)) (c_i = a_(i, i-1) for RK4)
+            k_prev, acc = carry
+            c, b = cb
+            k = _plant_rhs(plant, disturbance, s + c * dt, y + c * dt * k_prev, u)
+            return (k, acc + b * k), None
+
+        zeros = jnp.zeros_like(y)
+        (_, acc), _ = jax.lax.scan(stage, (zeros, zeros), (jnp.array(_RK4_C), jnp.array(_RK4_B)))
+        return y + dt * acc
+
+    if not getattr(plant, "closed_form", False):
+        step = rolled_step
     return jax.lax.fori_loop(0, substeps, step, y) if substeps > 1 else step(0, y)
 
 

@@ -11,6 +11,7 @@ import abc
 from typing import ClassVar
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
@@ -73,6 +74,10 @@ class AbstractManipulator(eqx.Module):
     parameter_fields: ClassVar[tuple[str, ...]] = ()
     """The array leaves that make one arm of its kind differ from another (a plant spread perturbs them)."""
 
+    closed_form: ClassVar[bool] = False
+    """Whether the dynamics are a closed form of a few dozen operations (the digital loop writes its RK4 stages
+    out for such an arm and loops over them otherwise: sfftac_jax/digital.py)."""
+
     @property
     def n_joints(self) -> int:
         """n, the length of q."""
@@ -115,6 +120,7 @@ UNROLLED_SOLVE_MAX = 8
 """Largest n for which `spd_solve` writes its Cholesky factorisation out on scalars."""
 
 
+@jax.custom_jvp
 def spd_solve(M: Float[Array, "n n"], b: Float[Array, " n"]) -> Float[Array, " n"]:
     """M^-1 b for a symmetric positive definite M, by a Cholesky factorisation written out on its scalars.
 
@@ -122,10 +128,32 @@ def spd_solve(M: Float[Array, "n n"], b: Float[Array, " n"]) -> Float[Array, " n
     on a CPU costs more than the arithmetic; the factorisation written out (n^3 / 6 multiply-adds, two
     triangular substitutions) becomes a few fused, vectorised loops. Cholesky without pivoting is backward
     stable for SPD matrices, which every mass matrix is. Larger n falls back to `jnp.linalg.solve`.
+    Forward mode reuses the factorisation (`_spd_solve_jvp`): dx = M^-1 (db - dM x).
     """
+    if M.shape[-1] > UNROLLED_SOLVE_MAX:
+        return jnp.linalg.solve(M, b)
+    return _substitute(_cholesky(M), b)
+
+
+@spd_solve.defjvp
+def _spd_solve_jvp(primals, tangents):
+    # One factorisation for the value and every tangent: differentiating through the written-out factorisation
+    # would carry each tangent through all of its n^3 / 6 operations (measured slower than LAPACK's JVP).
+    M, b = primals
+    dM, db = tangents
     n = M.shape[-1]
     if n > UNROLLED_SOLVE_MAX:
-        return jnp.linalg.solve(M, b)
+        x = jnp.linalg.solve(M, b)
+        return x, jnp.linalg.solve(M, db - dM @ x)
+    factor = _cholesky(M)
+    x = _substitute(factor, b)
+    rhs = [db[i] - sum(dM[i, k] * x[k] for k in range(n)) for i in range(n)]  # db - dM x on scalars
+    return x, _substitute(factor, rhs)
+
+
+def _cholesky(M):
+    """(L as nested lists of scalars, 1 / diag(L)) with M = L L^T."""
+    n = M.shape[-1]
     L = [[None] * n for _ in range(n)]
     inv_diag = [None] * n
     for j in range(n):
@@ -133,6 +161,13 @@ def spd_solve(M: Float[Array, "n n"], b: Float[Array, " n"]) -> Float[Array, " n
         inv_diag[j] = 1.0 / d
         for i in range(j + 1, n):
             L[i][j] = (M[i, j] - sum((L[i][k] * L[j][k] for k in range(j)), 0.0)) * inv_diag[j]
+    return L, inv_diag
+
+
+def _substitute(factor, b):
+    """x with L L^T x = b, from `_cholesky`'s factor."""
+    L, inv_diag = factor
+    n = len(inv_diag)
     y = [None] * n
     for i in range(n):  # L y = b
         y[i] = (b[i] - sum((L[i][k] * y[k] for k in range(i)), 0.0)) * inv_diag[i]
@@ -168,6 +203,7 @@ class TwoLinkArm(AbstractManipulator):
     """
 
     parameter_fields: ClassVar[tuple[str, ...]] = PLANT_FIELDS
+    closed_form: ClassVar[bool] = True
 
     l1: float = 1.0
     l2: float = 0.8

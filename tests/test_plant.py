@@ -151,7 +151,7 @@ def test_energy_conserved_without_input(kind, q1, q2, qd1, qd2):
 def test_spd_solve_matches_numpy_on_ill_conditioned_spd_matrices(n):
     """The written-out Cholesky solve (every arm's solve_mass) against NumPy's LU solve, on SPD matrices with
     condition numbers up to 1e8, vmapped, and its forward-mode derivative against NumPy's d(M^-1 b) =
-    M^-1 (db - dM M^-1 b); n = 9 takes the LAPACK fallback."""
+    M^-1 (db - dM M^-1 b), and its reverse mode; n = 9 takes the LAPACK fallback."""
     rng = np.random.default_rng(n)
     Ms, bs, dMs, dbs = [], [], [], []
     for cond in (1.0, 1e3, 1e8):
@@ -169,3 +169,9 @@ def test_spd_solve_matches_numpy_on_ill_conditioned_spd_matrices(n):
         cond = np.linalg.cond(Ms[i])
         np.testing.assert_allclose(x[i], want, rtol=0, atol=1e-15 * cond * np.abs(want).max() * 10)
         np.testing.assert_allclose(dx[i], want_d, rtol=0, atol=1e-15 * cond**2 * np.abs(want_d).max() * 10)
+    # Reverse mode transposes the custom JVP: d/db (w . x) = M^-1 w, d/dM = -(M^-1 w) x^T.
+    w = rng.normal(size=n)
+    g_M, g_b = jax.grad(lambda M, b: jnp.dot(w, spd_solve(M, b)), argnums=(0, 1))(Ms[0], bs[0])
+    lam = np.linalg.solve(Ms[0], w)
+    np.testing.assert_allclose(g_b, lam, rtol=1e-12, atol=1e-13)
+    np.testing.assert_allclose(g_M, -np.outer(lam, np.linalg.solve(Ms[0], bs[0])), rtol=1e-12, atol=1e-13)
