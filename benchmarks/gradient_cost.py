@@ -1,29 +1,30 @@
 """Cost of the tuner's value-and-gradient against the forward cost of the same batch, and its memory, per horizon.
 
     python -m benchmarks.gradient_cost [--horizons 1,2,5,10] [--batch 8] [--solver accurate|stiff|fast]
-                                       [--modes forward,reverse,forward_mode,tuner,cvodes] [--varpi2 V]
+                                       [--modes forward,reverse,forward_mode,tuner,tuner_direct,cvodes]
+                                       [--varpi2 V]
                                        [--cvodes-rtol R] [--checkpoints N] [--tuner-loop digital|continuous]
                                        [--out FILE.json]
 
-The cost is the tuner's core objective, mean ISE over a batch of initial states (the paper's two cases
-first, then draws from the Monte-Carlo default distribution), as a function of the 12 tuned gains.
-Modes: `forward` the value alone; `reverse` jax.value_and_grad through diffrax's RecursiveCheckpointAdjoint
-(reverse mode, checkpointed); `forward_mode` jax.jacfwd through diffrax.ForwardMode (one tangent per gain);
-`tuner` the tuner's own batch value-and-gradient, `tuning.objective.batch_gradient` (its cost J, its solve and
-varpi2 floor, forward-mode, one state at a time per device on the continuous loop, a device's rows in one vmap
-on the digital loop), with `tuner_forward` = `tuning.objective.candidate_costs` of the same batch and gains as
-its forward cost, and `tuner_reverse` the same per-state cost and robust mean with reverse-mode gradients (all
-three only when `tuning` is importable; by default on the tuner's default loop and cost, the 1 kHz digital loop
-with sensor noise, `--tuner-loop continuous` for the exact loop); `cvodes` the same mean ISE and its gradient by
-CasADi + CVODES (BDF, Newton) forward sensitivities, `Function.map` over one thread per core
-(benchmarks/model_casadi.py), at rtol = atol = --cvodes-rtol; its row gives the gradient's relative difference
-to forward_mode's and forward_mode's time as a multiple of it (`x_cvodes`). Memory is XLA's buffer assignment
-for the compiled program (arguments + outputs + temporaries, `Compiled.memory_analysis()`), i.e. the program
-allocates; for the tuner modes, of the program one device runs over its share of the batch.
-The fraction of finite gradient entries is reported (the gradient hazard of docs/tuning.md).
---checkpoints sets RecursiveCheckpointAdjoint's checkpoint count for the reverse modes (default diffrax's,
-about log2(max_steps), which re-runs steps in the backward pass; more checkpoints trade memory for fewer
-re-runs).
+The cost is the tuner's core objective, mean ISE over a batch of initial states (the paper's two cases first, then
+draws from the Monte-Carlo default distribution), as a function of the 12 tuned gains. Modes: `forward` the value
+alone; `reverse` jax.value_and_grad through diffrax's RecursiveCheckpointAdjoint (reverse mode, checkpointed);
+`forward_mode` jax.jacfwd through diffrax.ForwardMode (one tangent per gain); `tuner` the tuner's own batch
+value-and-gradient, `tuning.objective.batch_gradient` (its cost J, its solve and varpi2 floor, forward-mode, one
+state at a time per device on the continuous loop, a device's rows in one vmap on the digital loop), with
+`tuner_forward` = `tuning.objective.candidate_costs` of the same batch and gains as its forward cost, and
+`tuner_reverse` the same per-state cost and robust mean with reverse-mode gradients; `tuner_direct` the tuner's
+forward mode with the tangents pushed through the digital plant one by one instead of through each tick's Jacobian
+(docs/digital.md, "Gradients"); all four only when `tuning` is importable, by default on the tuner's default loop
+and cost, the 1 kHz digital loop with sensor noise, `--tuner-loop continuous` for the exact loop; `cvodes` the
+same mean ISE and its gradient by CasADi + CVODES (BDF, Newton) forward sensitivities, `Function.map` over one
+thread per core (benchmarks/model_casadi.py), at rtol = atol = --cvodes-rtol; its row gives the gradient's
+relative difference to forward_mode's and forward_mode's time as a multiple of it (`x_cvodes`). Memory is XLA's
+buffer assignment for the compiled program (arguments + outputs + temporaries, `Compiled.memory_analysis()`), i.e.
+the program allocates; for the tuner modes, of the program one device runs over its share of the batch. The
+fraction of finite gradient entries is reported (the gradient hazard of docs/tuning.md). --checkpoints sets
+RecursiveCheckpointAdjoint's checkpoint count for the reverse modes (default diffrax's, about log2(max_steps),
+which re-runs steps in the backward pass; more checkpoints trade memory for fewer re-runs).
 """
 
 import argparse
@@ -58,7 +59,7 @@ from .model_numpy import loop_parameters  # noqa: E402
 TUNED_KEYS = ("k1", "k2", "k3", "lambda1", "lambda2", "lambda3", "gamma1", "gamma2", "c1", "c2", "c3", "c4")
 """The gains the tuner optimises (issue 4)."""
 
-MODES = ("forward", "reverse", "forward_mode", "tuner", "cvodes")
+MODES = ("forward", "reverse", "forward_mode", "tuner", "tuner_direct", "cvodes")
 TUNER_MODES = ("tuner_forward", "tuner")
 mode_list = choice_list(MODES, "mode")
 
@@ -72,7 +73,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch", type=positive_int, default=8, help="initial states per cost (default 8)")
     p.add_argument("--solver", choices=sorted(SOLVERS), default="accurate", help="default: accurate")
     p.add_argument("--modes", type=mode_list, default=list(MODES), metavar="M,M,...",
-                   help=f"any of {','.join(MODES)} (default all; 'tuner' also runs tuner_forward)")
+                   help=f"any of {','.join(MODES)} (default all; 'tuner' also runs tuner_forward and tuner_reverse; "
+                        "'tuner_direct' adds the tuner's gradient with the tangents pushed through the digital plant "
+                        "one by one, without its Jacobian)")
     p.add_argument("--varpi2", type=positive_float, default=None,
                    help="varpi2 of the loop (default the paper's 1e-3, where gradients explode; "
                         "the tuner's floor is 0.03)")
@@ -328,9 +331,11 @@ def main(argv=None) -> int:
             times, result = timed(lambda compiled=compiled: compiled(theta, x0s), args.repeats, args.budget)
             value, grad = (result, None) if mode == "forward" else result
             rows.append(_row(t1, mode, args.batch, compile_s, times, value, grad, memory_bytes(compiled)))
-        if "tuner" in args.modes:
+        if "tuner" in args.modes or "tuner_direct" in args.modes:
             for mode, (call, fn, fn_args, fn_rows, lanes) in tuner_programs(t1, np.asarray(x0s), args.checkpoints,
                                                                      args.tuner_loop).items():
+                if mode == "tuner_direct" and mode not in args.modes:
+                    continue
                 start = time.perf_counter()
                 call()  # the first call compiles (tuning caches the compiled function)
                 first_s = time.perf_counter() - start

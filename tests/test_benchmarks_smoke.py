@@ -12,7 +12,17 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from benchmarks import accuracy, digital, gradient_cost, profile_step, robots, side_by_side, throughput, tuner
+from benchmarks import (
+    accuracy,
+    digital,
+    gradient_cost,
+    profile_step,
+    robots,
+    side_by_side,
+    throughput,
+    tuner,
+    tuner_step,
+)
 from benchmarks.model_casadi import cvodes_final_states, vector_field_function
 from benchmarks.model_numba import lsoda_final_states, rk4_batch
 from benchmarks.model_numba import vector_field as numba_vector_field
@@ -34,7 +44,7 @@ def run(module, tmp_path, *argv):
 
 
 @pytest.mark.parametrize("module", [throughput, side_by_side, gradient_cost, accuracy, tuner, profile_step, robots,
-                                    digital])
+                                    digital, tuner_step])
 def test_help(module, capsys):
     with pytest.raises(SystemExit) as e:
         module.main(["--help"])
