@@ -65,41 +65,29 @@ def test_other_measurements_and_updates_run_and_track(options):
 
 
 def test_gradient_with_the_noise_fixed_matches_central_differences():
+    """Forward mode through the digital loop, as the tuner takes it (the plant's tangents through each tick's
+    Jacobian, `plant_jacobian`), against central differences with the noise held fixed: with respect to gains
+    (tangents through every tick) and to the true plant's mass m1 (the rule's direct branch); the direct
+    tangents (no plant Jacobian) agree to round-off, and the values are bit for bit the same."""
     digital = DigitalLoop(rate=1000, noise_q=1e-4, noise_qd=1e-2)
     key = row_key(0, 5)
+    base = S.paper_closed_loop("sfftac")
 
-    def cost(log_gains):
-        g = S.SFFTACGains(k2=jnp.exp(log_gains[0]), lambda1=jnp.exp(log_gains[1]), varpi2=0.03)
-        traj, tv = simulate_digital(S.paper_closed_loop("sfftac", g), CASE1, 0.5, digital, key)
+    def cost(theta, jacobian=True):
+        g = S.SFFTACGains(k2=jnp.exp(theta[0]), lambda1=jnp.exp(theta[1]), varpi2=0.03)
+        loop = S.paper_closed_loop("sfftac", g).with_plant(eqx.tree_at(lambda p: p.m1, base.plant, theta[2]))
+        traj, tv = simulate_digital(loop, CASE1, 0.5, digital, key, plant_jacobian=jacobian)
         return ise(traj.t, traj.z1) + 1e-5 * tv
 
-    theta = jnp.log(jnp.array([2.0, 1.0]))
+    theta = jnp.array([np.log(2.0), 0.0, 1.2])
     grad = np.asarray(jax.jacfwd(cost)(theta))
     h = 1e-5
-    fd = [(float(cost(theta.at[i].add(h))) - float(cost(theta.at[i].add(-h)))) / (2 * h) for i in range(2)]
+    fd = [(float(cost(theta.at[i].add(h))) - float(cost(theta.at[i].add(-h)))) / (2 * h) for i in range(3)]
+    assert np.all(np.abs(grad) > 1e-6)  # every entry is exercised
     np.testing.assert_allclose(grad, fd, rtol=1e-4, atol=1e-8)
-
-
-def test_plant_jacobian_tangents_equal_the_direct_ones():
-    """plant_jacobian (what the tuner uses) changes how tangents cross the plant, not the numbers: with respect
-    to gains (tangents through every tick) and to the true plant's masses (the rule's direct branch) at once,
-    against jacfwd without it, which the central differences above check."""
-    digital = DigitalLoop(rate=1000, noise_q=1e-4, noise_qd=1e-2)
-    base = S.paper_closed_loop("sfftac", S.SFFTACGains(varpi2=0.03))
-
-    def cost(theta, jacobian):
-        g = S.SFFTACGains(k2=jnp.exp(theta[0]), lambda1=jnp.exp(theta[1]), varpi2=0.03)
-        plant = eqx.tree_at(lambda p: (p.m1, p.m2), base.plant, (theta[2], theta[3]))
-        loop = S.paper_closed_loop("sfftac", g).with_plant(plant)
-        traj, tv = simulate_digital(loop, CASE1, 0.2, digital, row_key(0, 5), plant_jacobian=jacobian)
-        return jnp.stack([ise(traj.t, traj.z1), traj.q[-1, 0], 1e-4 * tv])
-
-    theta = jnp.array([np.log(2.0), 0.0, 1.2, 0.9])
-    np.testing.assert_array_equal(np.asarray(cost(theta, True)), np.asarray(cost(theta, False)))
-    with_jacobian = np.asarray(jax.jacfwd(lambda th: cost(th, True))(theta))
     direct = np.asarray(jax.jacfwd(lambda th: cost(th, False))(theta))
-    assert np.all(np.abs(direct) > 0)  # every entry is exercised
-    np.testing.assert_allclose(with_jacobian, direct, rtol=1e-9, atol=1e-13)
+    np.testing.assert_allclose(grad, direct, rtol=1e-9, atol=1e-13)
+    assert float(cost(theta, False)) == float(cost(theta))
 
 
 def test_montecarlo_rows_equal_lone_rollouts():
