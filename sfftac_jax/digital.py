@@ -153,8 +153,9 @@ def _rk4(plant, disturbance, t, y, u, h: float, substeps: int):
     An arm with closed-form dynamics (`AbstractManipulator.closed_form`, the two-link arm) has its four stages
     written out, which XLA fuses best. Any other arm's stages run as a loop over the tableau, so that the
     program holds one copy of its dynamics instead of four: on the PUMA 560 (a URDF's CRBA and RNEA, ~3 000
-    scalar operations per evaluation) that cut the compile of the tuner's 1 kHz gradient from 202 to 121 s
-    and ran 10 % faster; on the two-link arm the loop made the gradient 25 % slower (a probe, 2026-12-18).
+    scalar operations per evaluation) that cut the compile of the tuner's 1 kHz gradient from 202 to 120 s, and
+    it ran 5 % faster (`python -m benchmarks.tuner_step`); on the two-link arm the loop made the gradient 25 %
+    slower (a probe, 2026-12-18).
     """
     dt = h / substeps
 

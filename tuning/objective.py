@@ -242,12 +242,12 @@ class StateGradient(NamedTuple):
         x0, plant, *rest = row  # (x0, plant) or (x0, plant, noise id)
         noise_id = rest[0] if rest else 0
         # One tangent per gain: through the digital plant's Jacobian (3n directions) when there are more gains.
-        jac = jnp.size(theta) > 3 * loop.n if self.plant_jacobian is None else self.plant_jacobian
+        via_jacobian = jnp.size(theta) > 3 * loop.n if self.plant_jacobian is None else self.plant_jacobian
 
         if self.weights.capped:  # J and tv, and both gradients (the same tangents)
             def f(th):
                 terms, ok = rollout_terms(reparam.apply(th, loop), x0, plant, self.t1, self.weights, self.solver,
-                                          noise_id, jac)
+                                          noise_id, via_jacobian)
                 out = jnp.stack([combine(terms, self.weights), terms["tv"]])
                 return out, (out, ok)
 
@@ -256,7 +256,7 @@ class StateGradient(NamedTuple):
 
         def f(th):
             terms, ok = rollout_terms(reparam.apply(th, loop), x0, plant, self.t1, self.weights, self.solver,
-                                      noise_id, jac)
+                                      noise_id, via_jacobian)
             J = combine(terms, self.weights)
             return J, (J, ok)
 
