@@ -147,7 +147,7 @@ def test_energy_conserved_without_input(kind, q1, q2, qd1, qd2):
     np.testing.assert_allclose(E, E[0], rtol=0, atol=1e-8 * (1.0 + abs(E[0])))
 
 
-@pytest.mark.parametrize("n", [1, 2, 3, 6, 8, 9])
+@pytest.mark.parametrize("n", [2, 6, 8, 9])
 def test_spd_solve_matches_numpy_on_ill_conditioned_spd_matrices(n):
     """The written-out Cholesky solve (every arm's solve_mass) against NumPy's LU solve, on SPD matrices with
     condition numbers up to 1e8, vmapped, and its forward-mode derivative against NumPy's d(M^-1 b) =

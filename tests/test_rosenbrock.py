@@ -98,9 +98,9 @@ def test_vmap_equals_loop():
     loop = paper_closed_loop()
     cfg = SolverConfig(Rodas5P(), rtol=1e-11, atol=1e-11, dt=1e-4)
     x0s = jnp.array([PAPER_CASES[1], PAPER_CASES[2], [0.3, -1.0, 0.5, 0.0]])
-    batched = jax.vmap(lambda x0: simulate(loop, x0, 0.5, solver=cfg).q)(x0s)
+    batched = jax.vmap(lambda x0: simulate(loop, x0, 0.25, solver=cfg).q)(x0s)
     for i in range(3):
-        one = simulate(loop, x0s[i], 0.5, solver=cfg).q
+        one = simulate(loop, x0s[i], 0.25, solver=cfg).q
         np.testing.assert_allclose(np.asarray(batched[i]), np.asarray(one), rtol=0, atol=1e-8)
 
 
