@@ -96,14 +96,9 @@ def sample_plants(
     and payload (n,) from U[lo, hi] on the other (the two-link arm's draws of every earlier run).
     """
     nominal = paper_true_arm() if nominal is None else nominal
-    plants = batch_of(nominal, n)
     if spread.is_nominal:
-        return plants
-    k_scale, k_payload = jax.random.split(key)
-    s = spread.spread
-    factors = np.asarray(jax.random.uniform(k_scale, (n, nominal.box_size), jnp.float64, 1.0 - s, 1.0 + s))
-    payload = np.asarray(jax.random.uniform(k_payload, (n,), jnp.float64, *spread.payload))
-    return plants.scaled(factors, payload)  # NumPy in, NumPy leaves out (host arrays, as batch_of's)
+        return batch_of(nominal, n)
+    return _draw_plants(key, n, nominal, (1.0 - spread.spread, 1.0 + spread.spread), spread.payload)
 
 
 def sample_heavy_plants(
@@ -113,11 +108,17 @@ def sample_heavy_plants(
     U[(lo + hi) / 2, hi], drawn as `sample_plants` draws (one half of `key` each). The tail of the uncertain
     plants, where gravity takes most of the torque limit (tuning.frontier's hard set)."""
     nominal = paper_true_arm() if nominal is None else nominal
-    k_scale, k_payload = jax.random.split(key)
     lo, hi = spread.payload
-    factors = np.asarray(jax.random.uniform(k_scale, (n, nominal.box_size), jnp.float64, 1.0, 1.0 + spread.spread))
-    payload = np.asarray(jax.random.uniform(k_payload, (n,), jnp.float64, 0.5 * (lo + hi), hi))
-    return batch_of(nominal, n).scaled(factors, payload)
+    return _draw_plants(key, n, nominal, (1.0, 1.0 + spread.spread), (0.5 * (lo + hi), hi))
+
+
+def _draw_plants(key, n: int, nominal: AbstractManipulator, factor_range, payload_range) -> AbstractManipulator:
+    """nominal.scaled(factors[i], payload[i]) for i < n: factors (n, box_size) from U[factor_range] on one half
+    of `key`, payload (n,) from U[payload_range] on the other."""
+    k_scale, k_payload = jax.random.split(key)
+    factors = np.asarray(jax.random.uniform(k_scale, (n, nominal.box_size), jnp.float64, *factor_range))
+    payload = np.asarray(jax.random.uniform(k_payload, (n,), jnp.float64, *payload_range))
+    return batch_of(nominal, n).scaled(factors, payload)  # NumPy in, NumPy leaves out (host arrays, as batch_of's)
 
 
 def scaled_plant(nominal: AbstractManipulator, factors, payload) -> AbstractManipulator:

@@ -31,17 +31,25 @@ def test_spread_zero_gives_the_true_plant_exactly():
         np.testing.assert_array_equal(getattr(plants, f), np.full(5, getattr(true, f)))
 
 
+def check_fills(p, factors, m2_range, m2_mean):
+    """Plants (arrays of `plants_to_arrays`) whose m1, J1, J2 factors fill `factors`, whose m2 (with the payload)
+    lies in `m2_range` with mean `m2_mean`, and whose lengths and g are the true arm's."""
+    true = paper_true_arm()
+    lo, hi = factors
+    for f in ("m1", "J1", "J2"):
+        r = p[f] / getattr(true, f)
+        assert r.min() >= lo and r.max() <= hi and r.min() < lo + 0.01 and r.max() > hi - 0.01
+    assert p["m2"].min() >= m2_range[0] and p["m2"].max() <= m2_range[1]
+    assert p["m2"].mean() == pytest.approx(m2_mean, abs=0.01)
+    for f in ("l1", "l2", "g"):
+        np.testing.assert_array_equal(p[f], getattr(true, f))
+
+
 def test_sampled_plants_lie_in_their_ranges_and_fill_them():
     n, spread = 4000, PlantSpread(0.2, (0.1, 0.5))
     p = plants_to_arrays(sample_plants(jax.random.PRNGKey(1), n, spread), prefix="")
-    true = paper_true_arm()
-    for f in ("m1", "J1", "J2"):
-        r = p[f] / getattr(true, f)
-        assert r.min() >= 0.8 and r.max() <= 1.2 and r.min() < 0.81 and r.max() > 1.19
     # m2 = 0.5 * U[0.8, 1.2] + U[0.1, 0.5]: in [0.5, 1.1], with the mean 0.5 + 0.3
-    assert p["m2"].min() >= 0.5 and p["m2"].max() <= 1.1 and p["m2"].mean() == pytest.approx(0.8, abs=0.01)
-    for f in ("l1", "l2", "g"):
-        np.testing.assert_array_equal(p[f], getattr(true, f))
+    check_fills(p, (0.8, 1.2), (0.5, 1.1), 0.8)
     # independent factors: m1 and J1 uncorrelated
     assert abs(np.corrcoef(p["m1"], p["J1"])[0, 1]) < 0.05
 
@@ -49,14 +57,8 @@ def test_sampled_plants_lie_in_their_ranges_and_fill_them():
 def test_heavy_plants_fill_the_heavy_half_of_the_box():
     n, spread = 4000, PlantSpread(0.2, (0.1, 0.5))
     p = plants_to_arrays(sample_heavy_plants(jax.random.PRNGKey(1), n, spread), prefix="")
-    true = paper_true_arm()
-    for f in ("m1", "J1", "J2"):
-        r = p[f] / getattr(true, f)
-        assert r.min() >= 1.0 and r.max() <= 1.2 and r.min() < 1.01 and r.max() > 1.19
     # m2 = 0.5 * U[1, 1.2] + U[0.3, 0.5]: in [0.8, 1.1], with the mean 0.55 + 0.4
-    assert p["m2"].min() >= 0.8 and p["m2"].max() <= 1.1 and p["m2"].mean() == pytest.approx(0.95, abs=0.01)
-    for f in ("l1", "l2", "g"):
-        np.testing.assert_array_equal(p[f], getattr(true, f))
+    check_fills(p, (1.0, 1.2), (0.8, 1.1), 0.95)
     again = plants_to_arrays(sample_heavy_plants(jax.random.PRNGKey(1), n, spread), prefix="")
     np.testing.assert_array_equal(again["m1"], p["m1"])
 
