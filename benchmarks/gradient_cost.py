@@ -223,23 +223,21 @@ def tuner_programs(t1: float, x0s, checkpoints: int | None = None, loop_kind: st
 
     direct_fn = StateGradient(t1, weights, static=static, plant_jacobian=False)
 
-    def direct_mode():
-        out = map_states_per_device(direct_fn, grad_args, batch, lanes)
-        g = robust_mean(out["cost"], out["grad"], out["success"], weights.tail, weights.tail_level)
-        return g.cost, g.grad
-
-    def reverse_mode():
-        out = map_states_per_device(reverse_fn, grad_args, batch, lanes)
-        g = robust_mean(out["cost"], out["grad"], out["success"], weights.tail, weights.tail_level)
-        return g.cost, g.grad
+    def mapped_mode(fn):
+        """The robust mean of fn's per-row cost and gradient, each device mapping its rows."""
+        def call():
+            out = map_states_per_device(fn, grad_args, batch, lanes)
+            g = robust_mean(out["cost"], out["grad"], out["success"], weights.tail, weights.tail_level)
+            return g.cost, g.grad
+        return call
 
     triples = (np.repeat(theta[None], len(x0s), axis=0), *batch)
     return {
         "tuner_forward": (lambda: (candidate_costs(theta[None], reparam, batch, t1, weights, loop)[0], None),
                           CandidateCost(t1, weights, static=static), (reparam, dynamic), triples, lanes),
         "tuner": (forward_mode, StateGradient(t1, weights, static=static), grad_args, batch, lanes),
-        "tuner_direct": (direct_mode, direct_fn, grad_args, batch, lanes),
-        "tuner_reverse": (reverse_mode, reverse_fn, grad_args, batch, lanes),
+        "tuner_direct": (mapped_mode(direct_fn), direct_fn, grad_args, batch, lanes),
+        "tuner_reverse": (mapped_mode(reverse_fn), reverse_fn, grad_args, batch, lanes),
     }
 
 

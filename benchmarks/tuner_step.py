@@ -44,7 +44,6 @@ def run_one(args) -> list[dict]:
     import jax.numpy as jnp
     import numpy as np
 
-    import sfftac_jax.digital as digital
     import sfftac_jax.plant as plant
     from sfftac_jax.gains import SFFTACGains
     from sfftac_jax.robots import get_robot
@@ -58,7 +57,6 @@ def run_one(args) -> list[dict]:
         plant.AbstractManipulator.solve_mass = lambda self, M, b: jnp.linalg.solve(M, b)
     if args.one == "inline-rk4":
         type(get_robot(args.robot).true_arm).closed_form = True  # the written-out stages
-    del digital
     robot = get_robot(args.robot)
     loop = robot.closed_loop("sfftac")
     reparam = Reparam(SFFTACGains())

@@ -180,7 +180,7 @@ def _rk4(plant, disturbance, t, y, u, h: float, substeps: int):
         (_, acc), _ = jax.lax.scan(stage, (zeros, zeros), (jnp.array(_RK4_C), jnp.array(_RK4_B)))
         return y + dt * acc
 
-    if not getattr(plant, "closed_form", False):
+    if not plant.closed_form:
         step = rolled_step
     return jax.lax.fori_loop(0, substeps, step, y) if substeps > 1 else step(0, y)
 

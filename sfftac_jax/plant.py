@@ -143,8 +143,7 @@ def _spd_solve_jvp(primals, tangents):
     dM, db = tangents
     n = M.shape[-1]
     if n > UNROLLED_SOLVE_MAX:
-        x = jnp.linalg.solve(M, b)
-        return x, jnp.linalg.solve(M, db - dM @ x)
+        return jax.jvp(jnp.linalg.solve, primals, tangents)  # LAPACK's own JVP, which reuses its factorisation
     factor = _cholesky(M)
     x = _substitute(factor, b)
     rhs = [db[i] - sum(dM[i, k] * x[k] for k in range(n)) for i in range(n)]  # db - dM x on scalars
