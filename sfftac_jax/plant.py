@@ -176,6 +176,25 @@ def _substitute(factor, b):
     return jnp.stack(x)
 
 
+@jax.custom_jvp
+def _cramer_solve(M, b):
+    """M^-1 b for a 2x2 M by Cramer's rule."""
+    det = M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]
+    return jnp.array([M[1, 1] * b[0] - M[0, 1] * b[1], M[0, 0] * b[1] - M[1, 0] * b[0]]) / det
+
+
+@_cramer_solve.defjvp
+def _cramer_solve_jvp(primals, tangents):
+    # dx = M^-1 (db - dM x) by the same rule, written out: autodiff of the quotient keeps more intermediate
+    # results as buffers of their own (an XLA kernel each on a CPU; the digital tuner's gradient measured slower).
+    M, b = primals
+    dM, db = tangents
+    x = _cramer_solve(M, b)
+    r = [db[i] - dM[i, 0] * x[0] - dM[i, 1] * x[1] for i in range(2)]
+    det = M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]
+    return x, jnp.array([M[1, 1] * r[0] - M[0, 1] * r[1], M[0, 0] * r[1] - M[1, 0] * r[0]]) / det
+
+
 def casadi_mass_matrix(ca, p: dict[str, float], q):
     """M(q) of TwoLinkArm (eq. 55) as a 2x2 casadi expression, p its `parameters()`."""
     c2 = ca.cos(q[1])
@@ -262,9 +281,7 @@ class TwoLinkArm(AbstractManipulator):
         return jnp.array([M[0, 0] * x[0] + M[0, 1] * x[1], M[1, 0] * x[0] + M[1, 1] * x[1]])
 
     def solve_mass(self, M, b):
-        # Cramer's rule for the 2x2 system.
-        det = M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]
-        return jnp.array([M[1, 1] * b[0] - M[0, 1] * b[1], M[0, 0] * b[1] - M[1, 0] * b[0]]) / det
+        return _cramer_solve(M, b)
 
     def min_mass_eigenvalue(self, M):
         # Smaller root of the characteristic polynomial of the symmetric 2x2 M.

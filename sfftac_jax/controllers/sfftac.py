@@ -5,9 +5,12 @@ alpha's numerator is abar^2 z1 (eq. 22), F carries -C0 qd (eq. 32), and rho has 
 minus (eq. 36), so that -z2^T rho <= -z2^T vbar + n varpi2 (Lemma 2) as eq. (40) needs.
 """
 
+import functools
 import math
 
+import jax
 import jax.numpy as jnp
+from jax.custom_derivatives import SymbolicZero
 
 from ..gains import ADMISSIBLE, SFFTACGains, check_admissible
 from ..plant import AbstractManipulator
@@ -15,12 +18,35 @@ from ..sig import sig
 from .base import AbstractController, ControlOutput
 
 
+@jax.custom_jvp
 def quadratic_fraction(x, xbar, varpi):
     """xbar^2 x / sqrt(x^2 xbar^2 + varpi^2): the singularity-free form of eq. (22) and (36).
 
     Behaves like |xbar| sgn(x) outside a layer |x xbar| < varpi and like (xbar^2 / varpi) x inside.
+    Written with one reciprocal square root r (XLA rewrites the quotient by a square root that way on its
+    own), and differentiated from the same r: with D = x^2 xbar^2 + varpi^2,
+    d/dx = xbar^2 varpi^2 r^3, d/dxbar = x xbar r (1 + varpi^2 r^2), d/dvarpi = -xbar^2 x varpi r^3.
     """
-    return xbar**2 * x / jnp.sqrt(x**2 * xbar**2 + varpi**2)
+    return xbar**2 * x * jax.lax.rsqrt(x**2 * xbar**2 + varpi**2)
+
+
+@functools.partial(quadratic_fraction.defjvp, symbolic_zeros=True)
+def _quadratic_fraction_jvp(primals, tangents):
+    # The derivative from the value's own r: autodiff of the quotient keeps more intermediate results as
+    # buffers of their own (an XLA kernel each on a CPU), and the digital tuner's gradient measured slower.
+    x, xbar, varpi = primals
+    dx, dxbar, dvarpi = tangents
+    r = jax.lax.rsqrt(x**2 * xbar**2 + varpi**2)
+    out = xbar**2 * x * r
+    r3 = r**3
+    d = jnp.zeros_like(out)
+    if not isinstance(dx, SymbolicZero):
+        d = d + (xbar**2 * varpi**2 * r3) * dx
+    if not isinstance(dxbar, SymbolicZero):
+        d = d + (x * xbar * r * (1.0 + varpi**2 * r**2)) * dxbar
+    if not isinstance(dvarpi, SymbolicZero):
+        d = d - (xbar**2 * x * varpi * r3) * dvarpi
+    return out, d
 
 
 def basis(gains: SFFTACGains, Z):
