@@ -175,3 +175,23 @@ def test_spd_solve_matches_numpy_on_ill_conditioned_spd_matrices(n):
     lam = np.linalg.solve(Ms[0], w)
     np.testing.assert_allclose(g_b, lam, rtol=1e-12, atol=1e-13)
     np.testing.assert_allclose(g_M, -np.outer(lam, np.linalg.solve(Ms[0], bs[0])), rtol=1e-12, atol=1e-13)
+
+
+def test_the_two_link_solve_derivative_equals_lapacks():
+    """TwoLinkArm.solve_mass (Cramer's rule with its own JVP rule, M^-1 (db - dM x)) differentiated through
+    M(q) and b, forward and reverse, against jnp.linalg.solve's derivative."""
+    arm = paper_true_arm()
+
+    def cramer(q, b):
+        return arm.solve_mass(arm.mass_matrix(q), b)
+
+    def lapack(q, b):
+        return jnp.linalg.solve(arm.mass_matrix(q), b)
+
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        q, b = jnp.asarray(rng.uniform(-np.pi, np.pi, 2)), jnp.asarray(rng.normal(size=2) * 10)
+        for jac in (jax.jacfwd, jax.jacrev):
+            got, want = jac(cramer, argnums=(0, 1))(q, b), jac(lapack, argnums=(0, 1))(q, b)
+            for g, w in zip(got, want, strict=True):
+                np.testing.assert_allclose(np.asarray(g), np.asarray(w), rtol=1e-12, atol=1e-14)

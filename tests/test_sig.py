@@ -67,3 +67,24 @@ def test_gradients_finite_under_jit_of_a_composite():
     grads = jax.jit(jax.grad(abar, argnums=(0, 1, 2)))(jnp.zeros(2), 5 / 9, 7 / 5)
     assert all(np.all(np.isfinite(np.asarray(g))) for g in grads)
     np.testing.assert_array_equal(np.asarray(grads[0]), [1.0, 1.0])
+
+
+def test_forward_and_reverse_mode_agree_with_the_analytic_derivative():
+    """sig's own JVP rule (jax.custom_jvp) in forward mode, with tangents in x and p together, and its
+    transpose in reverse mode, against p |x|^(p-1) dx + sig^p(x) log|x| dp; 0 at x = 0."""
+    x = np.array([-2.5, -1e-3, 0.0, 0.7, 3.0])
+    dx = np.array([0.3, -1.0, 2.0, 0.5, -0.2])
+    w = np.array([1.0, -2.0, 0.5, 3.0, 1.5])
+    for p in POWERS:
+        dp = 0.4
+        _, d = jax.jvp(sig, (jnp.asarray(x), jnp.float64(p)), (jnp.asarray(dx), jnp.float64(dp)))
+        ax = np.abs(x)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            want = np.where(ax > 0, p * ax ** (p - 1) * dx + np.sign(x) * ax**p * np.log(ax) * dp, 0.0)
+        np.testing.assert_allclose(np.asarray(d), want, rtol=1e-12, atol=0)
+        g_x, g_p = jax.grad(lambda x, p: jnp.dot(w, sig(x, p)), argnums=(0, 1))(jnp.asarray(x), jnp.float64(p))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            want_x = np.where(ax > 0, w * p * ax ** (p - 1), 0.0)
+            want_p = np.sum(np.where(ax > 0, w * np.sign(x) * ax**p * np.log(ax), 0.0))
+        np.testing.assert_allclose(np.asarray(g_x), want_x, rtol=1e-12)
+        np.testing.assert_allclose(float(g_p), want_p, rtol=1e-12)
