@@ -151,6 +151,11 @@ def test_theta_hat_nonnegative_along_rollouts():
         assert theta_hat.max() > 0  # the adaptive law was exercised
 
 
+qf_jacobian = jax.jit(jax.jacfwd(lambda a: quadratic_fraction(a[0], a[1], a[2])))
+qf_gradient = jax.jit(jax.grad(lambda a: quadratic_fraction(a[0], a[1], a[2])))
+plain_jacobian = jax.jit(jax.jacfwd(lambda a: a[1] ** 2 * a[0] / jnp.sqrt(a[0] ** 2 * a[1] ** 2 + a[2] ** 2)))
+
+
 @settings(max_examples=100, deadline=None)
 @given(x=st.floats(-10, 10), xbar=st.floats(-50, 50), w=st.floats(1e-3, 1.0))
 def test_quadratic_fraction_derivative_matches_autodiff_of_its_formula(x, xbar, w):
@@ -158,8 +163,6 @@ def test_quadratic_fraction_derivative_matches_autodiff_of_its_formula(x, xbar, 
     against JAX's autodiff of the plain formula xbar^2 x / sqrt(x^2 xbar^2 + varpi^2); reverse mode (the
     rule's transpose) against forward mode."""
     args = jnp.asarray([x, xbar, w])
-    jac = np.asarray(jax.jacfwd(lambda a: quadratic_fraction(a[0], a[1], a[2]))(args))
-    plain = np.asarray(jax.jacfwd(lambda a: a[1] ** 2 * a[0] / jnp.sqrt(a[0] ** 2 * a[1] ** 2 + a[2] ** 2))(args))
+    jac, plain = np.asarray(qf_jacobian(args)), np.asarray(plain_jacobian(args))
     np.testing.assert_allclose(jac, plain, rtol=1e-10, atol=1e-12 * np.abs(plain).max())
-    grad = np.asarray(jax.grad(lambda a: quadratic_fraction(a[0], a[1], a[2]))(args))
-    np.testing.assert_allclose(grad, jac, rtol=1e-12, atol=1e-300)
+    np.testing.assert_allclose(np.asarray(qf_gradient(args)), jac, rtol=1e-12, atol=1e-300)

@@ -189,9 +189,8 @@ def test_the_two_link_solve_derivative_equals_lapacks():
         return jnp.linalg.solve(arm.mass_matrix(q), b)
 
     rng = np.random.default_rng(3)
-    for _ in range(5):
-        q, b = jnp.asarray(rng.uniform(-np.pi, np.pi, 2)), jnp.asarray(rng.normal(size=2) * 10)
-        for jac in (jax.jacfwd, jax.jacrev):
-            got, want = jac(cramer, argnums=(0, 1))(q, b), jac(lapack, argnums=(0, 1))(q, b)
-            for g, w in zip(got, want, strict=True):
-                np.testing.assert_allclose(np.asarray(g), np.asarray(w), rtol=1e-12, atol=1e-14)
+    q, b = jnp.asarray(rng.uniform(-np.pi, np.pi, (5, 2))), jnp.asarray(rng.normal(size=(5, 2)) * 10)
+    for jac in (jax.jacfwd, jax.jacrev):
+        got, want = (jax.vmap(jac(f, argnums=(0, 1)))(q, b) for f in (cramer, lapack))
+        for g, w in zip(got, want, strict=True):
+            np.testing.assert_allclose(np.asarray(g), np.asarray(w), rtol=1e-12, atol=1e-14)
