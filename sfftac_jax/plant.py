@@ -176,23 +176,23 @@ def _substitute(factor, b):
     return jnp.stack(x)
 
 
-@jax.custom_jvp
-def _cramer_solve(M, b):
-    """M^-1 b for a 2x2 M by Cramer's rule."""
+def _cramer(M, b):
+    """M^-1 b for a 2x2 M by Cramer's rule (linear in b, so the JVP rule below applies it to tangents too)."""
     det = M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]
     return jnp.array([M[1, 1] * b[0] - M[0, 1] * b[1], M[0, 0] * b[1] - M[1, 0] * b[0]]) / det
 
 
+_cramer_solve = jax.custom_jvp(_cramer)
+
+
 @_cramer_solve.defjvp
 def _cramer_solve_jvp(primals, tangents):
-    # dx = M^-1 (db - dM x) by the same rule, written out: autodiff of the quotient keeps more intermediate
-    # results as buffers of their own (an XLA kernel each on a CPU; the digital tuner's gradient measured slower).
+    # dx = M^-1 (db - dM x) by the same rule: autodiff of the quotient keeps more intermediate results as
+    # buffers of their own (an XLA kernel each on a CPU; the digital tuner's gradient measured slower).
     M, b = primals
     dM, db = tangents
-    x = _cramer_solve(M, b)
-    r = [db[i] - dM[i, 0] * x[0] - dM[i, 1] * x[1] for i in range(2)]
-    det = M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]
-    return x, jnp.array([M[1, 1] * r[0] - M[0, 1] * r[1], M[0, 0] * r[1] - M[1, 0] * r[0]]) / det
+    x = _cramer(M, b)
+    return x, _cramer(M, [db[i] - dM[i, 0] * x[0] - dM[i, 1] * x[1] for i in range(2)])
 
 
 def casadi_mass_matrix(ca, p: dict[str, float], q):
