@@ -96,10 +96,11 @@ FAST = SolverConfig(solver=RK4(), dt=2e-4, max_steps=100_000)
 # STIFF: Rodas5P (sfftac_jax/rosenbrock.py), L-stable, so the fast mode of rho does not cap its step, with PI
 # step-size control (pcoeff 0.4, icoeff 0.3: fewer rejected steps, each of which pays a Jacobian). rtol = atol =
 # 2e-7 is the loosest tolerance that reproduced ACCURATE's Monte-Carlo statistics both on 1024 fresh states of
-# the default distribution, for both controllers (seed 1: every settling time identical, ISE within 5.3e-5,
-# q(t1) within 3.1e-7 rad), and on the default run's 4096 states (seed 0, SFFTAC: every settling time identical,
+# the default distribution, for both controllers (seed 1: every settling time identical, ISE within 5.2e-5,
+# q(t1) within 3.0e-7 rad), and on the default run's 4096 states (seed 0, SFFTAC: every settling time identical,
 # ISE within 8.9e-5, q(t1) within 3.1e-8 rad). 3e-7 passed on the 1024 and missed on the 4096 (two settling
-# times 0.01 s off, ISE 1.3e-4), 1e-6 missed on both. python -m benchmarks.validate_tier; RESULTS section 0.
+# times 0.01 s off, ISE 1.3e-4); at 5e-7 one settling time of the 1024 moved, at 1e-6 three.
+# python -m benchmarks.validate_tier; benchmarks/RESULTS.md section 0.
 # Not held to 1e-6 rad on the whole grid, as ACCURATE is: mid-trajectory it is looser (tests/test_rosenbrock.py).
 STIFF = SolverConfig(solver=Rodas5P(), rtol=2e-7, atol=2e-7, dt=1e-4, pcoeff=0.4, icoeff=0.3)
 

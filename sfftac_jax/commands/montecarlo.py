@@ -94,7 +94,8 @@ def add_parser(sub) -> None:
                         "(SFFTAC on the two-link arm, nominal plant, saturation and disturbance on, t1 <= 10 s, "
                         "--tol >= 0.01), accurate elsewhere; accurate: adaptive Tsit5 rtol 1e-9, the reference "
                         "(docs/montecarlo.md); stiff: Rodas5P rtol 2e-7, validated with saturation and disturbance "
-                        "on (benchmarks/results/validate_tier_pi.json); fast: RK4 dt=2e-4")
+                        "on (benchmarks/results/validate_tier_rtols.json, validate_tier_default_4096_2e-7.json); "
+                        "fast: RK4 dt=2e-4")
     p.add_argument("--chunk", type=positive_int, default=DEFAULT_CHUNK,
                    help=f"rollouts per compiled call (default {DEFAULT_CHUNK}), made a multiple of the devices")
     p.add_argument("--engine", choices=ENGINES, default="queue",
