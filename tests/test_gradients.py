@@ -15,6 +15,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from sfftac_jax import PAPER_CASES, PaperReference, SFFTACGains, SolverConfig, paper_closed_loop, simulate
 from sfftac_jax.gains import as_arrays
@@ -34,6 +35,8 @@ def ise_cost(gains, x0):
 
 
 value_and_grad = jax.jit(jax.value_and_grad(ise_cost, argnums=(0, 1)))
+# Both tests call this program: in one worker it is traced once (~9 s; the XLA cache shares only the compile).
+pytestmark = pytest.mark.xdist_group("gradients_reverse")
 forward = jax.jit(ise_cost)  # a forward pass costs a tenth of value_and_grad's
 
 
