@@ -26,6 +26,8 @@ TIGHT = SolverConfig(solver=diffrax.Tsit5(), rtol=1e-12, atol=1e-12, dt=1e-5)
 H = 1e-4
 GAINS = ("k1", "k2", "lambda1", "lambda2", "c1", "c2", "gamma1")
 RTOL = 2e-4
+# Both tests call value_and_grad: in one worker it is traced once (~9 s; the XLA cache shares only the compile).
+pytestmark = pytest.mark.xdist_group("gradients_reverse")
 
 
 def ise_cost(gains, x0):
@@ -35,8 +37,6 @@ def ise_cost(gains, x0):
 
 
 value_and_grad = jax.jit(jax.value_and_grad(ise_cost, argnums=(0, 1)))
-# Both tests call this program: in one worker it is traced once (~9 s; the XLA cache shares only the compile).
-pytestmark = pytest.mark.xdist_group("gradients_reverse")
 forward = jax.jit(ise_cost)  # a forward pass costs a tenth of value_and_grad's
 
 
