@@ -318,6 +318,8 @@ def test_bad_flags_are_argparse_errors(tmp_path, args):
     (["--t1", "20"], "sfftac", "accurate"),
     (["--tol", "0.001"], "sfftac", "accurate"),
     (["--robot", "puma560"], "sfftac", "accurate"),
+    (["--gains", "tuning/tuned_gains.json"], "sfftac", "accurate"),  # only the paper gains were validated
+    (["--gains", "tuning/tuned_gains.json", "--solver", "stiff"], "sfftac", "stiff"),
     (["--solver", "accurate"], "sfftac", "accurate"),
     (["--solver", "fast"], "nsftsmc", "fast"),
 ])  # fmt: skip

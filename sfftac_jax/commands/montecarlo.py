@@ -91,8 +91,8 @@ def add_parser(sub) -> None:
     p.add_argument("--no-disturbance", action="store_true", help="switch the paper's d(t) off")
     p.add_argument("--solver", choices=("auto", *sorted(SOLVERS)), default="auto",
                    help="auto (default): stiff where it was validated to give accurate's statistics and runs faster "
-                        "(SFFTAC on the two-link arm, nominal plant, saturation and disturbance on, t1 <= 10 s, "
-                        "--tol >= 0.01), accurate elsewhere; accurate: adaptive Tsit5 rtol 1e-9, the reference "
+                        "(SFFTAC on the two-link arm with the paper gains, nominal plant, saturation and disturbance "
+                        "on, t1 <= 10 s, --tol >= 0.01), accurate elsewhere (any --gains file included); accurate: adaptive Tsit5 rtol 1e-9, the reference "
                         "(docs/montecarlo.md); stiff: Rodas5P rtol 2e-7, validated with saturation and disturbance "
                         "on (benchmarks/results/validate_tier_rtols.json, validate_tier_default_4096_2e-7.json); "
                         "fast: RK4 dt=2e-4")
@@ -183,12 +183,14 @@ AUTO_T1 = 10.0
 
 def solver_for(args, robot, name: str, spread: PlantSpread) -> str:
     """The tier of `name`'s rollouts: --solver, or for auto the stiff tier where it reproduced ACCURATE's
-    Monte-Carlo statistics and ran faster (a controller of robot.stiff_controllers, the nominal plant,
-    saturation and disturbance on, t1 and the settling band within the validation's), ACCURATE elsewhere."""
+    Monte-Carlo statistics and ran faster (a controller of robot.stiff_controllers at its default parameters,
+    the nominal plant, saturation and disturbance on, t1 and the settling band within the validation's),
+    ACCURATE elsewhere. Gains from a file are never assumed validated: stiffer gains move the boundary layer
+    that STIFF's tolerance was chosen for, so they run on the reference unless --solver stiff is asked for."""
     if args.solver != "auto":
         return args.solver
-    validated = (name in robot.stiff_controllers and spread.is_nominal and stiff_validated_loop(args)
-                 and args.t1 <= AUTO_T1 and args.tol >= TOL)
+    validated = (name in robot.stiff_controllers and args.gains is None and spread.is_nominal
+                 and stiff_validated_loop(args) and args.t1 <= AUTO_T1 and args.tol >= TOL)
     return "stiff" if validated else "accurate"
 
 
