@@ -1,9 +1,9 @@
 """Does a cheaper solver tier reproduce ACCURATE's Monte-Carlo statistics? The check behind `--solver stiff`.
 
     python -m benchmarks.validate_tier [--tier stiff] [--rtols 1e-6,1e-7] [--n 1024] [--seed 1]
-                                       [--controllers sfftac,nsftsmc] [--pi]
+                                       [--controllers sfftac,nsftsmc] [--pi] [--gains FILE.json]
 
-The same states of the default distribution (paper gains, 10 s, disturbance and saturation on) run through
+The same states of the default distribution (paper gains unless --gains, 10 s, disturbance and saturation on) run through
 `sfftac_jax.montecarlo.run_rollouts` with ACCURATE and with --tier. The tier passes if every rollout succeeds,
 the settling time (0.01 rad, 0.01 s grid) is identical for at least --settle-fraction (99.5 %) of the states,
 every ISE is within --ise-rtol (1e-4) of ACCURATE's, and every final q is within --tol-final (1e-6 rad) of
@@ -23,6 +23,7 @@ import numpy as np  # noqa: E402
 
 from sfftac_jax.cli import positive_float, positive_int  # noqa: E402
 from sfftac_jax.closed_loop import paper_closed_loop  # noqa: E402
+from sfftac_jax.gains import GainsError, load_gains  # noqa: E402
 from sfftac_jax.initial_states import sample_initial_states  # noqa: E402
 from sfftac_jax.montecarlo import run_rollouts  # noqa: E402
 
@@ -40,6 +41,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="rtol = atol values of the tier to check, against one ACCURATE run (default: the tier's own)")
     p.add_argument("--pi", action="store_true",
                    help="the tier with PI step-size control (pcoeff 0.4, icoeff 0.3) instead of its I control")
+    p.add_argument("--gains", metavar="FILE.json", default=None,
+                   help="SFFTAC gains JSON (docs/metrics.md; default the paper's); NSFTSMC takes only its u_max")
     p.add_argument("--n", type=positive_int, default=1024, help="initial states (default 1024)")
     p.add_argument("--controllers", default="sfftac,nsftsmc", help="comma-separated (default sfftac,nsftsmc)")
     p.add_argument("--t1", type=positive_float, default=10.0, help="horizon [s] (default 10)")
@@ -79,12 +82,16 @@ def main(argv=None) -> int:
     controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
     if not controllers or any(c not in ("sfftac", "nsftsmc") for c in controllers):
         parser.error(f"--controllers {args.controllers!r}: choose from sfftac, nsftsmc")
+    try:
+        gains = None if args.gains is None else load_gains(args.gains)
+    except GainsError as e:
+        parser.error(str(e))
     out = check_out(args.out)
     x0s = np.asarray(sample_initial_states(jax.random.PRNGKey(args.seed), args.n))
     rows = []
     rtols = args.rtols or [SOLVERS[args.tier].rtol]
     for name in controllers:
-        loop = paper_closed_loop(name)
+        loop = paper_closed_loop(name, gains)
         accurate = run_rollouts(loop, x0s, args.t1, solver=SOLVERS["accurate"], desc=f"{name} accurate")
         for rtol in rtols:
             tier = run_rollouts(loop, x0s, args.t1, solver=solver_from_args(args.tier, rtol=rtol, pi=args.pi),
