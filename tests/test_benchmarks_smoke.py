@@ -22,6 +22,7 @@ from benchmarks import (
     throughput,
     tuner,
     tuner_step,
+    validate_tier,
 )
 from benchmarks.model_casadi import cvodes_final_states, vector_field_function
 from benchmarks.model_numba import lsoda_final_states, rk4_batch
@@ -44,7 +45,7 @@ def run(module, tmp_path, *argv):
 
 
 @pytest.mark.parametrize("module", [throughput, side_by_side, gradient_cost, accuracy, tuner, profile_step, robots,
-                                    digital, tuner_step])
+                                    digital, tuner_step, validate_tier])
 def test_help(module, capsys):
     with pytest.raises(SystemExit) as e:
         module.main(["--help"])
@@ -183,6 +184,18 @@ def test_side_by_side_bad_numba_step_exits_2_and_writes_nothing(tmp_path, capsys
         side_by_side.main(["--n", "2", "--t1", "0.05", "--numba-dt", "3e-3", "--out", str(out)])
     assert e.value.code == 2
     assert "--numba-dt 0.003 does not divide --t1 0.05" in capsys.readouterr().err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("text, message", [(None, "does not exist"), ('{"k1": -1.0}', "k1")])
+def test_validate_tier_bad_gains_exit_2_and_write_nothing(tmp_path, capsys, text, message):
+    gains, out = tmp_path / "gains.json", tmp_path / "out.json"
+    if text is not None:
+        gains.write_text(text)
+    with pytest.raises(SystemExit) as e:
+        validate_tier.main(["--gains", str(gains), "--n", "2", "--out", str(out)])
+    assert e.value.code == 2
+    assert message in capsys.readouterr().err
     assert not out.exists()
 
 
