@@ -100,7 +100,8 @@ FAST = SolverConfig(solver=RK4(), dt=2e-4, max_steps=100_000)
 # q(t1) within 3.0e-7 rad), and on the default run's 4096 states (seed 0, SFFTAC: every settling time identical,
 # ISE within 8.9e-5, q(t1) within 3.1e-8 rad). 3e-7 passed on the 1024 and missed on the 4096 (two settling
 # times 0.01 s off, ISE 1.3e-4); at 5e-7 one settling time of the 1024 moved, at 1e-6 three.
-# python -m benchmarks.validate_tier; benchmarks/RESULTS.md section 0.
+# python -m benchmarks.validate_tier; benchmarks/RESULTS.md section 0. Without margin against round-off: about 1 state
+# in 1000 has an ISE error of 5e-5 to 1e-4 that moves with its lane in the batch (python -m benchmarks.copies).
 # Not held to 1e-6 rad on the whole grid, as ACCURATE is: mid-trajectory it is looser (tests/test_rosenbrock.py).
 STIFF = SolverConfig(solver=Rodas5P(), rtol=2e-7, atol=2e-7, dt=1e-4, pcoeff=0.4, icoeff=0.3)
 

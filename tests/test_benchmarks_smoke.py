@@ -14,6 +14,7 @@ import pytest
 
 from benchmarks import (
     accuracy,
+    copies,
     digital,
     gradient_cost,
     profile_step,
@@ -45,7 +46,7 @@ def run(module, tmp_path, *argv):
 
 
 @pytest.mark.parametrize("module", [throughput, side_by_side, gradient_cost, accuracy, tuner, profile_step, robots,
-                                    digital, tuner_step, validate_tier])
+                                    digital, tuner_step, validate_tier, copies])
 def test_help(module, capsys):
     with pytest.raises(SystemExit) as e:
         module.main(["--help"])
@@ -196,6 +197,23 @@ def test_validate_tier_bad_gains_exit_2_and_write_nothing(tmp_path, capsys, text
         validate_tier.main(["--gains", str(gains), "--n", "2", "--out", str(out)])
     assert e.value.code == 2
     assert message in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_copies(tmp_path):
+    rc, data = run(copies, tmp_path, "--n", "3", "--row", "2", "--copies", "3", "--tier", "fast", "--t1", "0.05")
+    r = data["results"]
+    assert rc == 0 and sum(v["copies"] for v in r["ise_values"]) == 3
+    assert all(abs(v["rel_to_reference"]) < 1e-3 for v in r["ise_values"])  # RK4 at 2e-4 over 0.05 s
+    assert r["ise_rel_spread"] >= 0 and r["final_q_spread"] < 1e-9
+
+
+def test_copies_bad_row_exits_2_and_writes_nothing(tmp_path, capsys):
+    out = tmp_path / "out.json"
+    with pytest.raises(SystemExit) as e:
+        copies.main(["--n", "4", "--row", "4", "--out", str(out)])
+    assert e.value.code == 2
+    assert "--row must lie in 0..3" in capsys.readouterr().err
     assert not out.exists()
 
 
