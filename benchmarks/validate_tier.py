@@ -55,12 +55,17 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+ISE_TAIL = (1e-5, 3e-5, 5e-5, 1e-4)
+"""Relative ISE differences whose counts of states every row reports."""
+
+
 def compare(ref: dict, tier: dict, args) -> dict:
     """Per-state agreement of the tier's metrics with ACCURATE's, and the verdict."""
     same = ref["settle_time"] == tier["settle_time"]
     ise_rel = np.abs(tier["ise"] / ref["ise"] - 1.0)
     dq = np.abs(np.asarray(tier["final_error"]) - np.asarray(ref["final_error"])).max(axis=1)
-    diff = np.abs(tier["settle_time"] - ref["settle_time"])
+    with np.errstate(invalid="ignore"):  # inf - inf where both never settle: `same` masks it
+        diff = np.abs(tier["settle_time"] - ref["settle_time"])
     result = {
         "all_success": bool(np.all(ref["success"]) and np.all(tier["success"])),
         "settle_identical_fraction": float(same.mean()),
@@ -68,6 +73,10 @@ def compare(ref: dict, tier: dict, args) -> dict:
         "settle_different_states": np.flatnonzero(~same).tolist(),
         "ise_max_rel_difference": float(ise_rel.max()),
         "ise_rel_p99": float(np.percentile(ise_rel, 99)),
+        # The criterion reads the worst state, which is a rare outlier whose size moves with round-off (even
+        # with the state's lane in the batch: benchmarks.copies); the counts show the tail behind it.
+        "ise_worst_states": np.argsort(ise_rel)[::-1][:3].tolist(),
+        "ise_rel_states_above": {f"{th:g}": int(np.sum(ise_rel > th)) for th in ISE_TAIL},
         "final_q_max_difference": float(dq.max()),
     }
     result["passes"] = bool(result["all_success"] and result["settle_identical_fraction"] >= args.settle_fraction

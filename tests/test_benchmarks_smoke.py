@@ -200,6 +200,23 @@ def test_validate_tier_bad_gains_exit_2_and_write_nothing(tmp_path, capsys, text
     assert not out.exists()
 
 
+def test_validate_tier_verdict_reads_every_criterion():
+    args = validate_tier.build_parser().parse_args(["--settle-fraction", "1"])
+    ref = {"settle_time": np.array([1.0, 2.0, np.inf]), "ise": np.array([1.0, 2.0, 4.0]),
+           "final_error": np.zeros((3, 2)), "success": np.ones(3, bool)}
+    same = validate_tier.compare(ref, ref, args)
+    assert same["passes"] and same["ise_rel_states_above"] == {"1e-05": 0, "3e-05": 0, "5e-05": 0, "0.0001": 0}
+    worse = {**ref, "ise": np.array([1.0, 2.0 * (1 + 4e-5), 4.0 * (1 + 2e-4)])}
+    r = validate_tier.compare(ref, worse, args)
+    assert not r["passes"] and r["ise_worst_states"][:2] == [2, 1]
+    assert r["ise_rel_states_above"] == {"1e-05": 2, "3e-05": 2, "5e-05": 1, "0.0001": 1}
+    moved = {**ref, "settle_time": np.array([1.0, 2.01, np.inf])}
+    r = validate_tier.compare(ref, moved, args)
+    assert not r["passes"] and r["settle_different_states"] == [1]
+    off = {**ref, "final_error": np.full((3, 2), 2e-6)}
+    assert not validate_tier.compare(ref, off, args)["passes"]
+
+
 def test_copies(tmp_path):
     rc, data = run(copies, tmp_path, "--n", "3", "--row", "2", "--copies", "3", "--tier", "fast", "--t1", "0.05")
     r = data["results"]
