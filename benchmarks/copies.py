@@ -70,8 +70,10 @@ def main(argv=None) -> int:
     result = {
         "x0": x0.tolist(),
         "ise_reference": ise_ref,
-        "ise_values": [{"ise": float(v), "copies": int(c), "first_copy": int(i), "rel_to_reference": float(v / ise_ref - 1)}
-                       for v, i, c in zip(values, first, counts)],
+        "ise_values": [
+            {"ise": float(v), "copies": int(c), "first_copy": int(i), "rel_to_reference": float(v / ise_ref - 1)}
+            for v, i, c in zip(values, first, counts, strict=True)
+        ],
         "ise_rel_spread": float(values.max() / values.min() - 1),
         "settle_times": sorted({float(s) for s in np.asarray(mc.metrics["settle_time"])}),
         "settle_time_reference": float(ref["settle_time"][0]),
@@ -82,8 +84,9 @@ def main(argv=None) -> int:
     for v in result["ise_values"]:
         print(f"ISE {v['ise']:.9f} in {v['copies']:4d} copies (first {v['first_copy']}), "
               f"{v['rel_to_reference']:+.2e} from the reference {ise_ref:.9f}")
-    print(f"spread between copies: ISE {result['ise_rel_spread']:.2e} relative, q(t1) {result['final_q_spread']:.1e} rad; "
-          f"settling times {result['settle_times']} (reference {result['settle_time_reference']})")
+    print(f"spread between copies: ISE {result['ise_rel_spread']:.2e} relative, "
+          f"q(t1) {result['final_q_spread']:.1e} rad; settling times {result['settle_times']} "
+          f"(reference {result['settle_time_reference']})")
     config = {k: v for k, v in vars(args).items() if k != "out"}
     save(out, "copies", config, result)
     return 0

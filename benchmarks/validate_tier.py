@@ -3,8 +3,8 @@
     python -m benchmarks.validate_tier [--tier stiff] [--rtols 1e-6,1e-7] [--n 1024] [--seed 1]
                                        [--controllers sfftac,nsftsmc] [--pi] [--gains FILE.json]
 
-The same states of the default distribution (paper gains unless --gains, 10 s, disturbance and saturation on) run through
-`sfftac_jax.montecarlo.run_rollouts` with ACCURATE and with --tier. The tier passes if every rollout succeeds,
+The same states of the default distribution (paper gains unless --gains, 10 s, disturbance and saturation on) run
+through `sfftac_jax.montecarlo.run_rollouts` with ACCURATE and with --tier. The tier passes if every rollout succeeds,
 the settling time (0.01 rad, 0.01 s grid) is identical for at least --settle-fraction (99.5 %) of the states,
 every ISE is within --ise-rtol (1e-4) of ACCURATE's, and every final q is within --tol-final (1e-6 rad) of
 ACCURATE's, for every controller. --rtols checks the tier at several tolerances (rtol = atol) against one

@@ -95,15 +95,16 @@ ACCURATE = SolverConfig(solver=diffrax.Tsit5(), rtol=1e-9, atol=1e-8, dt=1e-4)
 FAST = SolverConfig(solver=RK4(), dt=2e-4, max_steps=100_000)
 # STIFF: Rodas5P (sfftac_jax/rosenbrock.py), L-stable, so the fast mode of rho does not cap its step, with PI
 # step-size control (pcoeff 0.4, icoeff 0.3: fewer rejected steps, each of which pays a Jacobian). rtol = atol =
-# 2e-7 is the loosest tolerance that reproduced ACCURATE's Monte-Carlo statistics both on 1024 fresh states of
-# the default distribution, for both controllers (seed 1: every settling time identical, ISE within 5.2e-5,
-# q(t1) within 3.0e-7 rad), and on the default run's 4096 states (seed 0, SFFTAC: every settling time identical,
-# ISE within 8.9e-5, q(t1) within 3.1e-8 rad). 3e-7 passed on the 1024 and missed on the 4096 (two settling
-# times 0.01 s off, ISE 1.3e-4); at 5e-7 one settling time of the 1024 moved, at 1e-6 three.
-# python -m benchmarks.validate_tier; benchmarks/RESULTS.md section 0. Without margin against round-off: about 1 state
-# in 1000 has an ISE error of 5e-5 to 1e-4 that moves with its lane in the batch (python -m benchmarks.copies).
+# 1e-7 reproduced ACCURATE's Monte-Carlo statistics on every set it was checked on: 1024 fresh states of the
+# default distribution for both controllers (seed 1: every settling time identical, ISE within 1.6e-5 and 6.9e-6),
+# 1024 more for SFFTAC (seed 2: identical, ISE within 1.5e-5) and the default run's 4096 (seed 0: identical, ISE
+# within 4.7e-5). 2e-7 (the tier on 2026-12-23, 21 % faster) passed seeds 1 and 0 but moved one settling time of
+# seed 2's 1024 by 0.01 s, a state whose error at a grid point lies 4e-8 rad from the band's edge; 3e-7 moved two of
+# the 4096, 5e-7 one of seed 1's, 1e-6 three. How close a settling time lies to a flip, and the rare ISE outlier,
+# depend on round-off, even on a state's lane in the batch (python -m benchmarks.copies), so the tier keeps the
+# tolerance with the longest clean record. python -m benchmarks.validate_tier; benchmarks/RESULTS.md section 0.
 # Not held to 1e-6 rad on the whole grid, as ACCURATE is: mid-trajectory it is looser (tests/test_rosenbrock.py).
-STIFF = SolverConfig(solver=Rodas5P(), rtol=2e-7, atol=2e-7, dt=1e-4, pcoeff=0.4, icoeff=0.3)
+STIFF = SolverConfig(solver=Rodas5P(), rtol=1e-7, atol=1e-7, dt=1e-4, pcoeff=0.4, icoeff=0.3)
 
 
 class Trajectory(eqx.Module):

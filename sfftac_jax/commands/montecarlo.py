@@ -92,9 +92,10 @@ def add_parser(sub) -> None:
     p.add_argument("--solver", choices=("auto", *sorted(SOLVERS)), default="auto",
                    help="auto (default): stiff where it was validated to give accurate's statistics and runs faster "
                         "(SFFTAC on the two-link arm with the paper gains, nominal plant, saturation and disturbance "
-                        "on, t1 <= 10 s, --tol >= 0.01), accurate elsewhere (any --gains file included); accurate: adaptive Tsit5 rtol 1e-9, the reference "
-                        "(docs/montecarlo.md); stiff: Rodas5P rtol 2e-7, validated with saturation and disturbance "
-                        "on (benchmarks/results/validate_tier_rtols.json, validate_tier_default_4096_2e-7.json); "
+                        "on, t1 <= 10 s, --tol >= 0.01), accurate elsewhere (any --gains file included); accurate: "
+                        "adaptive Tsit5 rtol 1e-9, the reference (docs/montecarlo.md); stiff: Rodas5P rtol 1e-7, "
+                        "validated with saturation and disturbance on (benchmarks/results/: "
+                        "validate_tier_kinematic.json, _seed2.json, _default_4096_3e-7.json); "
                         "fast: RK4 dt=2e-4")
     p.add_argument("--chunk", type=positive_int, default=DEFAULT_CHUNK,
                    help=f"rollouts per compiled call (default {DEFAULT_CHUNK}), made a multiple of the devices")

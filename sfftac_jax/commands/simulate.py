@@ -52,7 +52,7 @@ def add_parser(sub) -> None:
     p.add_argument("--t1", type=positive_float, default=10.0, help="horizon [s], a multiple of 0.01 (default 10)")
     p.add_argument("--no-disturbance", action="store_true", help="switch the paper's d(t) off")
     p.add_argument("--solver", choices=sorted(SOLVERS), default="accurate",
-                   help="accurate: adaptive Tsit5 (default); stiff: Rodas5P rtol 2e-7, several times faster, "
+                   help="accurate: adaptive Tsit5 (default); stiff: Rodas5P rtol 1e-7, several times faster, "
                         "looser mid-trajectory (README, Solver); fast: RK4 dt=2e-4, quick looks only")
     add_digital_arguments(p)
     p.add_argument("--out", required=True, metavar="DIR", help="output folder (created if missing)")
