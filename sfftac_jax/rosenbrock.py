@@ -230,19 +230,7 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
         f_t, J = jac[:, 0], jac[:, 1:]
         solve, structured = self._linear_solver(J, 1.0 / (h * tab.gamma))
 
-        ks = []
-        for i in range(len(tab.c)):
-            if i == 0:
-                fi = f0
-            else:
-                yi = y0_flat + sum(tab.a[i, j] * ks[j] for j in range(i) if tab.a[i, j] != 0)
-                fi = f(t0 + tab.c[i] * h, yi)
-            rhs = fi
-            if tab.d[i] != 0:
-                rhs = rhs + (h * tab.d[i]) * f_t
-            if i > 0:
-                rhs = rhs + sum((tab.C[i, j] / h) * ks[j] for j in range(i) if tab.C[i, j] != 0)
-            ks.append(solve(rhs))
+        ks = self._stages(f, t0, h, y0_flat, f0, f_t, solve)
         y1 = y0_flat + sum(tab.m[j] * ks[j] for j in range(len(ks)) if tab.m[j] != 0)
         y_err = sum(tab.e[j] * ks[j] for j in range(len(ks)) if tab.e[j] != 0)
         K = jnp.stack([sum(tab.H[r, j] * ks[j] for j in range(len(ks)) if tab.H[r, j] != 0) for r in range(len(tab.H))])
@@ -250,6 +238,32 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
         result = diffrax.RESULTS.where(finite, diffrax.RESULTS.successful, diffrax.RESULTS.singular)
         dense_info = dict(y0=y0, y1=unravel(y1), k=jax.vmap(unravel)(K))
         return unravel(y1), unravel(y_err), dense_info, None, result
+
+    def _stages(self, f, t0, h, y0_flat, f0, f_t, solve):
+        """The s stage increments k_i, stages 2..s in one loop.
+
+        Why a loop: unrolled, every stage inlined its own copy of the vector field (7 for Rodas5P, besides the
+        Jacobian's), and XLA compiled each; looped it compiles one. STIFF's compile fell from 8.8-9.2 to
+        5.6-6.7 s at the same throughput or 3 % more (benchmarks/RESULTS.md, section 0). The products with a's
+        and C's rows cost s multiply-adds per state where the unrolled sums skipped the zeros: nothing next to
+        a vector field. It changes the last bits of every step, so STIFF was validated again with it.
+        """
+        tab = self.tableau
+        s, n = len(tab.c), y0_flat.shape[0]
+        dtype = y0_flat.dtype
+        a, C = jnp.asarray(tab.a, dtype), jnp.asarray(tab.C, dtype)
+        c, d = jnp.asarray(tab.c, dtype), jnp.asarray(tab.d, dtype)
+
+        def weighted(w, ks):
+            return jnp.sum(w[:, None] * ks, axis=0)  # a (s,) x (s, n) product XLA fuses
+
+        def stage(i, ks):
+            fi = f(t0 + c[i] * h, y0_flat + weighted(a[i], ks))
+            return ks.at[i].set(solve(fi + (h * d[i]) * f_t + weighted(C[i], ks) / h))
+
+        ks = jnp.zeros((s, n), dtype).at[0].set(solve(f0 + (h * tab.d[0]) * f_t))
+        ks = jax.lax.fori_loop(1, s, stage, ks)
+        return [ks[i] for i in range(s)]
 
     def _linear_solver(self, J, a):
         """(b -> (a I - J)^-1 b, whether J has the declared kinematic rows), one inverse for every stage."""
