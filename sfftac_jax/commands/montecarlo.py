@@ -95,7 +95,8 @@ def add_parser(sub) -> None:
                         "on, t1 <= 10 s, --tol >= 0.01), accurate elsewhere (any --gains file included); accurate: "
                         "adaptive Tsit5 rtol 1e-9, the reference (docs/montecarlo.md); stiff: Rodas5P rtol 1e-7, "
                         "validated with saturation and disturbance on (benchmarks/results/: "
-                        "validate_tier_kinematic.json, _seed2.json, _default_4096_3e-7.json); "
+                        "validate_tier_stage_loop_1e-7.json, _seed2_stage_loop.json, "
+                        "_default_4096_stage_loop_1e-7.json); "
                         "fast: RK4 dt=2e-4")
     p.add_argument("--chunk", type=positive_int, default=DEFAULT_CHUNK,
                    help=f"rollouts per compiled call (default {DEFAULT_CHUNK}), made a multiple of the devices")
