@@ -11,6 +11,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from . import trig
+
 
 class PaperDisturbance(eqx.Module):
     """d1 = 0.5 sin(200 pi t) + 2 sin t, d2 = 0.5 sin(200 pi t) + cos 2t [N m], times `scale`.
@@ -21,8 +23,8 @@ class PaperDisturbance(eqx.Module):
     scale: float = 1.0
 
     def __call__(self, t: Float[Array, ""]) -> Float[Array, " 2"]:
-        hf = 0.5 * jnp.sin(200.0 * jnp.pi * t)
-        return self.scale * jnp.array([hf + 2.0 * jnp.sin(t), hf + jnp.cos(2.0 * t)])
+        hf = 0.5 * trig.sin(200.0 * jnp.pi * t)
+        return self.scale * jnp.array([hf + 2.0 * trig.sin(t), hf + trig.cos(2.0 * t)])
 
     def casadi(self, ca, t, slow: bool, fast: bool):
         """d(t) as a (2,) casadi expression of the symbol t: 2 sin t, cos 2t if slow, plus the 100 Hz
@@ -44,7 +46,7 @@ class JointDisturbance(eqx.Module):
     scale: float = 1.0
 
     def __call__(self, t: Float[Array, ""]) -> Float[Array, " n"]:
-        return self.scale * (self.hf * jnp.sin(200.0 * jnp.pi * t) + self.lf * jnp.sin(self.omega * t + self.phase))
+        return self.scale * (self.hf * trig.sin(200.0 * jnp.pi * t) + self.lf * trig.sin(self.omega * t + self.phase))
 
     def casadi(self, ca, t, slow: bool, fast: bool):
         """d(t) as an (n,) casadi expression of the symbol t: the lf terms if slow, the hf terms if fast

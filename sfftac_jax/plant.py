@@ -16,6 +16,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from . import trig
+
 PLANT_FIELDS = ("l1", "l2", "m1", "m2", "J1", "J2", "g")
 """The fields of TwoLinkArm, each a leaf with a leading batch axis in a batch of plants."""
 
@@ -310,7 +312,7 @@ class TwoLinkArm(AbstractManipulator):
     g: float = 9.8
 
     def mass_matrix(self, q):
-        c2 = jnp.cos(q[1])
+        c2 = trig.cos(q[1])
         m12 = self.m2 * self.l2**2 + self.m2 * self.l1 * self.l2 * c2
         m11 = (
             (self.m1 + self.m2) * self.l1**2
@@ -322,17 +324,17 @@ class TwoLinkArm(AbstractManipulator):
         return jnp.array([[m11, m12], [m12, m22]])
 
     def coriolis(self, q, qd):
-        h = self.m2 * self.l1 * self.l2 * jnp.sin(q[1])
+        h = self.m2 * self.l1 * self.l2 * trig.sin(q[1])
         return jnp.array([[-h * qd[1], -h * (qd[0] + qd[1])], [h * qd[0], 0.0 * h]])
 
     def gravity(self, q):
-        g2 = self.m2 * self.l2 * self.g * jnp.cos(q[0] + q[1])
-        g1 = (self.m1 + self.m2) * self.l1 * self.g * jnp.cos(q[0]) + g2
+        g2 = self.m2 * self.l2 * self.g * trig.cos(q[0] + q[1])
+        g1 = (self.m1 + self.m2) * self.l1 * self.g * trig.cos(q[0]) + g2
         return jnp.array([g1, g2])
 
     def bias(self, q, qd):
         # C qd written out: a 2x2 matrix-vector product is a separate (slow) dot kernel per call in XLA on a CPU.
-        h = self.m2 * self.l1 * self.l2 * jnp.sin(q[1])
+        h = self.m2 * self.l1 * self.l2 * trig.sin(q[1])
         cqd = jnp.array([-h * qd[1] * qd[0] - h * (qd[0] + qd[1]) * qd[1], h * qd[0] * qd[0]])
         return cqd + self.gravity(q)
 
@@ -343,13 +345,13 @@ class TwoLinkArm(AbstractManipulator):
         # plant, not always on sampled plants, whose parameters XLA combines in another order). Not used in the
         # continuous loop's vector field, where XLA shares these terms with the controller's and the stacked form
         # measured faster (STIFF 29.6 against 25.2 rollouts/s).
-        c2 = jnp.cos(q[1])
+        c2 = trig.cos(q[1])
         m12 = self.m2 * self.l2**2 + self.m2 * self.l1 * self.l2 * c2
         m11 = (self.m1 + self.m2) * self.l1**2 + self.m2 * self.l2**2 + 2 * self.m2 * self.l1 * self.l2 * c2 + self.J1
         m22 = self.m2 * self.l2**2 + self.J2
-        h = self.m2 * self.l1 * self.l2 * jnp.sin(q[1])
-        g2 = self.m2 * self.l2 * self.g * jnp.cos(q[0] + q[1])
-        g1 = (self.m1 + self.m2) * self.l1 * self.g * jnp.cos(q[0]) + g2
+        h = self.m2 * self.l1 * self.l2 * trig.sin(q[1])
+        g2 = self.m2 * self.l2 * self.g * trig.cos(q[0] + q[1])
+        g1 = (self.m1 + self.m2) * self.l1 * self.g * trig.cos(q[0]) + g2
         b0 = tau[0] - (-h * qd[1] * qd[0] - h * (qd[0] + qd[1]) * qd[1] + g1)
         b1 = tau[1] - (h * qd[0] * qd[0] + g2)
         det = m11 * m22 - m12 * m12
@@ -368,7 +370,7 @@ class TwoLinkArm(AbstractManipulator):
 
     def potential_energy(self, q: Float[Array, " n"]) -> Float[Array, ""]:
         """P(q) with G = dP/dq, for the energy-conservation check."""
-        return (self.m1 + self.m2) * self.l1 * self.g * jnp.sin(q[0]) + self.m2 * self.l2 * self.g * jnp.sin(
+        return (self.m1 + self.m2) * self.l1 * self.g * trig.sin(q[0]) + self.m2 * self.l2 * self.g * trig.sin(
             q[0] + q[1]
         )
 

@@ -27,6 +27,8 @@ import operator
 import casadi as ca
 import jax.numpy as jnp
 
+from .. import trig
+
 _BINARY = {
     ca.OP_ADD: operator.add,
     ca.OP_SUB: operator.sub,
@@ -44,8 +46,8 @@ _UNARY = {
     ca.OP_SQ: lambda x: x * x,
     ca.OP_TWICE: lambda x: 2.0 * x,
     ca.OP_INV: lambda x: 1.0 / x,
-    ca.OP_SIN: jnp.sin,
-    ca.OP_COS: jnp.cos,
+    ca.OP_SIN: trig.sin,
+    ca.OP_COS: trig.cos,
     ca.OP_TAN: jnp.tan,
     ca.OP_SQRT: jnp.sqrt,
     ca.OP_EXP: jnp.exp,
