@@ -95,14 +95,17 @@ ACCURATE = SolverConfig(solver=diffrax.Tsit5(), rtol=1e-9, atol=1e-8, dt=1e-4)
 FAST = SolverConfig(solver=RK4(), dt=2e-4, max_steps=100_000)
 # STIFF: Rodas5P (sfftac_jax/rosenbrock.py), L-stable, so the fast mode of rho does not cap its step, with PI
 # step-size control (pcoeff 0.4, icoeff 0.3: fewer rejected steps, each of which pays a Jacobian). rtol = atol =
-# 1e-7 reproduced ACCURATE's Monte-Carlo statistics on every set it was checked on, with Rodas5P's stages in a loop
-# as now: 1024 fresh states of the default distribution for both controllers (seed 1: every settling time
-# identical, ISE within 8.7e-5 and 6.0e-6), 1024 more for SFFTAC (seed 2: identical, ISE within 1.5e-5) and the
-# default run's 4096 (seed 0: identical, ISE within 4.7e-5). 2e-7 (the tier for some hours of 2026-12-23, 21 %
-# faster) passed seeds 1 and 0 but moved one settling time of seed 2's 1024 by 0.01 s, a state whose error at a
-# grid point lies just inside the band; 3e-7 moved two of the 4096, 5e-7 one of seed 1's, 1e-6 three. How close a
-# settling time lies to a flip, and the rare ISE outlier, depend on round-off, even on a state's lane in the batch
-# (python -m benchmarks.copies). python -m benchmarks.validate_tier; benchmarks/RESULTS.md section 0.
+# 1e-7 reproduced ACCURATE's Monte-Carlo statistics on every set it was checked on. With Rodas5P's stages in a
+# loop: 1024 fresh states of the default distribution for both controllers (seed 1: every settling time identical,
+# ISE within 8.7e-5 and 6.0e-6), 1024 more for SFFTAC (seed 2: identical, ISE within 1.5e-5) and the default run's
+# 4096 (seed 0: identical, ISE within 4.7e-5). With sin and cos as polynomials as well (trig.py, 1.3-1.5x the
+# throughput), for SFFTAC: seed 1 identical, ISE within 1.6e-5; seed 2 identical, 1.5e-5; the 4096 identical, 2.2e-5
+# (benchmarks/results/validate_tier_default_4096_trig.json).
+# 2e-7 (the tier for some hours of 2026-12-23) passed seeds 1 and 0 but moved one settling time of seed 2's 1024
+# by 0.01 s, a state whose error at a grid point lies just inside the band; 3e-7 moved two of the 4096, 5e-7 one
+# of seed 1's, 1e-6 three. How close a settling time lies to a flip, and the rare ISE outlier, depend on
+# round-off, even on a state's lane in the batch (python -m benchmarks.copies). python -m benchmarks.validate_tier;
+# benchmarks/RESULTS.md section 0.
 # Not held to 1e-6 rad on the whole grid, as ACCURATE is: mid-trajectory it is looser (tests/test_rosenbrock.py).
 STIFF = SolverConfig(solver=Rodas5P(), rtol=1e-7, atol=1e-7, dt=1e-4, pcoeff=0.4, icoeff=0.3)
 
