@@ -96,7 +96,7 @@ def add_parser(sub) -> None:
                         "adaptive Tsit5 rtol 1e-9, the reference (docs/montecarlo.md); stiff: Rodas5P rtol 1e-7, "
                         "validated with saturation and disturbance on (benchmarks/results/: "
                         "validate_tier_stage_loop_1e-7.json, _seed2_stage_loop.json, "
-                        "_default_4096_stage_loop_1e-7.json); "
+                        "_default_4096_stage_loop_1e-7.json, _default_4096_trig.json); "
                         "fast: RK4 dt=2e-4")
     p.add_argument("--chunk", type=positive_int, default=DEFAULT_CHUNK,
                    help=f"rollouts per compiled call (default {DEFAULT_CHUNK}), made a multiple of the devices")
