@@ -235,18 +235,23 @@ def test_copies_bad_row_exits_2_and_writes_nothing(tmp_path, capsys):
 
 
 def test_gradient_cost(tmp_path):
-    # Reverse mode and forward mode differentiate the same fixed steps: their gradients agree to round-off.
-    # 0.3 s: over the first ~0.1 s the torque is saturated and the gradient is 0.
-    rc, data = run(gradient_cost, tmp_path, "--horizons", 0.3, "--batch", 1, "--modes", "forward,reverse,forward_mode",
-                   "--solver", "fast", "--repeats", 1)
+    # One run of every mode but the tuner's (their compiles are most of a short run): reverse mode and forward mode
+    # differentiate the same steps, so their gradients agree to round-off; CVODES forward sensitivities of the same
+    # mean ISE agree with forward mode. 0.3 s: over the first ~0.1 s the torque is saturated and the gradient is 0.
+    rc, data = run(gradient_cost, tmp_path, "--horizons", 0.3, "--batch", 2,
+                   "--modes", "forward,reverse,forward_mode,cvodes", "--varpi2", 0.03, "--repeats", 1)
     assert rc == 0
-    fwd, rev, _ = data["results"]
-    assert (fwd["mode"], rev["mode"]) == ("forward", "reverse")
+    rows = {r["mode"]: r for r in data["results"]}
+    assert [r["mode"] for r in data["results"]] == ["forward", "reverse", "forward_mode", "cvodes"]
+    fwd, rev = rows["forward"], rows["reverse"]
     assert fwd["ratio_to_forward"] == 1.0 and rev["ratio_to_forward"] == pytest.approx(rev["best_s"] / fwd["best_s"])
     assert rev["value"] == pytest.approx(fwd["value"], rel=1e-12)
     assert len(rev["grad"]) == len(gradient_cost.TUNED_KEYS) and rev["finite_fraction"] == 1.0
     assert rev["memory_bytes"]["peak"] > 0
     assert np.max(np.abs(rev["grad"])) > 0 and rev["grad_rel_diff_to_forward_mode"] < 1e-6
+    assert rows["cvodes"]["value"] == pytest.approx(rows["forward_mode"]["value"], rel=1e-6)
+    assert rows["cvodes"]["grad_rel_diff_to_forward_mode"] < 3e-3  # measured 1.1e-3 (CVODES at rtol 1e-8)
+    assert rows["cvodes"]["x_cvodes"] == 1.0 and rows["forward_mode"]["x_cvodes"] > 0
 
 
 def test_gradient_cost_tuner_modes(tmp_path):
@@ -331,18 +336,6 @@ def test_tuner_reads_histories(tmp_path):
     assert adam["rollouts_to_reach_common_best"] == 30 and cmaes["rollouts_to_reach_common_best"] == 80
     assert random_search["rollouts_to_reach_common_best"] == 240
     assert (work / "tuner.png").is_file()
-
-
-def test_gradient_cost_cvodes_mode(tmp_path):
-    # CVODES forward sensitivities of the same mean ISE agree with the project's forward mode.
-    # 0.3 s: over the first ~0.1 s the torque is saturated and the gradient is 0.
-    rc, data = run(gradient_cost, tmp_path, "--horizons", 0.3, "--batch", 2, "--modes", "forward,forward_mode,cvodes",
-                   "--varpi2", 0.03, "--repeats", 1)
-    assert rc == 0
-    rows = {r["mode"]: r for r in data["results"]}
-    assert rows["cvodes"]["value"] == pytest.approx(rows["forward_mode"]["value"], rel=1e-6)
-    assert rows["cvodes"]["grad_rel_diff_to_forward_mode"] < 3e-3  # measured 1.1e-3 (CVODES at rtol 1e-8)
-    assert rows["cvodes"]["x_cvodes"] == 1.0 and rows["forward_mode"]["x_cvodes"] > 0
 
 
 TWO_JOINT_URDF = """<?xml version="1.0"?>
