@@ -36,7 +36,7 @@ from sfftac_jax.closed_loop import paper_closed_loop  # noqa: E402
 from sfftac_jax.initial_states import sample_initial_states  # noqa: E402
 from sfftac_jax.simulate import ACCURATE, RK4, SolverConfig, simulate  # noqa: E402
 
-from .common import PI, add_common_args, check_out, save, solver_from_args, table, timed  # noqa: E402
+from .common import PI, add_common_args, check_out, save, script_parser, solver_from_args, table, timed  # noqa: E402
 
 ADAPTIVE = {"tsit5": diffrax.Tsit5, "tsit5-pi": diffrax.Tsit5, "dopri5": diffrax.Dopri5, "dopri8": diffrax.Dopri8,
             "bosh3": diffrax.Bosh3, "bosh3-pi": diffrax.Bosh3, "kvaerno5": diffrax.Kvaerno5}
@@ -76,9 +76,7 @@ def spec_list(text: str) -> list[str]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m benchmarks.accuracy", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter,
-                                epilog=__doc__.split("\n\n", 2)[2])
+    p = script_parser("accuracy", __doc__)
     p.add_argument("--configs", type=spec_list, default=DEFAULT_CONFIGS.split(","), metavar="S:V,S:V,...",
                    help=f"solver configs (default {DEFAULT_CONFIGS})")
     p.add_argument("--reference", default="dopri8:1e-12", help="the much finer solve (default dopri8:1e-12)")

@@ -150,6 +150,15 @@ def choice_list(choices: Sequence[str], what: str) -> Callable[[str], list[str]]
     return parse
 
 
+def script_parser(name: str, doc: str) -> argparse.ArgumentParser:
+    """The parser of `python -m benchmarks.NAME` from its module docstring: the first paragraph is the description,
+    the second the usage (argparse writes its own), the rest the epilog, with its line breaks kept."""
+    parts = doc.split("\n\n", 2)
+    return argparse.ArgumentParser(prog=f"python -m benchmarks.{name}", description=parts[0],
+                                   formatter_class=argparse.RawDescriptionHelpFormatter,
+                                   epilog=parts[2] if len(parts) > 2 else None)
+
+
 def add_common_args(parser: argparse.ArgumentParser, name: str) -> None:
     parser.add_argument(
         "--out", type=Path, default=RESULTS_DIR / f"{name}.json", metavar="FILE.json",

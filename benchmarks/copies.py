@@ -29,16 +29,13 @@ from sfftac_jax.closed_loop import paper_closed_loop  # noqa: E402
 from sfftac_jax.initial_states import sample_initial_states  # noqa: E402
 from sfftac_jax.montecarlo import run_rollouts  # noqa: E402
 
-from .common import SOLVERS, add_common_args, check_out, save, solver_from_args  # noqa: E402
+from .common import SOLVERS, add_common_args, check_out, save, script_parser, solver_from_args  # noqa: E402
 
 REFERENCE_RTOL = 1e-11
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="python -m benchmarks.copies", description=__doc__.split("\n\n")[0],
-        formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 2)[2],
-    )
+    p = script_parser("copies", __doc__)
     p.add_argument("--n", type=positive_int, default=1024, help="states drawn (default 1024, as validate_tier)")
     p.add_argument("--row", type=int, default=430, help="which of them to copy (default 430)")
     p.add_argument("--copies", type=positive_int, default=128, help="copies in the batch (default 128)")

@@ -44,17 +44,14 @@ from sfftac_jax.montecarlo import run_rollouts  # noqa: E402
 from sfftac_jax.reference import PaperReference  # noqa: E402
 from sfftac_jax.simulate import SAVE_DT, save_grid  # noqa: E402
 
-from .common import add_common_args, check_out, choice_list, save, table, timed  # noqa: E402
+from .common import add_common_args, check_out, choice_list, save, script_parser, table, timed  # noqa: E402
 from .model_numpy import loop_parameters  # noqa: E402
 
 METHODS = ("project", "numba", "casadi", "casadi_jit")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="python -m benchmarks.digital", description=__doc__.split("\n\n")[0],
-        formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 2)[2],
-    )
+    p = script_parser("digital", __doc__)
     p.add_argument("--n", type=positive_int, default=1024, help="initial states (default 1024)")
     p.add_argument("--t1", type=positive_float, default=10.0, help="horizon [s] (default 10)")
     p.add_argument("--rate", type=positive_int, default=1000, help="sample rate [Hz] (default 1000)")

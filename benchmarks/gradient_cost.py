@@ -53,7 +53,7 @@ from sfftac_jax.initial_states import sample_initial_states  # noqa: E402
 from sfftac_jax.metrics import ise  # noqa: E402
 from sfftac_jax.simulate import SolverConfig, as_traced, simulate  # noqa: E402
 
-from .common import SOLVERS, add_common_args, check_out, choice_list, float_list, save, table, timed  # noqa: E402
+from .common import SOLVERS, add_common_args, check_out, choice_list, float_list, save, script_parser, table, timed  # noqa: E402
 from .model_numpy import loop_parameters  # noqa: E402
 
 TUNED_KEYS = ("k1", "k2", "k3", "lambda1", "lambda2", "lambda3", "gamma1", "gamma2", "c1", "c2", "c3", "c4")
@@ -65,9 +65,7 @@ mode_list = choice_list(MODES, "mode")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m benchmarks.gradient_cost", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter,
-                                epilog=__doc__.split("\n\n", 2)[2])
+    p = script_parser("gradient_cost", __doc__)
     p.add_argument("--horizons", type=float_list, default=[1.0, 2.0, 5.0, 10.0], metavar="T,T,...",
                    help="horizons t1 [s], multiples of 0.01 (default 1,2,5,10)")
     p.add_argument("--batch", type=positive_int, default=8, help="initial states per cost (default 8)")

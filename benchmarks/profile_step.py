@@ -39,7 +39,7 @@ from sfftac_jax.closed_loop import paper_closed_loop  # noqa: E402
 from sfftac_jax.initial_states import sample_initial_states  # noqa: E402
 from sfftac_jax.simulate import ACCURATE, STIFF, as_traced, save_grid, simulate  # noqa: E402
 
-from .common import add_common_args, check_out, int_list, save, table  # noqa: E402
+from .common import add_common_args, check_out, int_list, save, script_parser, table  # noqa: E402
 
 HARD_STATE = (2.95, -1.16, -0.84, 0.85, 0.0, 0.0, 0.0)
 """An initial state of ~30k ACCURATE steps over 10 s (draw 0 of the default distribution, seed 0)."""
@@ -77,9 +77,7 @@ def _solve(vf, y0, ts, loop, grid: bool, solver=None, tol: float = 1e-9):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m benchmarks.profile_step", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter,
-                                epilog=__doc__.split("\n\n", 2)[2])
+    p = script_parser("profile_step", __doc__)
     p.add_argument("--evals", type=positive_int, default=20000, help="vector-field calls per timing (20000)")
     p.add_argument("--widths", type=int_list, default=[1, 32, 256, 1024], help="vmap widths (default 1,32,256,1024)")
     p.add_argument("--steps-t1", type=positive_float, default=1.0, help="horizon of the timed solves [s] (1)")

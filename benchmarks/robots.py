@@ -13,7 +13,6 @@ backend (suffix ", adam.jax"), the baseline of robots/casadi_jax.py.
 Writes the table and benchmarks/results/robots.json.
 """
 
-import argparse
 import time
 
 import equinox as eqx  # noqa: E402
@@ -25,7 +24,7 @@ from sfftac_jax.montecarlo import run_rollouts  # noqa: E402
 from sfftac_jax.robots import get_robot  # noqa: E402
 from sfftac_jax.simulate import ACCURATE, simulate  # noqa: E402
 
-from .common import add_common_args, check_out, int_list, save, table  # noqa: I001  (sets the cores first)
+from .common import add_common_args, check_out, int_list, save, script_parser, table  # noqa: I001  (sets the cores first)
 
 CHAIN = 50
 """Vector-field evaluations chained in one compiled call (so dispatch does not count)."""
@@ -103,9 +102,7 @@ def rollout_rows(name: str, n_rollouts: int) -> list[dict]:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m benchmarks.robots", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter,
-                                epilog=__doc__.split("\n\n", 2)[2])
+    p = script_parser("robots", __doc__)
     p.add_argument("--robots", default="two-link,puma560",
                    help="comma-separated robot names or URDF paths, as --robot takes them (default two-link,puma560)")
     p.add_argument("--batch", type=int_list, default=[8, 32, 128, 512], help="vmapped batch sizes")

@@ -63,6 +63,7 @@ from .common import (  # noqa: E402
     float_list,
     rollouts,
     save,
+    script_parser,
     solver_from_args,
     table,
     timed,
@@ -74,10 +75,7 @@ ENGINES = ("queue", "map")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="python -m benchmarks.side_by_side", description=__doc__.split("\n\n")[0],
-        formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 2)[2],
-    )
+    p = script_parser("side_by_side", __doc__)
     p.add_argument("--n", type=positive_int, default=1024, help="initial states (default 1024)")
     p.add_argument("--t1", type=positive_float, default=10.0, help="horizon [s] (default 10)")
     p.add_argument("--project-solvers", default="accurate,stiff",

@@ -29,7 +29,7 @@ from sfftac_jax.cli import positive_float, positive_int  # noqa: E402
 from sfftac_jax.closed_loop import paper_closed_loop  # noqa: E402
 from sfftac_jax.initial_states import sample_initial_states  # noqa: E402
 
-from .common import add_common_args, check_out, int_list, rollouts, save, solver_from_args, table  # noqa: E402
+from .common import add_common_args, check_out, int_list, rollouts, save, script_parser, solver_from_args, table  # noqa: E402
 
 
 def device_counts(text: str) -> list[int]:
@@ -46,7 +46,7 @@ def device_counts(text: str) -> list[int]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m benchmarks.throughput", description=__doc__.split("\n\n")[0])
+    p = script_parser("throughput", __doc__)
     p.add_argument("--batch-sizes", type=int_list, default=[1, 8, 64, 512, 1024, 8192], metavar="B,B,...",
                    help="numbers of rollouts per call (default 1,8,64,512,1024,8192)")
     p.add_argument("--t1", type=positive_float, default=10.0, help="horizon [s] (default 10)")

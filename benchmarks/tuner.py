@@ -25,7 +25,7 @@ import numpy as np
 
 from sfftac_jax.io import OutputError, prepare_out_dir, save_figure
 
-from .common import RESULTS_DIR, save, table
+from .common import RESULTS_DIR, save, script_parser, table
 
 METHODS = ("adam", "cmaes", "random")
 COLUMNS = {
@@ -42,9 +42,7 @@ OPTIONAL = ("train", "best_held_out")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m benchmarks.tuner", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter,
-                                epilog=__doc__.split("\n\n", 2)[2])
+    p = script_parser("tuner", __doc__)
     p.add_argument("--work", type=Path, required=True, metavar="DIR", help="folder of the tuner runs (DIR/METHOD)")
     p.add_argument("--methods", default=",".join(METHODS), help="comma-separated subset of adam,cmaes,random")
     p.add_argument("--tuner-args", default="", help="flags passed to every tuning.optimize_gains run")

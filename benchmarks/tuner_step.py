@@ -18,15 +18,13 @@ import subprocess
 import sys
 import time
 
-from .common import add_common_args, check_out, choice_list, positive_int, save, table
+from .common import add_common_args, check_out, choice_list, positive_int, save, script_parser, table
 
 VARIANTS = ("current", "lapack", "inline-rk4")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m benchmarks.tuner_step", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter,
-                                epilog=__doc__.split("\n\n", 2)[2])
+    p = script_parser("tuner_step", __doc__)
     p.add_argument("--robot", default="puma560", help="a registered robot or a URDF path (default puma560)")
     p.add_argument("--loop", choices=("digital", "continuous"), default="digital", help="default digital")
     p.add_argument("--rows", type=positive_int, default=6, help="(state, plant) rows in the batch (default 6)")

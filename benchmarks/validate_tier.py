@@ -27,14 +27,11 @@ from sfftac_jax.gains import GainsError, load_gains  # noqa: E402
 from sfftac_jax.initial_states import sample_initial_states  # noqa: E402
 from sfftac_jax.montecarlo import run_rollouts  # noqa: E402
 
-from .common import SOLVERS, add_common_args, check_out, float_list, save, solver_from_args, table  # noqa: E402
+from .common import SOLVERS, add_common_args, check_out, float_list, save, script_parser, solver_from_args, table  # noqa: E402
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="python -m benchmarks.validate_tier", description=__doc__.split("\n\n")[0],
-        formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 2)[2],
-    )
+    p = script_parser("validate_tier", __doc__)
     p.add_argument("--tier", choices=sorted(k for k in SOLVERS if k != "accurate"), default="stiff",
                    help="the tier checked against ACCURATE (default stiff)")
     p.add_argument("--rtols", type=float_list, default=None,

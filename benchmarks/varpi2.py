@@ -10,7 +10,6 @@ settling time, steady-state error and rollouts never settled. Writes the table a
 benchmarks/results/varpi2.json.
 """
 
-import argparse
 import time
 
 from sfftac_jax.devices import use_all_cpu_cores
@@ -26,13 +25,11 @@ from sfftac_jax.uncertainty import PlantSpread, batch_of, sample_plants  # noqa:
 from tuning import heldout  # noqa: E402
 from tuning.objective import CostWeights  # noqa: E402
 
-from .common import RESULTS_DIR, save, table  # noqa: E402
+from .common import RESULTS_DIR, save, script_parser, table  # noqa: E402
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m benchmarks.varpi2", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter,
-                                epilog=__doc__.split("\n\n", 2)[2])
+    p = script_parser("varpi2", __doc__)
     p.add_argument("--gains", default="paper,tuning/tuned_gains.json", help="comma-separated: 'paper' or gains files")
     p.add_argument("--varpi2", default="0.001,0.03,0.1,0.3", help="comma-separated varpi2 values")
     p.add_argument("--n", type=int, default=32, help="held-out states (the first n of seed 1000)")
