@@ -12,7 +12,7 @@ function, sharded over the devices). Compile time (trace + lower + XLA compile, 
 reported apart from the run time. --engine picks run_rollouts' engine: queue (the default: lanes
 rollouts in flight per device, refilled as they end) or map (lax.map of diffrax's own solve, lanes
 vmapped at a time). --lanes sets how many rollouts each device vmaps together (default: run_rollouts'
-choice on a CPU: a quarter of each device's block, at most 32, for the queue; 1 for map).
+choice on a CPU: a quarter of each device's block, at most 64, for the queue; 1 for map).
 """
 
 import argparse
