@@ -85,9 +85,10 @@ def test_gradient_with_the_noise_fixed_matches_central_differences():
     fd = [(float(cost(theta.at[i].add(h))) - float(cost(theta.at[i].add(-h)))) / (2 * h) for i in range(3)]
     assert np.all(np.abs(grad) > 1e-6)  # every entry is exercised
     np.testing.assert_allclose(grad, fd, rtol=1e-4, atol=1e-8)
-    direct = np.asarray(jax.jacfwd(lambda th: cost(th, False))(theta))
-    np.testing.assert_allclose(grad, direct, rtol=1e-9, atol=1e-13)
-    assert float(cost(theta, False)) == float(cost(theta))
+    # The direct program's own value (has_aux: no compile of its primal alone) against the value of the first.
+    direct, value = jax.jacfwd(lambda th: (cost(th, False),) * 2, has_aux=True)(theta)
+    np.testing.assert_allclose(grad, np.asarray(direct), rtol=1e-9, atol=1e-13)
+    assert float(value) == float(cost(theta))
 
 
 def test_montecarlo_rows_equal_lone_rollouts():
