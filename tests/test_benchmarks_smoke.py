@@ -235,9 +235,10 @@ def test_copies_bad_row_exits_2_and_writes_nothing(tmp_path, capsys):
 
 
 def test_gradient_cost(tmp_path):
-    # One run of every mode but the tuner's (their compiles are most of a short run): reverse mode and forward mode
-    # differentiate the same steps, so their gradients agree to round-off; CVODES forward sensitivities of the same
-    # mean ISE agree with forward mode. 0.3 s: over the first ~0.1 s the torque is saturated and the gradient is 0.
+    # Every mode but the tuner's (the next test) in one run, so that they share its compiles. Reverse mode and
+    # forward mode differentiate the same steps, so their gradients agree to round-off; CVODES forward sensitivities
+    # of the same mean ISE agree with forward mode. 0.3 s: over the first ~0.1 s the torque is saturated and the
+    # gradient is 0.
     rc, data = run(gradient_cost, tmp_path, "--horizons", 0.3, "--batch", 2,
                    "--modes", "forward,reverse,forward_mode,cvodes", "--varpi2", 0.03, "--repeats", 1)
     assert rc == 0
