@@ -69,6 +69,14 @@ DIGITAL_LANES = 16
 another; measured in docs/digital.md."""
 
 
+DIGITAL_CPU_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+"""XLA options for the digital loop's Monte-Carlo program on CPUs: XLA's older (non-fusion) emitters ran it
+1.3-1.6x faster at the same compile time, the same numbers to ~1e-11 (a fixed grid: no step control amplifies
+round-off). Only there: for STIFF's Monte-Carlo they change every rollout's round-off, which the tier's validation
+would have to see again, and they made the tuner's forward-mode gradient 1.38x slower (benchmarks/RESULTS.md,
+section 0, "A lead"). A jaxlib without the option compiles without it (`_compile_with`)."""
+
+
 def digital_lanes(per_device: int) -> int:
     """Lanes for a device's share of digital rollouts: all of them in one vmap, at most DIGITAL_LANES."""
     return min(DIGITAL_LANES, per_device)
@@ -220,7 +228,19 @@ def _compile(loop: ClosedLoop, mesh: Mesh, chunk: int, rows, t1: float, solver, 
     fn = shard_over_states(per_device, mesh)
     sharding = NamedSharding(mesh, PartitionSpec(AXIS))
     spec = jax.tree.map(lambda a: jax.ShapeDtypeStruct((chunk, *a.shape[1:]), jnp.float64, sharding=sharding), rows)
-    return fn.lower(loop, spec).compile()
+    on_cpu = all(d.platform == "cpu" for d in mesh.devices.flat)
+    return _compile_with(fn.lower(loop, spec), DIGITAL_CPU_COMPILER_OPTIONS if digital is not None and on_cpu else None)
+
+
+def _compile_with(lowered, options: dict | None):
+    """lowered.compile() with XLA `options`, or without them where this jaxlib does not know one of them."""
+    if options:
+        try:
+            return lowered.compile(compiler_options=options)
+        except Exception as e:  # jax.errors.JaxRuntimeError, XlaRuntimeError in older jaxlibs
+            if "No such compile option" not in str(e):
+                raise
+    return lowered.compile()
 
 
 _COMPILED: dict = {}
