@@ -331,3 +331,26 @@ def test_auto_picks_the_stiff_tier_only_where_it_was_validated(flags, controller
 
     args = build_parser().parse_args(["montecarlo", *flags, "--out", "unused"])
     assert solver_for(args, get_robot(args.robot), controller, PlantSpread(args.plant_spread, args.payload)) == tier
+
+
+def test_compile_options_fall_back_only_where_the_jaxlib_lacks_them():
+    """montecarlo._compile_with: an option this jaxlib does not know means a plain compile; any other error raises."""
+    from sfftac_jax.montecarlo import _compile_with
+
+    class Lowered:
+        def __init__(self, error):
+            self.error, self.calls = error, []
+
+        def compile(self, compiler_options=None):
+            self.calls.append(compiler_options)
+            if compiler_options and self.error:
+                raise RuntimeError(self.error)
+            return "compiled"
+
+    unknown = Lowered("INVALID_ARGUMENT: No such compile option: 'xla_cpu_use_fusion_emitters'")
+    assert _compile_with(unknown, {"xla_cpu_use_fusion_emitters": False}) == "compiled"
+    assert unknown.calls == [{"xla_cpu_use_fusion_emitters": False}, None]
+    known = Lowered(None)
+    assert _compile_with(known, {"xla_cpu_use_fusion_emitters": False}) == "compiled" and len(known.calls) == 1
+    with pytest.raises(RuntimeError, match="out of memory"):
+        _compile_with(Lowered("RESOURCE_EXHAUSTED: out of memory"), {"xla_cpu_use_fusion_emitters": False})
