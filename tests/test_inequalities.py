@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import numpy_reference as ref
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from sfftac_jax import paper_closed_loop, simulate
@@ -160,11 +160,14 @@ plain_jacobian = jax.jit(jax.jacfwd(lambda a: a[1] ** 2 * a[0] / jnp.sqrt(a[0] *
 
 @settings(max_examples=100, deadline=None)
 @given(x=st.floats(-10, 10), xbar=st.floats(-50, 50), w=st.floats(1e-3, 1.0))
+@example(x=0.0, xbar=6.141277454367355e-154, w=0.125)  # a derivative of 3e-306 that one order flushes to 0
 def test_quadratic_fraction_derivative_matches_autodiff_of_its_formula(x, xbar, w):
     """quadratic_fraction's own JVP rule (jax.custom_jvp), in x, xbar and varpi, inside and outside the layer,
     against JAX's autodiff of the plain formula xbar^2 x / sqrt(x^2 xbar^2 + varpi^2); reverse mode (the
     rule's transpose) against forward mode."""
     args = jnp.asarray([x, xbar, w])
     jac, plain = np.asarray(qf_jacobian(args)), np.asarray(plain_jacobian(args))
-    np.testing.assert_allclose(jac, plain, rtol=1e-10, atol=1e-12 * np.abs(plain).max())
+    # atol's floor: XLA on a CPU flushes subnormal intermediates (below 2.2e-308) to zero, so a derivative of
+    # order 1e-306 may come out 0 in one order of operations and not in the other.
+    np.testing.assert_allclose(jac, plain, rtol=1e-10, atol=1e-12 * np.abs(plain).max() + 1e-300)
     np.testing.assert_allclose(np.asarray(qf_gradient(args)), jac, rtol=1e-12, atol=1e-300)
