@@ -97,11 +97,15 @@ def rollout_mesh(devices=None) -> Mesh:
     return Mesh(np.array(devices), (AXIS,))
 
 
+def _all_cpu(mesh: Mesh) -> bool:
+    return all(d.platform == "cpu" for d in mesh.devices.flat)
+
+
 def default_lanes(mesh: Mesh, per_device: int, engine: str = "queue") -> int:
     """Rollouts vmapped together on one device. On CPUs: for the queue, per_device / ROLLOUTS_PER_LANE
     up to QUEUE_LANES_CPU (at least 1); for "map", 1 (no lockstep). Elsewhere (GPUs, unmeasured): the
     whole block, which on a GPU runs in parallel."""
-    if all(d.platform == "cpu" for d in mesh.devices.flat):
+    if _all_cpu(mesh):
         return min(QUEUE_LANES_CPU, max(1, per_device // ROLLOUTS_PER_LANE)) if engine == "queue" else 1
     return per_device
 
@@ -228,8 +232,8 @@ def _compile(loop: ClosedLoop, mesh: Mesh, chunk: int, rows, t1: float, solver, 
     fn = shard_over_states(per_device, mesh)
     sharding = NamedSharding(mesh, PartitionSpec(AXIS))
     spec = jax.tree.map(lambda a: jax.ShapeDtypeStruct((chunk, *a.shape[1:]), jnp.float64, sharding=sharding), rows)
-    on_cpu = all(d.platform == "cpu" for d in mesh.devices.flat)
-    return _compile_with(fn.lower(loop, spec), DIGITAL_CPU_COMPILER_OPTIONS if digital is not None and on_cpu else None)
+    options = DIGITAL_CPU_COMPILER_OPTIONS if digital is not None and _all_cpu(mesh) else None
+    return _compile_with(fn.lower(loop, spec), options)
 
 
 def _compile_with(lowered, options: dict | None):
