@@ -69,12 +69,14 @@ DIGITAL_LANES = 16
 another; measured in docs/digital.md."""
 
 
-DIGITAL_CPU_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
-"""XLA options for the digital loop's Monte-Carlo program on CPUs: XLA's older (non-fusion) emitters ran it
-1.3-1.6x faster at the same compile time, the same numbers to ~1e-11 (a fixed grid: no step control amplifies
-round-off). Only there: for STIFF's Monte-Carlo they change every rollout's round-off, which the tier's validation
-would have to see again, and they made the tuner's forward-mode gradient 1.38x slower (benchmarks/RESULTS.md,
-section 0, "A lead"). A jaxlib without the option compiles without it (`_compile_with`)."""
+CPU_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+"""XLA options for run_rollouts' programs (the Monte-Carlo, continuous and digital) on CPUs. XLA's older
+(non-fusion) emitters compile STIFF's program in 6-7.6 s instead of 9 s and run it 1.05x faster, ACCURATE's
+1.2x, the digital loop's 1.3-1.6x (interleaved A/B runs, benchmarks/RESULTS.md section 0). The arithmetic is
+reordered, so a continuous rollout's last bits move and the step control amplifies them (ISE ~1e-5
+relative): STIFF was validated against ACCURATE again with them (docs/montecarlo.md). Not for the tuner's
+gradients (map_states): there they made the forward-mode gradient 1.38x slower. A jaxlib without the
+option compiles without it (`_compile_with`); set this to {} for XLA's defaults."""
 
 
 def digital_lanes(per_device: int) -> int:
@@ -232,7 +234,7 @@ def _compile(loop: ClosedLoop, mesh: Mesh, chunk: int, rows, t1: float, solver, 
     fn = shard_over_states(per_device, mesh)
     sharding = NamedSharding(mesh, PartitionSpec(AXIS))
     spec = jax.tree.map(lambda a: jax.ShapeDtypeStruct((chunk, *a.shape[1:]), jnp.float64, sharding=sharding), rows)
-    options = DIGITAL_CPU_COMPILER_OPTIONS if digital is not None and _all_cpu(mesh) else None
+    options = CPU_COMPILER_OPTIONS if _all_cpu(mesh) else None
     return _compile_with(fn.lower(loop, spec), options)
 
 
