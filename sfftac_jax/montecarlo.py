@@ -369,7 +369,7 @@ def run_rollouts(
         metrics=metrics,
         compile_s=compile_s,
         run_s=run_s,
-        devices=[str(d) for d in mesh.devices.flat],
+        devices=[f"{d.platform}:{d.id}" for d in mesh.devices.flat],  # str(d) differs between jax versions
         engine=engine,
         chunk=chunk,
         lanes=lanes,
