@@ -88,6 +88,8 @@ def main(argv=None) -> int:
     controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
     if not controllers or any(c not in ("sfftac", "nsftsmc") for c in controllers):
         parser.error(f"--controllers {args.controllers!r}: choose from sfftac, nsftsmc")
+    if not SOLVERS[args.tier].adaptive and args.rtols:
+        parser.error(f"--rtols: the {args.tier} tier has a fixed step, no tolerance")
     try:
         gains = None if args.gains is None else load_gains(args.gains)
     except GainsError as e:
@@ -95,13 +97,13 @@ def main(argv=None) -> int:
     out = check_out(args.out)
     x0s = np.asarray(sample_initial_states(jax.random.PRNGKey(args.seed), args.n))
     rows = []
-    rtols = args.rtols or [SOLVERS[args.tier].rtol]
+    rtols = args.rtols or [SOLVERS[args.tier].rtol]  # [None] for a fixed-step tier
     for name in controllers:
         loop = paper_closed_loop(name, gains)
         accurate = run_rollouts(loop, x0s, args.t1, solver=SOLVERS["accurate"], desc=f"{name} accurate")
         for rtol in rtols:
             tier = run_rollouts(loop, x0s, args.t1, solver=solver_from_args(args.tier, rtol=rtol, pi=args.pi),
-                                desc=f"{name} {args.tier} {rtol:g}")
+                                desc=f"{name} {args.tier}" + ("" if rtol is None else f" {rtol:g}"))
             row = {"controller": name, "tier": args.tier, "rtol": rtol, "pi": args.pi,
                    **compare(accurate.metrics, tier.metrics, args)}
             for key, mc in (("accurate", accurate), ("tier", tier)):
@@ -121,9 +123,11 @@ def main(argv=None) -> int:
     save(out, "validate_tier", config, rows, passes=passes, passing_rtols=passing,
          loosest_passing_rtol=max(passing) if passing else None)
     if not passes:
-        print(f"TIER {args.tier!r} DOES NOT REPRODUCE ACCURATE's statistics at any of {rtols}; see {out}")
+        at = "its fixed step" if rtols == [None] else f"any of {rtols}"
+        print(f"TIER {args.tier!r} DOES NOT REPRODUCE ACCURATE's statistics at {at}; see {out}")
         return 1
-    print(f"tier {args.tier!r} passes at rtol = atol = {', '.join(f'{r:g}' for r in passing)}")
+    at = "its fixed step" if passing == [None] else f"rtol = atol = {', '.join(f'{r:g}' for r in passing)}"
+    print(f"tier {args.tier!r} passes at {at}")
     return 0
 
 

@@ -234,6 +234,32 @@ def test_copies_bad_row_exits_2_and_writes_nothing(tmp_path, capsys):
     assert not out.exists()
 
 
+def test_validate_tier_passes_and_fails_by_its_criteria(tmp_path, capsys):
+    # FAST (RK4 2e-4) against ACCURATE over 0.05 s: no state settles (inf on both sides counts as identical), the
+    # ISEs agree to ~1e-4 and q(t1) to ~1e-9 rad. The second run (the same compiles) asks for more than RK4 gives.
+    common = ("--tier", "fast", "--n", 3, "--controllers", "sfftac", "--t1", 0.05)
+    rc, data = run(validate_tier, tmp_path, *common, "--ise-rtol", 1e-2)
+    (row,) = data["results"]
+    assert rc == 0 and data["passes"] and row["passes"] and row["all_success"]
+    assert row["settle_identical_fraction"] == 1.0 and 0 < row["ise_max_rel_difference"] < 1e-2
+    assert 0 < row["final_q_max_difference"] < 1e-6
+    rc, data = run(validate_tier, tmp_path, *common, "--ise-rtol", 1e-2, "--tol-final", 1e-15)
+    assert rc == 1 and not data["passes"] and data["passing_rtols"] == []
+    assert "DOES NOT REPRODUCE ACCURATE's statistics at its fixed step" in capsys.readouterr().out
+
+
+def test_validate_tier_bad_controller_exits_2_and_writes_nothing(tmp_path, capsys):
+    out = tmp_path / "out.json"
+    with pytest.raises(SystemExit) as e:
+        validate_tier.main(["--controllers", "sfftac,pid", "--out", str(out)])
+    assert e.value.code == 2 and "--controllers" in capsys.readouterr().err
+    assert not out.exists()
+    with pytest.raises(SystemExit) as e:  # a fixed-step tier has no tolerance to check
+        validate_tier.main(["--tier", "fast", "--rtols", "1e-7", "--out", str(out)])
+    assert e.value.code == 2 and "--rtols: the fast tier has a fixed step" in capsys.readouterr().err
+    assert not out.exists()
+
+
 def test_gradient_cost(tmp_path):
     # Every mode but the tuner's (the next test) in one run, so that they share its compiles. Reverse mode and
     # forward mode differentiate the same steps, so their gradients agree to round-off; CVODES forward sensitivities
