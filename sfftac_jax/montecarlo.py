@@ -336,7 +336,7 @@ def run_rollouts(
     t_start = time.perf_counter()
     # One compile serves every call with the same program: other gains, plants or states are arguments.
     key = (_signature(loop), _signature(rows), tuple(mesh.devices.flat), chunk, t1, solver, tol, lanes, engine, digital,
-           noise_seed)
+           noise_seed, tuple(sorted(CPU_COMPILER_OPTIONS.items())))
     compiled = _COMPILED.get(key)
     if compiled is None:
         compiled = _COMPILED[key] = _compile(loop, mesh, chunk, rows, t1, solver, tol, lanes, engine, digital,

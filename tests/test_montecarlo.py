@@ -354,3 +354,25 @@ def test_compile_options_fall_back_only_where_the_jaxlib_lacks_them():
     assert _compile_with(known, {"xla_cpu_use_fusion_emitters": False}) == "compiled" and len(known.calls) == 1
     with pytest.raises(RuntimeError, match="out of memory"):
         _compile_with(Lowered("RESOURCE_EXHAUSTED: out of memory"), {"xla_cpu_use_fusion_emitters": False})
+
+
+def test_run_rollouts_compiles_with_the_cpu_options_and_recompiles_without_them(monkeypatch):
+    """A continuous Monte-Carlo on CPUs compiles with montecarlo.CPU_COMPILER_OPTIONS; with the options set to {}
+    (XLA's defaults) the same call compiles again, plainly, and gives the same rollouts to round-off."""
+    from sfftac_jax import FAST
+    from sfftac_jax import montecarlo as mc
+
+    seen, compile_with = [], mc._compile_with
+
+    def recording(lowered, options):
+        seen.append(options)
+        return compile_with(lowered, options)
+
+    monkeypatch.setattr(mc, "_compile_with", recording)
+    monkeypatch.setattr(mc, "_COMPILED", {})  # no program another test of this worker compiled
+    loop, x0s = paper_closed_loop("sfftac"), X0S[:2]
+    a = run_rollouts(loop, x0s, 0.05, solver=FAST, progress=False)
+    monkeypatch.setattr(mc, "CPU_COMPILER_OPTIONS", {})
+    b = run_rollouts(loop, x0s, 0.05, solver=FAST, progress=False)
+    assert len(seen) == 2 and seen[0] == {"xla_cpu_use_fusion_emitters": False} and not seen[1]  # a plain compile
+    np.testing.assert_allclose(a.metrics["ise"], b.metrics["ise"], rtol=1e-9)  # RK4: a fixed grid, no step control
