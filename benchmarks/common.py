@@ -26,12 +26,11 @@ from sfftac_jax.cli import positive_int  # noqa: E402
 from sfftac_jax.closed_loop import ClosedLoop  # noqa: E402
 from sfftac_jax.io import prepare_out_dir, write_json  # noqa: E402
 from sfftac_jax.reference import PaperReference  # noqa: E402
-from sfftac_jax.simulate import ACCURATE, FAST, STIFF, SolverConfig  # noqa: E402
+from sfftac_jax.simulate import SOLVERS, SolverConfig  # noqa: E402
 
 RESULTS_DIR = Path(__file__).parent / "results"
 """Default folder of the JSON files (one per benchmark)."""
 
-SOLVERS = {"accurate": ACCURATE, "fast": FAST, "stiff": STIFF}
 
 
 def machine_info() -> dict:

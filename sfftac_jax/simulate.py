@@ -109,6 +109,9 @@ FAST = SolverConfig(solver=RK4(), dt=2e-4, max_steps=100_000)
 # Not held to 1e-6 rad on the whole grid, as ACCURATE is: mid-trajectory it is looser (tests/test_rosenbrock.py).
 STIFF = SolverConfig(solver=Rodas5P(), rtol=1e-7, atol=1e-7, dt=1e-4, pcoeff=0.4, icoeff=0.3)
 
+SOLVERS = {"accurate": ACCURATE, "fast": FAST, "stiff": STIFF}
+"""The tiers by the name that every command's --solver (and every benchmark's) takes."""
+
 
 class Trajectory(eqx.Module):
     """A rollout saved on the grid t = 0, save_dt, ..., t1 (N points).

@@ -25,9 +25,7 @@ from ..io import prepare_out_dir, save_figure, write_json, write_npz
 from ..metrics import TOL, summarize
 from ..parameters import to_dict
 from ..plots import plot_rollout
-from ..simulate import ACCURATE, FAST, SAVE_DT, STIFF, Trajectory, save_grid, simulate
-
-SOLVERS = {"accurate": ACCURATE, "fast": FAST, "stiff": STIFF}
+from ..simulate import SAVE_DT, SOLVERS, Trajectory, save_grid, simulate
 
 
 def add_parser(sub) -> None:
