@@ -32,7 +32,6 @@ RESULTS_DIR = Path(__file__).parent / "results"
 """Default folder of the JSON files (one per benchmark)."""
 
 
-
 def machine_info() -> dict:
     """The machine, the core count, JAX's devices, the library versions and the date (for every JSON)."""
     cpu = platform.processor() or platform.machine()
@@ -83,6 +82,13 @@ def timed(fn: Callable[[], object], repeats: int, budget_s: float = float("inf")
 PI = {"pcoeff": 0.4, "icoeff": 0.3}
 """PI step-size control (diffrax's suggestion for mildly stiff problems): measured to cut the rejected
 Tsit5 steps of a rollout from ~20% to ~4% at the same tolerances (benchmarks/RESULTS.md)."""
+
+
+def refuse_fixed_step_tolerance(parser: argparse.ArgumentParser, tier: str, flag: str, given) -> None:
+    """A tolerance for a fixed-step tier (fast) would be ignored by solver_from_args: refuse it (exit 2)
+    before any work."""
+    if given and not SOLVERS[tier].adaptive:
+        parser.error(f"{flag}: the {tier} tier has a fixed step, no tolerance")
 
 
 def solver_from_args(name: str, rtol: float | None = None, dt: float | None = None, pi: bool = False) -> SolverConfig:

@@ -29,7 +29,15 @@ from sfftac_jax.closed_loop import paper_closed_loop  # noqa: E402
 from sfftac_jax.initial_states import sample_initial_states  # noqa: E402
 from sfftac_jax.montecarlo import run_rollouts  # noqa: E402
 
-from .common import SOLVERS, add_common_args, check_out, save, script_parser, solver_from_args  # noqa: E402
+from .common import (  # noqa: E402
+    SOLVERS,
+    add_common_args,
+    check_out,
+    refuse_fixed_step_tolerance,
+    save,
+    script_parser,
+    solver_from_args,
+)
 
 REFERENCE_RTOL = 1e-11
 
@@ -53,6 +61,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if not 0 <= args.row < args.n:
         parser.error(f"--row must lie in 0..{args.n - 1}, got {args.row}")
+    refuse_fixed_step_tolerance(parser, args.tier, "--rtol", args.rtol is not None)
     out = check_out(args.out)
     x0 = np.asarray(sample_initial_states(jax.random.PRNGKey(args.seed), args.n))[args.row]
     loop = paper_closed_loop("sfftac")

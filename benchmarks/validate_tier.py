@@ -27,7 +27,17 @@ from sfftac_jax.gains import GainsError, load_gains  # noqa: E402
 from sfftac_jax.initial_states import sample_initial_states  # noqa: E402
 from sfftac_jax.montecarlo import run_rollouts  # noqa: E402
 
-from .common import SOLVERS, add_common_args, check_out, float_list, save, script_parser, solver_from_args, table  # noqa: E402
+from .common import (  # noqa: E402
+    SOLVERS,
+    add_common_args,
+    check_out,
+    float_list,
+    refuse_fixed_step_tolerance,
+    save,
+    script_parser,
+    solver_from_args,
+    table,
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -88,8 +98,7 @@ def main(argv=None) -> int:
     controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
     if not controllers or any(c not in ("sfftac", "nsftsmc") for c in controllers):
         parser.error(f"--controllers {args.controllers!r}: choose from sfftac, nsftsmc")
-    if not SOLVERS[args.tier].adaptive and args.rtols:
-        parser.error(f"--rtols: the {args.tier} tier has a fixed step, no tolerance")
+    refuse_fixed_step_tolerance(parser, args.tier, "--rtols", args.rtols)
     try:
         gains = None if args.gains is None else load_gains(args.gains)
     except GainsError as e:

@@ -225,12 +225,16 @@ def test_copies(tmp_path):
     assert r["ise_rel_spread"] >= 0 and r["final_q_spread"] < 1e-9
 
 
-def test_copies_bad_row_exits_2_and_writes_nothing(tmp_path, capsys):
+def test_copies_bad_row_or_tolerance_exits_2_and_writes_nothing(tmp_path, capsys):
     out = tmp_path / "out.json"
     with pytest.raises(SystemExit) as e:
         copies.main(["--n", "4", "--row", "4", "--out", str(out)])
     assert e.value.code == 2
     assert "--row must lie in 0..3" in capsys.readouterr().err
+    assert not out.exists()
+    with pytest.raises(SystemExit) as e:  # RK4's fixed step would ignore the tolerance
+        copies.main(["--tier", "fast", "--rtol", "1e-7", "--out", str(out)])
+    assert e.value.code == 2 and "--rtol: the fast tier has a fixed step" in capsys.readouterr().err
     assert not out.exists()
 
 
