@@ -84,11 +84,11 @@ PI = {"pcoeff": 0.4, "icoeff": 0.3}
 Tsit5 steps of a rollout from ~20% to ~4% at the same tolerances (benchmarks/RESULTS.md)."""
 
 
-def refuse_fixed_step_tolerance(parser: argparse.ArgumentParser, tier: str, flag: str, given) -> None:
-    """A tolerance for a fixed-step tier (fast) would be ignored by solver_from_args: refuse it (exit 2)
-    before any work."""
+def refuse_for_fixed_step(parser: argparse.ArgumentParser, tier: str, flag: str, given) -> None:
+    """A tolerance or a step-size controller (--pi) for a fixed-step tier (fast) would be ignored by
+    solver_from_args: refuse it (exit 2) before any work."""
     if given and not SOLVERS[tier].adaptive:
-        parser.error(f"{flag}: the {tier} tier has a fixed step, no tolerance")
+        parser.error(f"{flag}: the {tier} tier has a fixed step (no tolerance, no step-size control)")
 
 
 def solver_from_args(name: str, rtol: float | None = None, dt: float | None = None, pi: bool = False) -> SolverConfig:

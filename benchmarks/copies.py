@@ -1,6 +1,6 @@
 """One initial state in every lane: how far round-off alone moves a rollout's metrics.
 
-    python -m benchmarks.copies [--seed 1] [--row 430] [--copies 128] [--tier stiff] [--rtol R] [--lanes 64]
+    python -m benchmarks.copies [--seed 1] [--row 781] [--copies 128] [--tier stiff] [--rtol R] [--lanes 64]
 
 Row --row of the default distribution's states (seed --seed, --n of them) runs --copies times through the work
 queue at once (paper gains, SFFTAC, 10 s). Every copy solves the same problem with the same solver, so any
@@ -33,7 +33,7 @@ from .common import (  # noqa: E402
     SOLVERS,
     add_common_args,
     check_out,
-    refuse_fixed_step_tolerance,
+    refuse_for_fixed_step,
     save,
     script_parser,
     solver_from_args,
@@ -45,7 +45,8 @@ REFERENCE_RTOL = 1e-11
 def build_parser() -> argparse.ArgumentParser:
     p = script_parser("copies", __doc__)
     p.add_argument("--n", type=positive_int, default=1024, help="states drawn (default 1024, as validate_tier)")
-    p.add_argument("--row", type=int, default=430, help="which of them to copy (default 430)")
+    p.add_argument("--row", type=int, default=781,
+                   help="which of them to copy (default 781, the worst ISE of validate_tier --seed 1)")
     p.add_argument("--copies", type=positive_int, default=128, help="copies in the batch (default 128)")
     p.add_argument("--tier", choices=sorted(SOLVERS), default="stiff", help="solver tier (default stiff)")
     p.add_argument("--rtol", type=positive_float, default=None, help="rtol = atol of the tier (default its own)")
@@ -61,7 +62,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if not 0 <= args.row < args.n:
         parser.error(f"--row must lie in 0..{args.n - 1}, got {args.row}")
-    refuse_fixed_step_tolerance(parser, args.tier, "--rtol", args.rtol is not None)
+    refuse_for_fixed_step(parser, args.tier, "--rtol", args.rtol is not None)
     out = check_out(args.out)
     x0 = np.asarray(sample_initial_states(jax.random.PRNGKey(args.seed), args.n))[args.row]
     loop = paper_closed_loop("sfftac")

@@ -29,7 +29,17 @@ from sfftac_jax.cli import positive_float, positive_int  # noqa: E402
 from sfftac_jax.closed_loop import paper_closed_loop  # noqa: E402
 from sfftac_jax.initial_states import sample_initial_states  # noqa: E402
 
-from .common import add_common_args, check_out, int_list, rollouts, save, script_parser, solver_from_args, table  # noqa: E402
+from .common import (  # noqa: E402
+    add_common_args,
+    check_out,
+    int_list,
+    refuse_for_fixed_step,
+    rollouts,
+    save,
+    script_parser,
+    solver_from_args,
+    table,
+)
 
 
 def device_counts(text: str) -> list[int]:
@@ -68,7 +78,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    refuse_for_fixed_step(parser, args.solver, "--pi", args.pi)
     devices = args.devices or device_counts("1,all")
     out = check_out(args.out)
     solver = solver_from_args(args.solver, pi=args.pi)

@@ -32,7 +32,7 @@ from .common import (  # noqa: E402
     add_common_args,
     check_out,
     float_list,
-    refuse_fixed_step_tolerance,
+    refuse_for_fixed_step,
     save,
     script_parser,
     solver_from_args,
@@ -98,7 +98,8 @@ def main(argv=None) -> int:
     controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
     if not controllers or any(c not in ("sfftac", "nsftsmc") for c in controllers):
         parser.error(f"--controllers {args.controllers!r}: choose from sfftac, nsftsmc")
-    refuse_fixed_step_tolerance(parser, args.tier, "--rtols", args.rtols)
+    refuse_for_fixed_step(parser, args.tier, "--rtols", args.rtols)
+    refuse_for_fixed_step(parser, args.tier, "--pi", args.pi)
     try:
         gains = None if args.gains is None else load_gains(args.gains)
     except GainsError as e:

@@ -191,9 +191,10 @@ def _replicated(tree, mesh: Mesh):
     return jax.tree.map(put, tree)
 
 
-def shard_over_states(per_device, mesh: Mesh):
+def shard_over_states(per_device, mesh: Mesh, compiler_options: dict | None = None):
     """jit(shard_map) of per_device(args, block): args replicated, the leading axis of the block and of
-    every output split over the mesh's single axis (the engine of both run_rollouts and map_states)."""
+    every output split over the mesh's single axis (the engine of both run_rollouts and map_states), compiled
+    with XLA `compiler_options` if given."""
     (axis,) = mesh.axis_names
     return jax.jit(
         jax.shard_map(
@@ -204,7 +205,8 @@ def shard_over_states(per_device, mesh: Mesh):
             # diffrax's while loops start from replicated constants and carry per-device values, which
             # the varying-axis check rejects; the blocks never communicate, so the check has nothing to guard.
             check_vma=False,
-        )
+        ),
+        compiler_options=compiler_options or None,
     )
 
 
@@ -390,18 +392,20 @@ def run_rollouts(
 
 
 @functools.cache
-def _compiled_map(kind: type, fn: Callable, n_dev: int, lanes: int | None):
-    """map_states' program for `fn` on the first n_dev devices (one per distinct fn, device count and lanes).
-    `kind` is in the key because equal NamedTuples of different classes compare equal."""
+def _compiled_map(kind: type, fn: Callable, n_dev: int, lanes: int | None, options: tuple = ()):
+    """map_states' program for `fn` on the first n_dev devices (one per distinct fn, device count, lanes and
+    XLA options, a sorted tuple of (name, value), applied on CPUs only). `kind` is in the key because equal
+    NamedTuples of different classes compare equal."""
     mesh = rollout_mesh(jax.devices()[:n_dev])
 
     def per_device(args, rows):
         return jax.lax.map(lambda row: fn(args, row), rows, batch_size=lanes)
 
-    return shard_over_states(per_device, mesh)
+    return shard_over_states(per_device, mesh, dict(options) if options and _all_cpu(mesh) else None)
 
 
-def map_states(fn: Callable[..., dict] | Hashable, args, rows, lanes: int | None = None) -> dict[str, np.ndarray]:
+def map_states(fn: Callable[..., dict] | Hashable, args, rows, lanes: int | None = None,
+               compiler_options: dict | None = None) -> dict[str, np.ndarray]:
     """{key: (B, ...)} = fn(args, row) for every row of `rows`, sharded over every device, as host NumPy arrays.
 
     rows: an array (B, d) or a pytree of arrays that share the leading axis B (e.g. (x0s, plants)).
@@ -409,13 +413,21 @@ def map_states(fn: Callable[..., dict] | Hashable, args, rows, lanes: int | None
     one compile; args is a pytree of arrays, replicated on every device. The batch is padded to
     a multiple of the device count by repeating its last row. lanes: rows vmapped together on
     a device (None: one at a time, the right choice for rollouts of very different lengths).
+    compiler_options: XLA options on CPUs (e.g. CPU_COMPILER_OPTIONS; a jaxlib that does not know one
+    compiles without them, as run_rollouts).
     """
     rows = jax.tree.map(lambda a: np.asarray(a, dtype=np.float64), rows)
     n = jax.tree.leaves(rows)[0].shape[0]
     n_dev = min(len(jax.devices()), n)
     padded = n_dev * math.ceil(n / n_dev)
     block = jax.tree.map(lambda a: np.concatenate([a, np.repeat(a[-1:], padded - n, axis=0)]), rows)
-    out = _compiled_map(type(fn), fn, n_dev, lanes)(args, block)
+    options = tuple(sorted((compiler_options or {}).items()))
+    try:
+        out = _compiled_map(type(fn), fn, n_dev, lanes, options)(args, block)
+    except Exception as e:  # jax.errors.JaxRuntimeError, XlaRuntimeError in older jaxlibs
+        if not options or "No such compile option" not in str(e):
+            raise
+        out = _compiled_map(type(fn), fn, n_dev, lanes, ())(args, block)
     return {k: np.asarray(v)[:n] for k, v in out.items()}
 
 

@@ -262,6 +262,11 @@ def test_validate_tier_bad_controller_exits_2_and_writes_nothing(tmp_path, capsy
         validate_tier.main(["--tier", "fast", "--rtols", "1e-7", "--out", str(out)])
     assert e.value.code == 2 and "--rtols: the fast tier has a fixed step" in capsys.readouterr().err
     assert not out.exists()
+    for module, tier in ((validate_tier, "--tier"), (throughput, "--solver")):  # nor a step-size controller
+        with pytest.raises(SystemExit) as e:
+            module.main([tier, "fast", "--pi", "--out", str(out)])
+        assert e.value.code == 2 and "--pi: the fast tier has a fixed step" in capsys.readouterr().err
+        assert not out.exists()
 
 
 def test_gradient_cost(tmp_path):

@@ -376,3 +376,49 @@ def test_run_rollouts_compiles_with_the_cpu_options_and_recompiles_without_them(
     b = run_rollouts(loop, x0s, 0.05, solver=FAST, progress=False)
     assert len(seen) == 2 and seen[0] == {"xla_cpu_use_fusion_emitters": False} and not seen[1]  # a plain compile
     np.testing.assert_allclose(a.metrics["ise"], b.metrics["ise"], rtol=1e-9)  # RK4: a fixed grid, no step control
+
+
+def test_map_states_compiles_with_the_options_it_is_given(monkeypatch):
+    """map_states passes compiler_options to XLA (one program per option set), and a jaxlib that does not know
+    an option gets the plain program: the same numbers either way."""
+    from typing import NamedTuple
+
+    from sfftac_jax import montecarlo as mc
+
+    class Double(NamedTuple):
+        def __call__(self, args, row):
+            return {"y": args * row}
+
+    seen, shard = [], mc.shard_over_states
+
+    def recording(per_device, mesh, compiler_options=None):
+        seen.append(compiler_options)
+        return shard(per_device, mesh, compiler_options)
+
+    monkeypatch.setattr(mc, "shard_over_states", recording)
+    rows, two = np.arange(6.0).reshape(3, 2), np.asarray(2.0)
+    plain = mc.map_states(Double(), two, rows)
+    older = mc.map_states(Double(), two, rows, compiler_options=mc.CPU_COMPILER_OPTIONS)
+    unknown = mc.map_states(Double(), two, rows, compiler_options={"xla_no_such_option_here": 1})
+    assert seen == [None, {"xla_cpu_use_fusion_emitters": False}, {"xla_no_such_option_here": 1}]
+    for out in (plain, older, unknown):
+        np.testing.assert_array_equal(out["y"], 2.0 * rows)
+
+
+def test_the_tuner_gradient_takes_the_older_emitters_on_the_digital_loop_of_arms_without_a_closed_form():
+    from sfftac_jax import montecarlo as mc
+    from sfftac_jax.digital import DigitalLoop
+    from tuning.objective import CostWeights, gradient_compiler_options
+
+    continuous = CostWeights()
+    digital = continuous._replace(digital=DigitalLoop(rate=1000))
+    two_link = paper_closed_loop("sfftac")
+
+    class Library(type(two_link.plant)):  # the same arm, declared as library code (as a URDF arm is)
+        closed_form = False
+
+    library = dataclasses.replace(two_link, plant=Library(**{f.name: getattr(two_link.plant, f.name)
+                                                             for f in dataclasses.fields(two_link.plant)}))
+    assert gradient_compiler_options(library, digital) == mc.CPU_COMPILER_OPTIONS
+    for loop, weights in ((two_link, digital), (two_link, continuous), (library, continuous)):
+        assert gradient_compiler_options(loop, weights) == {}

@@ -48,7 +48,7 @@ from jaxtyping import Array, Float
 from sfftac_jax.closed_loop import ClosedLoop
 from sfftac_jax.digital import DigitalLoop, row_key, simulate_digital
 from sfftac_jax.metrics import TOL, ise, tracking_error
-from sfftac_jax.montecarlo import digital_lanes, map_states, split_loop
+from sfftac_jax.montecarlo import CPU_COMPILER_OPTIONS, digital_lanes, map_states, split_loop
 from sfftac_jax.plant import AbstractManipulator
 from sfftac_jax.simulate import SolverConfig, save_grid, simulate
 
@@ -140,16 +140,29 @@ def digital_rows(n_rows: int, weights: CostWeights, b: int | None = None) -> np.
     return mask
 
 
-def _map_parts(make, args, rows: tuple, weights: CostWeights, b: int | None = None) -> dict:
-    """map_states of make(weights of the part) over each part of `rows` (row_parts), reassembled in row order."""
+def gradient_compiler_options(loop: ClosedLoop, weights: CostWeights) -> dict:
+    """XLA options for the forward-mode gradient program of `loop` on the loop of `weights` (one part of a
+    batch), on CPUs. The digital loop of an arm without closed-form dynamics (the PUMA 560: ~3000 scalar
+    operations per vector-field call, each carrying 13 tangents) gets XLA's older emitters
+    (montecarlo.CPU_COMPILER_OPTIONS): one PUMA tuner step's value and gradient (6 rows, 2 s, 1 kHz with noise)
+    took 3.95 s with them against 35.1 s without, at the same compile time (benchmarks/RESULTS.md section 7).
+    XLA's defaults elsewhere: the PUMA's continuous loop 22.3 s against 24.7 s with them, the two-link arm's
+    digital gradient 1.38x slower with them."""
+    return dict(CPU_COMPILER_OPTIONS) if weights.digital is not None and not loop.plant.closed_form else {}
+
+
+def _map_parts(make, args, rows: tuple, weights: CostWeights, b: int | None = None, options=lambda w: None) -> dict:
+    """map_states of make(weights of the part) over each part of `rows` (row_parts), reassembled in row order;
+    options(weights of the part): map_states' compiler_options."""
     n_rows = len(rows[0])
     parts = row_parts(n_rows, weights, b)
     if len(parts) == 1:
-        return map_states(make(parts[0][0]), args, rows, part_lanes(parts[0][0], n_rows))
+        w = parts[0][0]
+        return map_states(make(w), args, rows, part_lanes(w, n_rows), options(w))
     out = {}
     for w, idx in parts:
         part = map_states(make(w), args, jax.tree.map(lambda a, idx=idx: np.asarray(a)[idx], rows),
-                          part_lanes(w, idx.size))
+                          part_lanes(w, idx.size), options(w))
         for key, value in part.items():
             value = np.asarray(value)
             if key not in out:
@@ -330,7 +343,7 @@ def batch_gradient(theta, reparam: Reparam, batch: tuple, t1: float, weights: Co
     save_grid(t1)
     dynamic, static = split_loop(loop)
     out = _map_parts(lambda w: StateGradient(t1, w, static=static), (jnp.asarray(theta), reparam, dynamic),
-                     tuple(batch), weights)
+                     tuple(batch), weights, options=lambda w: gradient_compiler_options(loop, w))
     cap = None
     if weights.capped:  # a continuous part has no tv: zeros, masked out
         n_rows, n_p = len(batch[0]), np.size(theta)
