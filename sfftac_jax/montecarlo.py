@@ -74,9 +74,11 @@ CPU_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 (non-fusion) emitters compile STIFF's program in 6-7.6 s instead of 9 s and run it 1.05x faster, ACCURATE's
 1.2x, the digital loop's 1.3-1.6x (interleaved A/B runs, benchmarks/RESULTS.md section 0). The arithmetic is
 reordered, so a continuous rollout's last bits move and the step control amplifies them (ISE ~1e-5
-relative): STIFF was validated against ACCURATE again with them (docs/montecarlo.md). Not for the tuner's
-gradients (map_states): there they made the forward-mode gradient 1.38x slower. A jaxlib without the
-option compiles without it (`_compile_with`); set this to {} for XLA's defaults."""
+relative): STIFF was validated against ACCURATE again with them (docs/montecarlo.md). The tuner's gradients
+(map_states) take them only on the digital loop of an arm without closed-form dynamics, where they are 7-9x
+faster (`tuning.objective.gradient_compiler_options`); on the two-link arm they made the forward-mode
+gradient 1.38x slower. A jaxlib without the option compiles without it (`_compile_with`); set this to {}
+for XLA's defaults."""
 
 
 def digital_lanes(per_device: int) -> int:

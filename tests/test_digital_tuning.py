@@ -218,3 +218,28 @@ def test_the_heldout_cost_adds_the_hinge_on_the_sets_mean_torque_variation():
     assert heldout.heldout_cost(metrics, capped, t1) == pytest.approx(plain + 4.0)
     assert tv_cap_penalty(20.0, capped)[0] == pytest.approx(4.0)
     assert heldout.heldout_cost(metrics, w._replace(tv_cap=25.0, w_tv_cap=4.0), t1) == pytest.approx(plain)
+
+
+def test_heldout_sets_of_other_noise_seeds_share_one_program():
+    """The noise seed of a held-out set is data: sets of other seeds (the test set's) reuse the compiled program,
+    and each row still gets the noise of fold_in(PRNGKey(seed), row), as a lone rollout with that key."""
+    from sfftac_jax import montecarlo as mc
+    from sfftac_jax.closed_loop import paper_closed_loop
+    from sfftac_jax.digital import digital_rollout_metrics, row_key
+    from sfftac_jax.metrics import TOL
+    from sfftac_jax.plant import paper_true_arm
+    from sfftac_jax.uncertainty import batch_of
+    from tuning import heldout
+
+    loop, t1 = paper_closed_loop("sfftac"), 0.05
+    x0s = np.array([[0.21, 2.01, 0.0, 0.0], [0.19, 1.98, 0.01, 0.0]])  # near q_d(0): the torque is not saturated
+    batch = (x0s, batch_of(paper_true_arm(), 2))
+    noisy = DigitalLoop(rate=1000, noise_q=1e-3, noise_qd=0.1)
+    programs = mc._compiled_map.cache_info().currsize
+    one, two, again = (heldout.evaluate(loop, batch, t1, noisy, noise_seed=s) for s in (11, 12, 11))
+    assert mc._compiled_map.cache_info().currsize <= programs + 1  # one program (none if another test made it)
+    np.testing.assert_array_equal(one["ise"], again["ise"])
+    assert np.all(one["ise"] != two["ise"])
+    for row, x0 in enumerate(x0s):
+        lone = digital_rollout_metrics(loop, x0, t1, noisy, row_key(11, row), TOL)
+        assert float(lone["ise"]) == pytest.approx(one["ise"][row], rel=1e-9)

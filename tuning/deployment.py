@@ -11,6 +11,7 @@ started from the box's centre and from its heavy corner, on the loop the run tra
 forward mode (a handful of box coordinates), so the search costs a few rollouts per step.
 """
 
+import functools
 import math
 from typing import NamedTuple
 
@@ -24,7 +25,7 @@ from sfftac_jax.montecarlo import split_loop
 from sfftac_jax.uncertainty import PlantSpread, batch_of, box_size, scaled_plant
 
 from . import heldout
-from .objective import CostWeights, rollout_cost
+from .objective import CostWeights, gradient_compiler_options, rollout_cost
 
 CONDITIONS = {
     "1khz_noise_1e-3": DigitalLoop(rate=1000, noise_q=1e-3, noise_qd=0.1),
@@ -103,9 +104,27 @@ class BoxCost(NamedTuple):
         return J, grad, ok
 
 
-@eqx.filter_jit
 def _box_cost(fn: BoxCost, loop, nominal, x0, p, noise_id):
-    return fn(loop, nominal, x0, p, noise_id)
+    """fn(loop, nominal, x0, p, noise_id), compiled once per fn and loop structure, with the tuner's gradient
+    options on CPUs (`objective.gradient_compiler_options`: the PUMA's digital loop takes XLA's older emitters)."""
+    dynamic, static = eqx.partition((loop, nominal), eqx.is_array)
+    options = gradient_compiler_options(loop, fn.weights) if jax.default_backend() == "cpu" else {}
+    options = tuple(sorted(options.items()))
+    try:
+        return _box_program(fn, static, options)(dynamic, x0, p, noise_id)
+    except Exception as e:  # jax.errors.JaxRuntimeError: a jaxlib that does not know an option
+        if not options or "No such compile option" not in str(e):
+            raise
+        return _box_program(fn, static, ())(dynamic, x0, p, noise_id)
+
+
+@functools.cache
+def _box_program(fn: BoxCost, static, options: tuple):
+    def run(dynamic, x0, p, noise_id):
+        loop, nominal = eqx.combine(dynamic, static)
+        return fn(loop, nominal, x0, p, noise_id)
+
+    return jax.jit(run, compiler_options=dict(options) or None)
 
 
 def worst_plants(

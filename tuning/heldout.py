@@ -30,21 +30,22 @@ HELDOUT_T1 = 10.0
 
 
 class HeldOutRollout(NamedTuple):
-    """`rollout_metrics` of one (state, plant, noise id) row of the loop given as data (args), on the
-    continuous loop (ACCURATE) or on `digital` with the noise of fold_in(PRNGKey(noise_seed), noise id);
-    hashable for the cache."""
+    """`rollout_metrics` of one (state, plant, noise id) row of the loop given as data (args = (the loop's
+    traced half, noise_seed)), on the continuous loop (ACCURATE) or on `digital` with the noise of
+    fold_in(PRNGKey(noise_seed), noise id); hashable for the cache. The seed is data, not a field, so that sets
+    of other seeds (the test set's, the deployment check's) share one compile: a PUMA 560 program takes 20-30 s."""
 
     t1: float
     digital: DigitalLoop | None = None
-    noise_seed: int = 0
     static: object = None  # the loop's static half (sfftac_jax.montecarlo.split_loop)
 
-    def __call__(self, dynamic, row):
+    def __call__(self, args, row):
+        dynamic, noise_seed = args
         x0, plant, noise_id = row
         loop = eqx.combine(dynamic, self.static).with_plant(plant)
         if self.digital is None:
             return rollout_metrics(loop, x0, self.t1, solver=ACCURATE, tol=TOL)
-        return digital_rollout_metrics(loop, x0, self.t1, self.digital, row_key(self.noise_seed, noise_id), TOL)
+        return digital_rollout_metrics(loop, x0, self.t1, self.digital, row_key(noise_seed, noise_id), TOL)
 
 
 def initial_states(key, n: int, robot: str = "two-link") -> np.ndarray:
@@ -79,8 +80,8 @@ def evaluate(
     ids = np.arange(len(x0s)) if noise_ids is None else noise_ids
     rows = (x0s, plants, np.asarray(ids, dtype=np.float64))
     dynamic, static = split_loop(loop)
-    fn = HeldOutRollout(float(t1), digital, noise_seed, static)
-    return map_states(fn, dynamic, rows, lanes=lanes)
+    fn = HeldOutRollout(float(t1), digital, static)
+    return map_states(fn, (dynamic, np.asarray(noise_seed, np.int64)), rows, lanes=lanes)
 
 
 def row_costs(metrics: dict, weights: CostWeights, t1: float = HELDOUT_T1, u_max=None) -> np.ndarray:
