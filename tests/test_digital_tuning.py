@@ -243,3 +243,24 @@ def test_heldout_sets_of_other_noise_seeds_share_one_program():
     for row, x0 in enumerate(x0s):
         lone = digital_rollout_metrics(loop, x0, t1, noisy, row_key(11, row), TOL)
         assert float(lone["ise"]) == pytest.approx(one["ise"][row], rel=1e-9)
+
+
+def test_the_worst_plant_search_compiles_once_for_every_row():
+    """The row's noise id is traced: the search's gradient program serves every searched state (with
+    eqx.filter_jit a Python float was static, one compile per row), and the ids still give other noise."""
+    import equinox as eqx
+
+    from sfftac_jax.closed_loop import paper_closed_loop
+    from sfftac_jax.montecarlo import split_loop
+    from sfftac_jax.plant import paper_true_arm
+    from sfftac_jax.uncertainty import box_size
+    from tuning.objective import CostWeights
+
+    weights = CostWeights()._replace(digital=DigitalLoop(rate=1000, noise_q=1e-3, noise_qd=0.1), noise_seed=5)
+    fn, nominal = deployment.BoxCost(0.03, weights), paper_true_arm()
+    loop = eqx.combine(*split_loop(paper_closed_loop("sfftac")))
+    x0, p = jax.numpy.asarray([0.21, 2.01, 0.0, 0.0]), jax.numpy.asarray(np.r_[np.ones(box_size(nominal)), 0.25])
+    costs = [float(deployment._box_cost(fn, loop, nominal, x0, p, float(row))[0]) for row in (0, 1, 0)]
+    static = eqx.partition((loop, nominal), eqx.is_array)[1]
+    assert deployment._box_program(fn, static, ())._cache_size() == 1
+    assert costs[0] == costs[2] != costs[1]
