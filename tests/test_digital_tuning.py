@@ -245,7 +245,7 @@ def test_heldout_sets_of_other_noise_seeds_share_one_program():
         assert float(lone["ise"]) == pytest.approx(one["ise"][row], rel=1e-9)
 
 
-def test_the_worst_plant_search_compiles_once_for_every_row():
+def test_the_worst_plant_search_compiles_once_for_every_row(monkeypatch):
     """The row's noise id is traced: the search's gradient program serves every searched state (with
     eqx.filter_jit a Python float was static, one compile per row), and the ids still give other noise."""
     import equinox as eqx
@@ -260,7 +260,8 @@ def test_the_worst_plant_search_compiles_once_for_every_row():
     fn, nominal = deployment.BoxCost(0.03, weights), paper_true_arm()
     loop = eqx.combine(*split_loop(paper_closed_loop("sfftac")))
     x0, p = jax.numpy.asarray([0.21, 2.01, 0.0, 0.0]), jax.numpy.asarray(np.r_[np.ones(box_size(nominal)), 0.25])
+    traces, call = [], deployment.BoxCost.__call__
+    monkeypatch.setattr(deployment.BoxCost, "__call__", lambda self, *a: traces.append(1) or call(self, *a))
     costs = [float(deployment._box_cost(fn, loop, nominal, x0, p, float(row))[0]) for row in (0, 1, 0)]
-    static = eqx.partition((loop, nominal), eqx.is_array)[1]
-    assert deployment._box_program(fn, static, ())._cache_size() == 1
+    assert len(traces) == 1  # one trace, one compile, for the three calls
     assert costs[0] == costs[2] != costs[1]
