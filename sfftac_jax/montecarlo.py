@@ -242,15 +242,23 @@ def _compile(loop: ClosedLoop, mesh: Mesh, chunk: int, rows, t1: float, solver, 
     return _compile_with(fn.lower(loop, spec), options)
 
 
-def _compile_with(lowered, options: dict | None):
-    """lowered.compile() with XLA `options`, or without them where this jaxlib does not know one of them."""
-    if options:
+def with_known_options(run: Callable[[tuple], object], options: dict | None):
+    """run(the XLA `options` as a sorted tuple of (name, value)), or run(()) (XLA's defaults) where this jaxlib
+    does not know one of them; any other error raises. The one fallback of every program compiled with options
+    (run_rollouts', map_states', the tuner's worst-plant search)."""
+    key = tuple(sorted((options or {}).items()))
+    if key:
         try:
-            return lowered.compile(compiler_options=options)
+            return run(key)
         except Exception as e:  # jax.errors.JaxRuntimeError, XlaRuntimeError in older jaxlibs
             if "No such compile option" not in str(e):
                 raise
-    return lowered.compile()
+    return run(())
+
+
+def _compile_with(lowered, options: dict | None):
+    """lowered.compile() with XLA `options`, or without them where this jaxlib does not know one of them."""
+    return with_known_options(lambda key: lowered.compile(compiler_options=dict(key) or None), options)
 
 
 _COMPILED: dict = {}
@@ -423,13 +431,7 @@ def map_states(fn: Callable[..., dict] | Hashable, args, rows, lanes: int | None
     n_dev = min(len(jax.devices()), n)
     padded = n_dev * math.ceil(n / n_dev)
     block = jax.tree.map(lambda a: np.concatenate([a, np.repeat(a[-1:], padded - n, axis=0)]), rows)
-    options = tuple(sorted((compiler_options or {}).items()))
-    try:
-        out = _compiled_map(type(fn), fn, n_dev, lanes, options)(args, block)
-    except Exception as e:  # jax.errors.JaxRuntimeError, XlaRuntimeError in older jaxlibs
-        if not options or "No such compile option" not in str(e):
-            raise
-        out = _compiled_map(type(fn), fn, n_dev, lanes, ())(args, block)
+    out = with_known_options(lambda key: _compiled_map(type(fn), fn, n_dev, lanes, key)(args, block), compiler_options)
     return {k: np.asarray(v)[:n] for k, v in out.items()}
 
 

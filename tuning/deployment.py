@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sfftac_jax.digital import DigitalLoop
-from sfftac_jax.montecarlo import split_loop
+from sfftac_jax.montecarlo import split_loop, with_known_options
 from sfftac_jax.uncertainty import PlantSpread, batch_of, box_size, scaled_plant
 
 from . import heldout
@@ -108,14 +108,8 @@ def _box_cost(fn: BoxCost, loop, nominal, x0, p, noise_id):
     """fn(loop, nominal, x0, p, noise_id), compiled once per fn and loop structure, with the tuner's gradient
     options on CPUs (`objective.gradient_compiler_options`: the PUMA's digital loop takes XLA's older emitters)."""
     dynamic, static = eqx.partition((loop, nominal), eqx.is_array)
-    options = gradient_compiler_options(loop, fn.weights) if jax.default_backend() == "cpu" else {}
-    options = tuple(sorted(options.items()))
-    try:
-        return _box_program(fn, static, options)(dynamic, x0, p, noise_id)
-    except Exception as e:  # jax.errors.JaxRuntimeError: a jaxlib that does not know an option
-        if not options or "No such compile option" not in str(e):
-            raise
-        return _box_program(fn, static, ())(dynamic, x0, p, noise_id)
+    options = gradient_compiler_options(loop, fn.weights) if jax.default_backend() == "cpu" else None
+    return with_known_options(lambda key: _box_program(fn, static, key)(dynamic, x0, p, noise_id), options)
 
 
 @functools.cache
