@@ -9,14 +9,36 @@ JAX does not cache a program with a host callback, and equinox's runtime checks 
 every diffrax solve) are host callbacks unless EQX_ON_ERROR=nan, which turns a failed check into NaNs
 instead of an exception. The project never relies on those exceptions (every solve has throw=False and
 reports diffrax's result code), so the tests run the programs a user runs, less the callback.
+
+Two XLA CPU options make the compiles themselves cheaper. The older (non-fusion) emitters are what
+`montecarlo.CPU_COMPILER_OPTIONS` already gives every Monte-Carlo program; the LLVM passes XLA marks expensive
+cost compile time that a short test rollout never earns back. The
+whole suite ran with both on 2026-12-24: every test passed, in 1396 s of CPU against 1706 s without them
+(15.0 -> 13.4 min on two cores). Backend optimisation level 0 would save another ~10 % but changes the
+rounding (four tests that compare to round-off or to central differences failed with it), so it is not used.
+A jaxlib that does not know one of the two options starts without them (XLA aborts on an unknown flag).
 """
 
 import atexit
 import os
 import shutil
+import subprocess
+import sys
 import tempfile
 
-os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
+DEVICES = "--xla_force_host_platform_device_count=2"
+CHEAPER_COMPILES = "--xla_cpu_use_fusion_emitters=false --xla_llvm_disable_expensive_passes=true"
+
+
+def _xla_knows(flags: str) -> bool:
+    """Whether this jaxlib starts with `flags` in XLA_FLAGS: XLA aborts the process on a flag it does not know."""
+    probe = [sys.executable, "-c", "import jax; jax.devices()"]
+    return subprocess.run(probe, env={**os.environ, "XLA_FLAGS": flags}, capture_output=True).returncode == 0
+
+
+if "XLA_FLAGS" not in os.environ:  # set once, by the first process; pytest-xdist's workers inherit it
+    faster = f"{DEVICES} {CHEAPER_COMPILES}"
+    os.environ["XLA_FLAGS"] = faster if _xla_knows(faster) else DEVICES
 os.environ.setdefault("EQX_ON_ERROR", "nan")
 if "SFFTAC_TEST_XLA_CACHE" not in os.environ:
     os.environ["SFFTAC_TEST_XLA_CACHE"] = tempfile.mkdtemp(prefix="sfftac-jax-xla-cache-")
