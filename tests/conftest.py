@@ -12,11 +12,12 @@ reports diffrax's result code), so the tests run the programs a user runs, less 
 
 Two XLA CPU options make the compiles themselves cheaper. The older (non-fusion) emitters are what
 `montecarlo.CPU_COMPILER_OPTIONS` already gives every Monte-Carlo program; the LLVM passes XLA marks expensive
-cost compile time that a short test rollout never earns back. The
-whole suite ran with both on 2026-12-24: every test passed, in 1396 s of CPU against 1706 s without them
-(15.0 -> 13.4 min on two cores). Backend optimisation level 0 would save another ~10 % but changes the
-rounding (four tests that compare to round-off or to central differences failed with it), so it is not used.
-A jaxlib that does not know one of the two options starts without them (XLA aborts on an unknown flag).
+cost compile time that a short test rollout never earns back. The whole suite ran with both on 2026-12-24:
+every test passed, in 1396 s of CPU against 1706 s without them (15.0 -> 13.4 min on two cores); the digital
+tuner's, the robots' and the gradients' tests, interleaved: 382-399 s against 274-278 s. Backend optimisation
+level 0 would save another ~10 % but changes the rounding (four tests that compare to round-off or to central
+differences failed with it), so it is not used. A jaxlib that does not know one of the two options starts
+without them (XLA aborts on an unknown flag).
 """
 
 import atexit
