@@ -362,6 +362,28 @@ def test_shipped_10s_bounds_give_no_gap_at_another_horizon():
     assert gaps == {"nominal": None, "uncertain": None} and "u_max = 30 N m" in notes[0]
 
 
+def test_bound_rows_match_to_the_last_bits_not_beyond():
+    """A held-out row is a bound's row within gap.MATCH_RTOL: another jaxlib's rounding of the seeded draw (a few
+    ULP) keeps the shipped bound; a state 1e-9 away, or a row the bound does not hold, gets no gap."""
+    import jax
+
+    from sfftac_jax.uncertainty import PlantSpread, sample_plants
+
+    bound = gap.load_bound(gap.DEFAULT_BOUND_FILES[1])
+    x0s = heldout.heldout_states(1000, 3)
+    plants = sample_plants(jax.random.PRNGKey(2000), 3, PlantSpread(0.2, (0.0, 0.5)))
+    exact = gap.matching_rows(bound, x0s, plants)
+    assert exact is not None
+    np.testing.assert_array_equal(bound["x0"][exact], x0s)
+    ulps = np.nextafter(np.nextafter(x0s, np.inf), np.inf)
+    heavier = jax.tree.map(lambda a: np.nextafter(np.asarray(a), -np.inf), plants)
+    np.testing.assert_array_equal(gap.matching_rows(bound, ulps, heavier), exact)
+    assert gap.matching_rows(bound, x0s + np.array([0.0, 1e-9, 0.0, 0.0]), plants) is None
+    assert gap.matching_rows(bound, x0s[::-1], plants) is None  # the states of one row with the plant of another
+    np.testing.assert_array_equal(gap.matching_rows(bound, x0s[::-1], jax.tree.map(lambda a: a[::-1], plants)),
+                                  exact[::-1])
+
+
 def test_bound_settings_are_read_and_compared():
     shipped = gap.load_bound(gap.DEFAULT_BOUND_FILES[0])
     assert (shipped["t1"], shipped["u_max"], shipped["disturbance"]) == (10.0, 30.0, "slow")

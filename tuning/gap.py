@@ -102,19 +102,28 @@ def settings_mismatch(bound: dict, t1: float, u_max: float) -> str | None:
     return None
 
 
+MATCH_RTOL = 1e-12
+"""Relative tolerance (and absolute, for values near 0) within which a held-out row is the bound's row. The
+rows are drawn from seeds: another jaxlib or CPU may round the draw's last bits differently, which must not
+silently drop a shipped bound (ISE* moves by far less than its own solver tolerance over 1e-12)."""
+
+
 def matching_rows(bound: dict, x0s: np.ndarray, plants) -> np.ndarray | None:
-    """Index into the bound's rows of each (x0, plant) row, or None unless every row is there exactly."""
-    keys = {}
-    for i in range(len(bound["x0"])):
-        key = tuple(bound["x0"][i]) + tuple(float(bound[f"plant_{f}"][i]) for f in PLANT_FIELDS)
-        keys.setdefault(key, i)
-    idx = []
-    for i in range(len(x0s)):
-        key = tuple(np.asarray(x0s[i], float)) + tuple(float(np.asarray(getattr(plants, f))[i]) for f in PLANT_FIELDS)
-        if key not in keys:
-            return None
-        idx.append(keys[key])
-    return np.asarray(idx)
+    """Index into the bound's rows of each (x0, plant) row (the first within MATCH_RTOL in every entry), or None
+    unless every row is there."""
+    def table(x0, field):
+        columns = [np.asarray(field(f), float).reshape(len(x0), -1) for f in PLANT_FIELDS]
+        return np.column_stack([np.asarray(x0, float), *columns])
+
+    keys = table(bound["x0"], lambda f: bound[f"plant_{f}"])
+    rows = table(x0s, lambda f: getattr(plants, f))
+    if keys.shape[1] != rows.shape[1]:
+        return None
+    close = np.all(np.abs(rows[:, None, :] - keys[None, :, :]) <= MATCH_RTOL * (1.0 + np.abs(keys[None, :, :])),
+                   axis=-1)
+    if not np.all(np.any(close, axis=1)):
+        return None
+    return np.argmax(close, axis=1)
 
 
 def optimality_gap(x0s: np.ndarray, ise: dict[str, np.ndarray], bound: dict, idx: np.ndarray) -> dict:
