@@ -105,7 +105,8 @@ def settings_mismatch(bound: dict, t1: float, u_max: float) -> str | None:
 MATCH_RTOL = 1e-12
 """Relative tolerance (and absolute, for values near 0) within which a held-out row is the bound's row. The
 rows are drawn from seeds: another jaxlib or CPU may round the draw's last bits differently, which must not
-silently drop a shipped bound (ISE* moves by far less than its own solver tolerance over 1e-12)."""
+silently drop a shipped bound. Moving a state or plant by 1e-12 moves its ISE* far less than the NLP's own
+tolerance does."""
 
 
 def matching_rows(bound: dict, x0s: np.ndarray, plants) -> np.ndarray | None:
