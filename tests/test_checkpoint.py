@@ -376,8 +376,8 @@ def test_bound_rows_match_to_the_last_bits_not_beyond():
     assert exact is not None
     np.testing.assert_array_equal(bound["x0"][exact], x0s)
     ulps = np.nextafter(np.nextafter(x0s, np.inf), np.inf)
-    heavier = jax.tree.map(lambda a: np.nextafter(np.asarray(a), -np.inf), plants)
-    np.testing.assert_array_equal(gap.matching_rows(bound, ulps, heavier), exact)
+    plants_ulp = jax.tree.map(lambda a: np.nextafter(np.asarray(a), -np.inf), plants)
+    np.testing.assert_array_equal(gap.matching_rows(bound, ulps, plants_ulp), exact)
     assert gap.matching_rows(bound, x0s + np.array([0.0, 1e-9, 0.0, 0.0]), plants) is None
     assert gap.matching_rows(bound, x0s[::-1], plants) is None  # the states of one row with the plant of another
     np.testing.assert_array_equal(gap.matching_rows(bound, x0s[::-1], jax.tree.map(lambda a: a[::-1], plants)),
