@@ -50,3 +50,21 @@ def test_wrong_input_and_unsupported_operation_are_refused():
         fn(jnp.zeros(3))
     with pytest.raises(NotImplementedError, match="OP_ERF"):
         sx_function([x], ca.erf(x[0]))
+
+
+def test_the_graph_is_replayed_once_per_input_shape(monkeypatch):
+    """Why sx_function is jitted: a solve traces its vector field several times (and again under jvp and vmap);
+    replaying the PUMA 560's graph cost ~0.1-0.35 s of Python each time."""
+    import sfftac_jax.robots.casadi_jax as casadi_jax
+
+    calls = []
+    replay = casadi_jax._replay
+    monkeypatch.setattr(casadi_jax, "_replay", lambda *a: calls.append(1) or replay(*a))
+    x = ca.SX.sym("x", 2)
+    fn = sx_function([x], ca.vertcat(x[0] * x[1], ca.sin(x[0])))
+    v = jnp.array([0.1, 2.0])
+    jax.make_jaxpr(lambda v: fn(v) + fn(2.0 * v))(v)
+    jax.make_jaxpr(jax.vmap(lambda v: jax.jvp(fn, (v,), (v,))[1]))(jnp.stack([v, v]))
+    assert len(calls) == 1
+    jax.make_jaxpr(fn)(v + 1.0)  # another value of the same shape: no replay
+    assert len(calls) == 1

@@ -25,6 +25,7 @@ Two XLA pitfalls shape how the outputs are assembled (both measured on the PUMA 
 import operator
 
 import casadi as ca
+import jax
 import jax.numpy as jnp
 
 from .. import trig
@@ -110,4 +111,10 @@ def sx_function(inputs: list[ca.SX], expr: ca.SX):
         flat = sum(jnp.asarray(v, jnp.float64) * basis[k] for k, v in enumerate(values)) @ basis
         return jnp.reshape(flat, (cols, rows)).T[:, 0] if cols == 1 else jnp.reshape(flat, (cols, rows)).T
 
-    return fn
+    # Jitted, so that the graph is replayed once per input shape and transformation: a solve traces its vector
+    # field several times (diffrax: 7 for one simulate), and the tuner's gradient again under jvp and vmap; each
+    # replay of the PUMA 560's ~2000-instruction M cost 0.1-0.35 s of Python. XLA inlines the call (M vmapped
+    # alone moved in its last bits, fusion; the PUMA tuning run's report did not). Measured (benchmarks/RESULTS.md,
+    # section 7): a PUMA simulate's tracing 8.9 -> 2.5 s, the digital tuner step's compile 21.3 -> 13.8 s
+    # (forward) and 141.7 -> 117.1 s (gradient), the PUMA tuning command 9 min 29 s -> 7 min 44 s.
+    return jax.jit(fn)
