@@ -43,6 +43,10 @@ class ClosedLoop(eqx.Module):
         u_max = self.controller.u_max
         return jnp.clip(v, -u_max, u_max)
 
+    # Jitted so that a program traces the loop once per input shape: diffrax calls the vector field at 7 sites
+    # of a solve and the saved signals at 4, and each call replayed the controller and the plant in Python
+    # (~0.25 s each for the two-link arm). A nested jit is inlined by XLA, so the compiled program is the same.
+    @eqx.filter_jit
     def evaluate(self, t, x):
         """Everything at (t, x): the state derivative and the derived signals."""
         n = self.n

@@ -137,6 +137,10 @@ def sensor_noise(digital: DigitalLoop, key: jax.Array, n_samples: int, n: int) -
     return jax.random.normal(key, (n_samples, 2, n), jnp.float64)
 
 
+# Jitted, as ClosedLoop.evaluate, so that a program traces the plant and the control law once per input shape:
+# a tick of the two-link arm calls the plant at 8 sites (4 RK4 stages, the first tick of a save interval and the
+# others) and the law at 2. XLA inlines the nested programs.
+@eqx.filter_jit
 def _plant_rhs(plant, disturbance, t, y, u):
     n = y.shape[0] // 2
     q, qd = y[:n], y[n:]
@@ -183,6 +187,13 @@ def _rk4(plant, disturbance, t, y, u, h: float, substeps: int):
     if not plant.closed_form:
         step = rolled_step
     return jax.lax.fori_loop(0, substeps, step, y) if substeps > 1 else step(0, y)
+
+
+@eqx.filter_jit
+def _control(loop: ClosedLoop, t, q, qd, s):
+    """The controller's output from the measured (q, qd) and its states s at time t, and the torque sat(v)."""
+    out = loop.controller(t, q, qd, s, loop.reference(t), loop.saturation)
+    return out, loop.actuator(out.v)
 
 
 def plant_tick(loop: ClosedLoop, t, y, u, h: float, substeps: int, jacobian: bool = False):
@@ -247,8 +258,7 @@ def _simulate_digital(loop: ClosedLoop, x0, key, digital: DigitalLoop, a: int, b
             raw = (q_m - c["q_prev"]) / ts
             qd_filt = jnp.where(k > 0, qd_filt + beta * (raw - qd_filt), qd_filt)
             qd_m = qd_filt
-        out = controller(t, q_m, qd_m, c["s"], loop.reference(t), loop.saturation)
-        u_k = loop.actuator(out.v)
+        out, u_k = _control(loop, t, q_m, qd_m, c["s"])
         s = controller.sampled_update(c["s"], out.state_dot, ts, exact=digital.adaptive == "exact")
         u_apply, u_next = (u_k, c["u_next"]) if digital.delay == 0 else (c["u_next"], u_k)
         tv = c["tv"] + jnp.where(k > 0, jnp.sum(jnp.abs(u_apply - c["u"])), 0.0)
