@@ -43,12 +43,20 @@ class ClosedLoop(eqx.Module):
         u_max = self.controller.u_max
         return jnp.clip(v, -u_max, u_max)
 
-    # Jitted so that a program traces the loop once per input shape: diffrax calls the vector field at 7 sites
-    # of a solve and the saved signals at 4, and each call replayed the controller and the plant in Python
-    # (~0.25 s each for the two-link arm). A nested jit is inlined by XLA, so the compiled program is the same.
-    @eqx.filter_jit
     def evaluate(self, t, x):
         """Everything at (t, x): the state derivative and the derived signals."""
+        # For an arm with closed-form dynamics (the two-link arm) jitted, so that a program traces the loop once
+        # per input shape: diffrax calls the vector field at 7 sites of a solve and the saved signals at 4, and
+        # each call replayed the controller and the plant in Python (~0.25 s). XLA inlines the nested program: the
+        # same values bit for bit (benchmarks/RESULTS.md, section 6). An arm whose dynamics are a CasADi graph has
+        # the graph jitted already (robots/casadi_jax.py), which takes most of its tracing; on the PUMA 560 the jit
+        # here showed no gain beyond this machine's noise (its Monte-Carlo's rollouts 3-16 % slower in two pairs,
+        # the plain code as slow in a third run), so such an arm keeps the plain method its numbers were measured with.
+        if self.plant.closed_form:
+            return _evaluate_traced_once(self, t, x)
+        return self._evaluate(t, x)
+
+    def _evaluate(self, t, x):
         n = self.n
         q, qd, s = x[:n], x[n : 2 * n], x[2 * n :]
         ref = self.reference(t)
@@ -69,6 +77,9 @@ class ClosedLoop(eqx.Module):
     def signals(self, t, x) -> dict[str, Array]:
         """The derived signals saved with every trajectory (see `Trajectory`)."""
         return self.evaluate(t, x)[1]
+
+
+_evaluate_traced_once = eqx.filter_jit(ClosedLoop._evaluate)
 
 
 def paper_closed_loop(

@@ -137,14 +137,32 @@ def sensor_noise(digital: DigitalLoop, key: jax.Array, n_samples: int, n: int) -
     return jax.random.normal(key, (n_samples, 2, n), jnp.float64)
 
 
-# Jitted, as ClosedLoop.evaluate, so that a program traces the plant and the control law once per input shape:
-# a tick of the two-link arm calls the plant at 8 sites (4 RK4 stages, the first tick of a save interval and the
-# others) and the law at 2. XLA inlines the nested programs.
-@eqx.filter_jit
 def _plant_rhs(plant, disturbance, t, y, u):
     n = y.shape[0] // 2
     q, qd = y[:n], y[n:]
     return jnp.concatenate([qd, plant.forward_dynamics_scalar(q, qd, u + disturbance(t))])
+
+
+def _control(loop: ClosedLoop, t, q, qd, s):
+    """The controller's output from the measured (q, qd) and its states s at time t, and the torque sat(v)."""
+    out = loop.controller(t, q, qd, s, loop.reference(t), loop.saturation)
+    return out, loop.actuator(out.v)
+
+
+# For an arm with closed-form dynamics (the two-link arm), the plant and the law are jitted, as ClosedLoop.evaluate,
+# so that a program traces them once per input shape: a tick calls the plant at 8 sites (4 RK4 stages, in the
+# first tick of a save interval and in the others) and the law at 2. The digital tuner step's compile fell from
+# 7.2-9.3 to 5.1-6.3 s (forward) and from 19.1-21.1 to 9.6-17.7 s (value and gradient), the same cost, run times
+# no slower (`python -m benchmarks.tuner_step --robot two-link`, two pairs). An arm whose dynamics are a CasADi
+# graph has that graph jitted already (robots/casadi_jax.py), and on the PUMA 560 these jits made the tuner's
+# digital gradient run 4.3 s per iteration of the fair table's command against 3.0 s (one run each), so such an
+# arm keeps the plain functions.
+_PLANT_RHS_JIT = eqx.filter_jit(_plant_rhs)
+_CONTROL_JIT = eqx.filter_jit(_control)
+
+
+def _traced_once(plant, jitted, plain):
+    return jitted if plant.closed_form else plain
 
 
 _RK4_C = (0.0, 0.5, 0.5, 1.0)
@@ -162,13 +180,14 @@ def _rk4(plant, disturbance, t, y, u, h: float, substeps: int):
     slower (a probe, 2026-12-18).
     """
     dt = h / substeps
+    rhs = _traced_once(plant, _PLANT_RHS_JIT, _plant_rhs)
 
     def step(i, y):
         s = t + i * dt
-        k1 = _plant_rhs(plant, disturbance, s, y, u)
-        k2 = _plant_rhs(plant, disturbance, s + 0.5 * dt, y + 0.5 * dt * k1, u)
-        k3 = _plant_rhs(plant, disturbance, s + 0.5 * dt, y + 0.5 * dt * k2, u)
-        k4 = _plant_rhs(plant, disturbance, s + dt, y + dt * k3, u)
+        k1 = rhs(plant, disturbance, s, y, u)
+        k2 = rhs(plant, disturbance, s + 0.5 * dt, y + 0.5 * dt * k1, u)
+        k3 = rhs(plant, disturbance, s + 0.5 * dt, y + 0.5 * dt * k2, u)
+        k4 = rhs(plant, disturbance, s + dt, y + dt * k3, u)
         return y + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
     def rolled_step(i, y):
@@ -177,7 +196,7 @@ def _rk4(plant, disturbance, t, y, u, h: float, substeps: int):
         def stage(carry, cb):  # stage i: k_i = f(s + c_i dt, y + c_i dt k_(i-1)) (c_i = a_(i, i-1) for RK4)
             k_prev, acc = carry
             c, b = cb
-            k = _plant_rhs(plant, disturbance, s + c * dt, y + c * dt * k_prev, u)
+            k = rhs(plant, disturbance, s + c * dt, y + c * dt * k_prev, u)
             return (k, acc + b * k), None
 
         zeros = jnp.zeros_like(y)
@@ -187,13 +206,6 @@ def _rk4(plant, disturbance, t, y, u, h: float, substeps: int):
     if not plant.closed_form:
         step = rolled_step
     return jax.lax.fori_loop(0, substeps, step, y) if substeps > 1 else step(0, y)
-
-
-@eqx.filter_jit
-def _control(loop: ClosedLoop, t, q, qd, s):
-    """The controller's output from the measured (q, qd) and its states s at time t, and the torque sat(v)."""
-    out = loop.controller(t, q, qd, s, loop.reference(t), loop.saturation)
-    return out, loop.actuator(out.v)
 
 
 def plant_tick(loop: ClosedLoop, t, y, u, h: float, substeps: int, jacobian: bool = False):
@@ -238,6 +250,7 @@ def _simulate_digital(loop: ClosedLoop, x0, key, digital: DigitalLoop, a: int, b
     beta = 1.0 - math.exp(-2.0 * math.pi * digital.cutoff * ts) if digital.velocity == "diff" else 0.0
     zeros = jnp.zeros(n, jnp.float64)
     controller = loop.controller
+    control = _traced_once(loop.plant, _CONTROL_JIT, _control)
 
     carry0 = dict(
         y=x0, s=jnp.zeros(controller.state_size(n), jnp.float64), u=zeros, u_next=zeros, v=zeros, z2=zeros,
@@ -258,7 +271,7 @@ def _simulate_digital(loop: ClosedLoop, x0, key, digital: DigitalLoop, a: int, b
             raw = (q_m - c["q_prev"]) / ts
             qd_filt = jnp.where(k > 0, qd_filt + beta * (raw - qd_filt), qd_filt)
             qd_m = qd_filt
-        out, u_k = _control(loop, t, q_m, qd_m, c["s"])
+        out, u_k = control(loop, t, q_m, qd_m, c["s"])
         s = controller.sampled_update(c["s"], out.state_dot, ts, exact=digital.adaptive == "exact")
         u_apply, u_next = (u_k, c["u_next"]) if digital.delay == 0 else (c["u_next"], u_k)
         tv = c["tv"] + jnp.where(k > 0, jnp.sum(jnp.abs(u_apply - c["u"])), 0.0)
