@@ -52,9 +52,7 @@ class ClosedLoop(eqx.Module):
         # the graph jitted already (robots/casadi_jax.py), which takes most of its tracing; on the PUMA 560 the jit
         # here showed no gain beyond this machine's noise (its Monte-Carlo's rollouts 3-16 % slower in two pairs,
         # the plain code as slow in a third run), so such an arm keeps the plain method its numbers were measured with.
-        if self.plant.closed_form:
-            return _evaluate_traced_once(self, t, x)
-        return self._evaluate(t, x)
+        return traced_once(self.plant, ClosedLoop._evaluate, _evaluate_jit)(self, t, x)
 
     def _evaluate(self, t, x):
         n = self.n
@@ -79,7 +77,13 @@ class ClosedLoop(eqx.Module):
         return self.evaluate(t, x)[1]
 
 
-_evaluate_traced_once = eqx.filter_jit(ClosedLoop._evaluate)
+_evaluate_jit = eqx.filter_jit(ClosedLoop._evaluate)
+
+
+def traced_once(plant: AbstractManipulator, plain, jitted):
+    """What a program calls for `plant`: `jitted` (`plain` under eqx.filter_jit, traced once per input shape) for an
+    arm with closed-form dynamics, `plain` otherwise (ClosedLoop.evaluate says why)."""
+    return jitted if plant.closed_form else plain
 
 
 def paper_closed_loop(

@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .batch import trajectory_metrics
-from .closed_loop import ClosedLoop
+from .closed_loop import ClosedLoop, traced_once
 from .jacobian_jvp import through_jacobian
 from .metrics import TOL
 from .simulate import SAVE_DT, Trajectory, as_traced, save_grid
@@ -157,12 +157,8 @@ def _control(loop: ClosedLoop, t, q, qd, s):
 # graph has that graph jitted already (robots/casadi_jax.py), and on the PUMA 560 these jits made the tuner's
 # digital gradient run 4.3 s per iteration of the fair table's command against 3.0 s (one run each), so such an
 # arm keeps the plain functions.
-_PLANT_RHS_JIT = eqx.filter_jit(_plant_rhs)
-_CONTROL_JIT = eqx.filter_jit(_control)
-
-
-def _traced_once(plant, jitted, plain):
-    return jitted if plant.closed_form else plain
+_plant_rhs_jit = eqx.filter_jit(_plant_rhs)
+_control_jit = eqx.filter_jit(_control)
 
 
 _RK4_C = (0.0, 0.5, 0.5, 1.0)
@@ -180,7 +176,7 @@ def _rk4(plant, disturbance, t, y, u, h: float, substeps: int):
     slower (a probe, 2026-12-18).
     """
     dt = h / substeps
-    rhs = _traced_once(plant, _PLANT_RHS_JIT, _plant_rhs)
+    rhs = traced_once(plant, _plant_rhs, _plant_rhs_jit)
 
     def step(i, y):
         s = t + i * dt
@@ -250,7 +246,7 @@ def _simulate_digital(loop: ClosedLoop, x0, key, digital: DigitalLoop, a: int, b
     beta = 1.0 - math.exp(-2.0 * math.pi * digital.cutoff * ts) if digital.velocity == "diff" else 0.0
     zeros = jnp.zeros(n, jnp.float64)
     controller = loop.controller
-    control = _traced_once(loop.plant, _CONTROL_JIT, _control)
+    control = traced_once(loop.plant, _control, _control_jit)
 
     carry0 = dict(
         y=x0, s=jnp.zeros(controller.state_size(n), jnp.float64), u=zeros, u_next=zeros, v=zeros, z2=zeros,
