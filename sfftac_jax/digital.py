@@ -150,8 +150,8 @@ def _control(loop: ClosedLoop, t, q, qd, s):
 
 
 # For an arm with closed-form dynamics (the two-link arm), the plant and the law are jitted, as ClosedLoop.evaluate,
-# so that a program traces them once per input shape: a tick calls the plant at 8 sites (4 RK4 stages, in the
-# first tick of a save interval and in the others) and the law at 2. The digital tuner step's compile fell from
+# so that a program traces them once per input shape: a rollout calls the plant at 4 sites (the RK4 stages; 8
+# before the loop was rotated, below) and the law at 2. The digital tuner step's compile fell from
 # 7.2-9.3 to 5.1-6.3 s (forward) and from 19.1-21.1 to 9.6-17.7 s (value and gradient), the same cost, run times
 # no slower (`python -m benchmarks.tuner_step --robot two-link`, two pairs). An arm whose dynamics are a CasADi
 # graph has that graph jitted already (robots/casadi_jax.py), and on the PUMA 560 these jits made the tuner's
@@ -275,7 +275,7 @@ def _simulate_digital(loop: ClosedLoop, x0, key, digital: DigitalLoop, a: int, b
                     q_prev=q_m, qd_filt=qd_filt, tv=tv)
 
     def tick(c, m):
-        """Tick m (time m h): the controller's sample if one falls on it; then the plant over one tick."""
+        """Tick m (time m h): the controller's sample, if one falls on it."""
         t = m * h
         if a == 1:
             c = sample(c, m, t)
@@ -294,25 +294,25 @@ def _simulate_digital(loop: ClosedLoop, x0, key, digital: DigitalLoop, a: int, b
     def advance(c, m):
         return dict(c, y=plant_tick(loop, m * h, c["y"], c["u"], h, substeps, plant_jacobian))
 
+    # The ticks run in the order tick(0), record(0), then per save interval advance(m), tick(m + 1) for its b
+    # ticks and record at its end: the sequence of a loop that records at the start of each interval, rotated so
+    # that the scan body holds the one copy of the plant step and of the law (two laws in all, with tick(0)).
+    # The unrotated loop held each interval's first tick apart: two copies of the plant and three of the law. On
+    # the PUMA 560 the rotation cut the tuner gradient's compile from 100-103 s to 42-43 s (`python -m
+    # benchmarks.tuner_step`, two pairs). The same operations in the same order: one rollout is
+    # the same bit for bit; a vmapped batch agrees to round-off (~1e-13 relative), XLA fusing the new body its way.
+    def step(c, m):
+        return tick(advance(c, m), m + 1), None
+
     def save_interval(c, j):
         m0 = j * b
-        c = tick(c, m0)
-        rec = record(c, m0 * h)
-        c = advance(c, m0)
+        c, _ = jax.lax.scan(step, c, m0 + jnp.arange(b))
+        return c, record(c, (m0 + b) * h)
 
-        def inner(c, i):
-            m = m0 + i
-            return advance(tick(c, m), m), None
-
-        if b > 1:
-            c, _ = jax.lax.scan(inner, c, jnp.arange(1, b))
-        return c, rec
-
-    c, recs = jax.lax.scan(save_interval, carry0, jnp.arange(n_save - 1))
-    m_end = (n_save - 1) * b
-    c = tick(c, m_end)
-    last = record(c, m_end * h)
-    ys = jax.tree.map(lambda r, x: jnp.concatenate([r, x[None]]), recs, last)
+    c = tick(carry0, 0)
+    first = record(c, 0.0)
+    c, recs = jax.lax.scan(save_interval, c, jnp.arange(n_save - 1))
+    ys = jax.tree.map(lambda f, r: jnp.concatenate([f[None], r]), first, recs)
     t = jnp.arange(n_save) * (b * h)
     row_finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(v.reshape(n_save, -1)), axis=1) for v in ys.values()]), 0)
     traj = Trajectory(
