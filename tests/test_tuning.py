@@ -26,6 +26,7 @@ from sfftac_jax.plant import paper_true_arm
 from sfftac_jax.simulate import SolverConfig
 from sfftac_jax.uncertainty import PLANT_FIELDS, PlantSpread, batch_of, plant_row, sample_plants
 from tuning import compare, figures, gap, heldout, optimize_gains
+from tuning.background import in_background
 from tuning.objective import CostWeights, batch_gradient, robust_mean, rollout_cost
 from tuning.params import ABOVE_ONE_THETA_MAX, THETA_MAX, TUNABLE, Reparam, parse_freeze
 from tuning.report import HISTORY_COLUMNS
@@ -303,6 +304,37 @@ def test_interrupt_leaves_best_gains_and_a_resumable_checkpoint(tmp_path, monkey
     assert optimize_gains.main(QUICK + ["--resume", str(out)]) == 0
     assert compare.load_history(out)["iteration"].tolist() == [0, 1, 2]
     assert_no_nan(out)
+
+
+@QUICK_GROUP
+def test_the_first_step_in_the_background_equals_the_main_threads(quick_run, tmp_path, monkeypatch):
+    # The first training step runs in a background thread (tuning.background). Interrupted there, a run keeps its
+    # iteration-0 checkpoint; resumed, it computes that step in the main thread: the history and the gains must be
+    # the uninterrupted run's, bit for bit.
+    out = tmp_path / "first"
+    real_batch = optimize_gains.training_batch
+
+    def interrupt_at_1(seed, k, *rest):
+        if k == 1:
+            raise KeyboardInterrupt
+        return real_batch(seed, k, *rest)
+
+    monkeypatch.setattr(optimize_gains, "training_batch", interrupt_at_1)
+    assert optimize_gains.main(QUICK + ["--out", str(out)]) == 130
+    assert compare.load_history(out)["iteration"].tolist() == [0]
+    monkeypatch.setattr(optimize_gains, "training_batch", real_batch)
+    assert optimize_gains.main(QUICK + ["--resume", str(out)]) == 0
+    a, b = compare.load_history(out), compare.load_history(quick_run)
+    for col in HISTORY_COLUMNS:
+        if col != "wall_s":
+            np.testing.assert_array_equal(a[col], b[col], err_msg=col)
+    assert strict_json(out / "gains.json") == strict_json(quick_run / "gains.json")
+
+
+def test_background_work_returns_its_value_or_raises_its_error():
+    assert in_background(lambda: 6 * 7).result(timeout=60) == 42
+    with pytest.raises(ZeroDivisionError):
+        in_background(lambda: 1 / 0).result(timeout=60)
 
 
 @QUICK_GROUP

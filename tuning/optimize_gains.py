@@ -61,6 +61,7 @@ from sfftac_jax.simulate import SAVE_DT, save_grid  # noqa: E402
 from sfftac_jax.uncertainty import PlantSpread, sample_plants  # noqa: E402
 
 from . import checkpoint, gap, heldout  # noqa: E402
+from .background import in_background  # noqa: E402
 from .certificate import Certificate, NoCertificate  # noqa: E402
 from .evaluation import Evaluator, optimality_gaps, robustness_checks, score_test_set  # noqa: E402
 from .methods import METHODS, make_method  # noqa: E402
@@ -334,13 +335,23 @@ def run(args: argparse.Namespace) -> int:
         say(f"  caps on the normalised torque variation: training {cap:.4g} /s, "
             + ", ".join(f"{k} {v:.4g} /s" for k, v in caps.items()))
 
+    # Two computations that need nothing of what runs before them start in background threads, so that their
+    # compiles overlap the main thread's work (tuning.background): NSFTSMC's held-out scores (its paper
+    # parameters; joined after the training) and the first training step (joined at iteration 1).
+    nsftsmc_future = in_background(lambda: evaluate(init, controller="nsftsmc"))
+    first_step = None
     if state is None:
         write_gains(out, to_dict(init), args.zeta, robot.n, name)  # valid best-so-far from the start
+        theta = reparam.start()
+        opt_state = method.init(theta, args.seed)
+        if args.iters >= 1:
+            first_step = in_background(lambda: method.step(
+                theta, opt_state, reparam, training_batch(args.seed, 1, args.batch, spread, args.robot), args.horizon,
+                weights, train_loop))
         sets = " and on held-out plants" if plants_heldout is not None else ""
         say(f"evaluating the starting gains on {args.heldout} held-out states{sets} "
             f"(ACCURATE, {args.heldout_t1:g} s) ...")  # fmt: skip
         before = evaluate(init)
-        theta = reparam.start()
         start = evaluate(reparam.to_gains(theta))
         best = {"iteration": None, "gains": to_dict(init), **before}
         if start["cost"] < before["cost"]:
@@ -350,7 +361,7 @@ def run(args: argparse.Namespace) -> int:
             "config": config,
             "iteration": 0,
             "theta": theta,
-            "opt_state": method.init(theta, args.seed),
+            "opt_state": opt_state,
             "before": before,
             "best": best,
             "history": [history_row(0, None, start["cost"], best["cost"], None, None, 0,
@@ -367,8 +378,12 @@ def run(args: argparse.Namespace) -> int:
     bar = tqdm(total=args.iters, initial=state["iteration"], desc=f"tuning ({args.method})", unit="it")
     try:
         for k in range(state["iteration"] + 1, args.iters + 1):
-            batch = training_batch(args.seed, k, args.batch, spread, args.robot)
-            step = method.step(state["theta"], state["opt_state"], reparam, batch, args.horizon, weights, train_loop)
+            if k == 1 and first_step is not None:
+                step = first_step.result()
+            else:
+                batch = training_batch(args.seed, k, args.batch, spread, args.robot)
+                step = method.step(state["theta"], state["opt_state"], reparam, batch, args.horizon, weights,
+                                   train_loop)
             best, held = state["best"], None
             if k % args.eval_every == 0 or k == args.iters:
                 ev = evaluate(reparam.to_gains(step.theta))
@@ -400,7 +415,7 @@ def run(args: argparse.Namespace) -> int:
     bar.close()
 
     say("evaluating NSFTSMC (paper parameters) on the held-out set ...")
-    nsftsmc = evaluate(init, controller="nsftsmc")
+    nsftsmc = nsftsmc_future.result()
     wall = wall0 + time.perf_counter() - t_start
     gaps, gap_notes = optimality_gaps(evaluate, bounds, state, nsftsmc)
     for note in gap_notes:
