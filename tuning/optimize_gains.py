@@ -337,7 +337,9 @@ def run(args: argparse.Namespace) -> int:
 
     # Two computations that need nothing of what runs before them start in background threads, so that their
     # compiles overlap the main thread's work (tuning.background): NSFTSMC's held-out scores (its paper
-    # parameters; joined after the training) and the first training step (joined at iteration 1).
+    # parameters; joined after the training) and the first training step (joined at iteration 1). Each is a pure
+    # function of its inputs; CMA-ES's step draws from NumPy's global generator (saved and restored around it),
+    # which nothing in the main thread touches meanwhile.
     nsftsmc_future = in_background(lambda: evaluate(init, controller="nsftsmc"))
     first_step = None
     if state is None:
