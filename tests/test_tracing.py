@@ -1,7 +1,7 @@
 """The two-link loop is traced once per program: `ClosedLoop.evaluate` and the digital loop's plant and law are
-jitted, so diffrax's many call sites (7 for the vector field and 4 for the saved signals of one solve; 8 for the
-plant and 2 for the law in a digital rollout, 8 for the plant before the loop was rotated) replay the controller
-and the plant in Python once, not at every site. Each test counts the Python calls made while one program is
+jitted, so diffrax's many call sites (7 for the vector field and 4 for the saved signals of one solve; 4 for the
+plant, 8 before the loop was rotated, and 2 for the law in a digital rollout) replay the controller and the plant
+in Python once, not at every site. Each test counts the Python calls made while one program is
 traced: without the jits they are 7 (the controller in a 0.05 s solve) and 8 (the plant in a digital rollout),
 measured on the commit before the jits."""
 

@@ -285,17 +285,23 @@ def test_resume_continues_exactly(quick_run, tmp_path):
     assert ra["after"] == rb["after"] and ra["targets"] == rb["targets"]
 
 
-@QUICK_GROUP
-def test_interrupt_leaves_best_gains_and_a_resumable_checkpoint(tmp_path, monkeypatch):
-    out = tmp_path / "interrupted"
+def interrupt_at(monkeypatch, iteration: int):
+    """Make the tuner's batch of `iteration` raise KeyboardInterrupt (as Ctrl-C there); returns the real function."""
     real_batch = optimize_gains.training_batch
 
-    def interrupt_at_2(seed, k, *rest):
-        if k == 2:
+    def interrupting(seed, k, *rest):
+        if k == iteration:
             raise KeyboardInterrupt
         return real_batch(seed, k, *rest)
 
-    monkeypatch.setattr(optimize_gains, "training_batch", interrupt_at_2)
+    monkeypatch.setattr(optimize_gains, "training_batch", interrupting)
+    return real_batch
+
+
+@QUICK_GROUP
+def test_interrupt_leaves_best_gains_and_a_resumable_checkpoint(tmp_path, monkeypatch):
+    out = tmp_path / "interrupted"
+    real_batch = interrupt_at(monkeypatch, 2)
     assert optimize_gains.main(QUICK + ["--out", str(out)]) == 130
     check_admissible(load_gains(out / "gains.json"))
     assert compare.load_history(out)["iteration"].tolist() == [0, 1]
@@ -312,14 +318,7 @@ def test_the_first_step_in_the_background_equals_the_main_threads(quick_run, tmp
     # iteration-0 checkpoint; resumed, it computes that step in the main thread: the history and the gains must be
     # the uninterrupted run's, bit for bit.
     out = tmp_path / "first"
-    real_batch = optimize_gains.training_batch
-
-    def interrupt_at_1(seed, k, *rest):
-        if k == 1:
-            raise KeyboardInterrupt
-        return real_batch(seed, k, *rest)
-
-    monkeypatch.setattr(optimize_gains, "training_batch", interrupt_at_1)
+    real_batch = interrupt_at(monkeypatch, 1)
     assert optimize_gains.main(QUICK + ["--out", str(out)]) == 130
     assert compare.load_history(out)["iteration"].tolist() == [0]
     monkeypatch.setattr(optimize_gains, "training_batch", real_batch)

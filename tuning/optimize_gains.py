@@ -340,6 +340,10 @@ def run(args: argparse.Namespace) -> int:
     # parameters; joined after the training) and the first training step (joined at iteration 1). Each is a pure
     # function of its inputs; CMA-ES's step draws from NumPy's global generator (saved and restored around it),
     # which nothing in the main thread touches meanwhile.
+    def step_at(k: int, theta, opt_state):
+        batch = training_batch(args.seed, k, args.batch, spread, args.robot)
+        return method.step(theta, opt_state, reparam, batch, args.horizon, weights, train_loop)
+
     nsftsmc_future = in_background(lambda: evaluate(init, controller="nsftsmc"))
     first_step = None
     if state is None:
@@ -347,9 +351,7 @@ def run(args: argparse.Namespace) -> int:
         theta = reparam.start()
         opt_state = method.init(theta, args.seed)
         if args.iters >= 1:
-            first_step = in_background(lambda: method.step(
-                theta, opt_state, reparam, training_batch(args.seed, 1, args.batch, spread, args.robot), args.horizon,
-                weights, train_loop))
+            first_step = in_background(lambda: step_at(1, theta, opt_state))
         sets = " and on held-out plants" if plants_heldout is not None else ""
         say(f"evaluating the starting gains on {args.heldout} held-out states{sets} "
             f"(ACCURATE, {args.heldout_t1:g} s) ...")  # fmt: skip
@@ -383,9 +385,7 @@ def run(args: argparse.Namespace) -> int:
             if k == 1 and first_step is not None:
                 step = first_step.result()
             else:
-                batch = training_batch(args.seed, k, args.batch, spread, args.robot)
-                step = method.step(state["theta"], state["opt_state"], reparam, batch, args.horizon, weights,
-                                   train_loop)
+                step = step_at(k, state["theta"], state["opt_state"])
             best, held = state["best"], None
             if k % args.eval_every == 0 or k == args.iters:
                 ev = evaluate(reparam.to_gains(step.theta))
