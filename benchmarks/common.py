@@ -81,7 +81,9 @@ def timed(fn: Callable[[], object], repeats: int, budget_s: float = float("inf")
 
 PI = {"pcoeff": 0.4, "icoeff": 0.3}
 """PI step-size control (diffrax's suggestion for mildly stiff problems): measured to cut the rejected
-Tsit5 steps of a rollout from ~20% to ~4% at the same tolerances (benchmarks/RESULTS.md)."""
+Tsit5 steps of a rollout from ~20% to ~4% at the same tolerances (benchmarks/RESULTS.md). STIFF's own control until
+2026-12-24 (it has a damped I control since, `sfftac_jax.simulate.STIFF`), so `--pi` with `--project-solvers stiff`
+or `validate_tier` runs that earlier tier."""
 
 
 def refuse_for_fixed_step(parser: argparse.ArgumentParser, tier: str, flag: str, given) -> None:

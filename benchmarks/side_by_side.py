@@ -85,7 +85,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="rtol = atol of the project's adaptive solves (default: each tier's tolerances)")
     p.add_argument("--chunk", type=positive_int, default=None, help="rollouts per compiled call (default: all n)")
     p.add_argument("--pi", action="store_true",
-                   help="PI step-size control (pcoeff 0.4, icoeff 0.3) instead of ACCURATE's I control")
+                   help="PI step-size control (pcoeff 0.4, icoeff 0.3; STIFF's until 2026-12-24) instead of each "
+                        "project tier's own (I control for ACCURATE, a damped I control for STIFF)")
     p.add_argument("--engine", choices=ENGINES, default="queue",
                    help="run_rollouts' engine: queue (default) or map (sfftac_jax/montecarlo.py)")
     p.add_argument("--lanes", type=positive_int, default=None,

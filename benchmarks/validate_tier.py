@@ -47,7 +47,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rtols", type=float_list, default=None,
                    help="rtol = atol values of the tier to check, against one ACCURATE run (default: the tier's own)")
     p.add_argument("--pi", action="store_true",
-                   help="the tier with PI step-size control (pcoeff 0.4, icoeff 0.3) instead of its I control")
+                   help="the tier with PI step-size control (pcoeff 0.4, icoeff 0.3; STIFF's until 2026-12-24) "
+                        "instead of its own")
     p.add_argument("--gains", metavar="FILE.json", default=None,
                    help="SFFTAC gains JSON (docs/metrics.md; default the paper's); NSFTSMC takes only its u_max")
     p.add_argument("--n", type=positive_int, default=1024, help="initial states (default 1024)")

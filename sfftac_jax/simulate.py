@@ -93,21 +93,30 @@ class SolverConfig(eqx.Module):
 # misses it by 1.5x, 1e-9 costs ~2% more steps). See benchmarks/RESULTS.md ("Accuracy against cost").
 ACCURATE = SolverConfig(solver=diffrax.Tsit5(), rtol=1e-9, atol=1e-8, dt=1e-4)
 FAST = SolverConfig(solver=RK4(), dt=2e-4, max_steps=100_000)
-# STIFF: Rodas5P (sfftac_jax/rosenbrock.py), L-stable, so the fast mode of rho does not cap its step, with PI
-# step-size control (pcoeff 0.4, icoeff 0.3: fewer rejected steps, each of which pays a Jacobian). rtol = atol =
-# 1e-7 reproduced ACCURATE's Monte-Carlo statistics on every set it was checked on. With Rodas5P's stages in a
+# STIFF: Rodas5P (sfftac_jax/rosenbrock.py), L-stable, so the fast mode of rho does not cap its step, with a damped
+# I step-size control (pcoeff 0, icoeff 0.3: the next step is the last one times safety x (1 / err)^(0.3 / q), q the
+# error estimate's order, so the step moves slowly, stays near the largest the tolerance allows and is rarely
+# rejected; a rejection pays the Jacobian and the inverse again). Over 10 s rollouts from 48 states it attempts
+# 5.2k steps (0.29k rejected) against 6.0k (0.64k) with the PI control STIFF had before (pcoeff 0.4, icoeff 0.3),
+# where plain I control (pcoeff 0, icoeff 1) attempted 6.5k (1.6k) against PI's 6.0k on 16 others: 1.12-1.17x the
+# PI tier's throughput (benchmarks/RESULTS.md, section 0). rtol = atol = 1e-7 reproduced
+# ACCURATE's Monte-Carlo statistics on every set it was checked on. With Rodas5P's stages in a
 # loop: 1024 fresh states of the default distribution for both controllers (seed 1: every settling time identical,
 # ISE within 8.7e-5 and 6.0e-6), 1024 more for SFFTAC (seed 2: identical, ISE within 1.5e-5) and the default run's
 # 4096 (seed 0: identical, ISE within 4.7e-5). With sin and cos as polynomials as well (trig.py, 1.3-1.5x the
 # throughput), for SFFTAC: seed 1 identical, ISE within 1.6e-5; seed 2 identical, 1.5e-5; the 4096 identical, 2.2e-5
-# (benchmarks/results/validate_tier_default_4096_trig.json).
+# (benchmarks/results/validate_tier_default_4096_trig.json). With the damped I control (2026-12-24): seed 1
+# identical for both controllers, ISE within 6.9e-5 (SFFTAC) and 2.0e-5 (NSFTSMC); seed 2 identical, 2.8e-5; the
+# 4096 identical, 2.9e-5; the committed tuned gains on seed 1 identical, 1.3e-5; every q(t1) within 8.4e-9 rad for
+# SFFTAC (benchmarks/results/validate_tier_damped_i_*.json). SFFTAC's worst ISE on seed 1 is 4.5x the PI tier's
+# (1.6e-5): the cheaper steps take part of the margin against the 1e-4 criterion.
 # 2e-7 (the tier for some hours of 2026-12-23) passed seeds 1 and 0 but moved one settling time of seed 2's 1024
 # by 0.01 s, a state whose error at a grid point lies just inside the band; 3e-7 moved two of the 4096, 5e-7 one
 # of seed 1's, 1e-6 three. How close a settling time lies to a flip, and the rare ISE outlier, depend on
 # round-off, even on a state's lane in the batch (python -m benchmarks.copies). python -m benchmarks.validate_tier;
 # benchmarks/RESULTS.md section 0.
 # Not held to 1e-6 rad on the whole grid, as ACCURATE is: mid-trajectory it is looser (tests/test_rosenbrock.py).
-STIFF = SolverConfig(solver=Rodas5P(), rtol=1e-7, atol=1e-7, dt=1e-4, pcoeff=0.4, icoeff=0.3)
+STIFF = SolverConfig(solver=Rodas5P(), rtol=1e-7, atol=1e-7, dt=1e-4, pcoeff=0.0, icoeff=0.3)
 
 SOLVERS = {"accurate": ACCURATE, "fast": FAST, "stiff": STIFF}
 """The tiers by the name that every command's --solver (and every benchmark's) takes."""
