@@ -93,10 +93,9 @@ def add_parser(sub) -> None:
                    help="auto (default): stiff where it was validated to give accurate's statistics and runs faster "
                         "(SFFTAC on the two-link arm with the paper gains, nominal plant, saturation and disturbance "
                         "on, t1 <= 10 s, --tol >= 0.01), accurate elsewhere (any --gains file included); accurate: "
-                        "adaptive Tsit5 rtol 1e-9, the reference (docs/montecarlo.md); stiff: Rodas5P rtol 1e-7, "
-                        "validated with saturation and disturbance on (benchmarks/results/: "
-                        "validate_tier_stage_loop_1e-7.json, _seed2_stage_loop.json, "
-                        "_default_4096_stage_loop_1e-7.json, _default_4096_trig.json); "
+                        "adaptive Tsit5 rtol 1e-9, the reference (docs/montecarlo.md); stiff: Rodas5P rtol 1e-7 "
+                        "with a damped I step-size control, validated with saturation and disturbance on "
+                        "(benchmarks/results/validate_tier_damped_i_{seed1,seed2,4096,tuned}.json); "
                         "fast: RK4 dt=2e-4")
     p.add_argument("--chunk", type=positive_int, default=DEFAULT_CHUNK,
                    help=f"rollouts per compiled call (default {DEFAULT_CHUNK}), made a multiple of the devices")
