@@ -161,13 +161,16 @@ plain_jacobian = jax.jit(jax.jacfwd(lambda a: a[1] ** 2 * a[0] / jnp.sqrt(a[0] *
 @settings(max_examples=100, deadline=None)
 @given(x=st.floats(-10, 10), xbar=st.floats(-50, 50), w=st.floats(1e-3, 1.0))
 @example(x=0.0, xbar=6.141277454367355e-154, w=0.125)  # a derivative of 3e-306 that one order flushes to 0
+@example(x=0.0, xbar=6.464745655046175e-152, w=0.001953125)  # 2e-300: xbar^2 varpi^2 = 1.6e-308 is flushed
 def test_quadratic_fraction_derivative_matches_autodiff_of_its_formula(x, xbar, w):
     """quadratic_fraction's own JVP rule (jax.custom_jvp), in x, xbar and varpi, inside and outside the layer,
     against JAX's autodiff of the plain formula xbar^2 x / sqrt(x^2 xbar^2 + varpi^2); reverse mode (the
     rule's transpose) against forward mode."""
     args = jnp.asarray([x, xbar, w])
     jac, plain = np.asarray(qf_jacobian(args)), np.asarray(plain_jacobian(args))
-    # atol's floor: XLA on a CPU flushes subnormal intermediates (below 2.2e-308) to zero, so a derivative of
-    # order 1e-306 may come out 0 in one order of operations and not in the other.
-    np.testing.assert_allclose(jac, plain, rtol=1e-10, atol=1e-12 * np.abs(plain).max() + 1e-300)
+    # atol's floor: XLA on a CPU flushes subnormal intermediates (below 2.2e-308) to zero, so a derivative may
+    # come out 0 in one order of operations and not in the other. The rule's products flush where
+    # xbar^2 varpi^2 (or xbar^2 |x| varpi) < 2.2e-308, i.e. for derivatives below ~2e-299 at this test's
+    # varpi >= 1e-3 and |x| <= 10 (a hypothesis draw found 2.1e-300 against 0); every larger one is held to 1e-10.
+    np.testing.assert_allclose(jac, plain, rtol=1e-10, atol=1e-12 * np.abs(plain).max() + 1e-290)
     np.testing.assert_allclose(np.asarray(qf_gradient(args)), jac, rtol=1e-12, atol=1e-300)
