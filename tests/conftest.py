@@ -50,3 +50,12 @@ import jax  # noqa: E402
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_compilation_cache_dir", os.environ["SFFTAC_TEST_XLA_CACHE"])
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+# The hypothesis tests draw the same examples on every run (derandomize), so that whether a commit passes CI does
+# not depend on the draw. HYPOTHESIS_PROFILE=explore draws new ones each run (a failing draw is kept in
+# tests/.hypothesis and replayed first); that is how the quadratic_fraction edge in test_inequalities was found.
+from hypothesis import settings  # noqa: E402
+
+settings.register_profile("deterministic", derandomize=True)
+settings.register_profile("explore", derandomize=False)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "deterministic"))
