@@ -123,6 +123,34 @@ def test_robust_mean_drops_failed_and_exploded_states():
     assert none.n_dropped == 5 and none.cost == math.inf and not none.grad.any()
 
 
+
+def test_vmapped_heldout_sets_of_other_sizes_run_one_program_and_keep_their_rows(monkeypatch):
+    """A vmapped continuous evaluation (an n-joint arm's `robot_lanes`) pads its rows to whole lane groups on
+    every device, so that a set of 3 and one of 4 rows run with the same input shapes (one compiled program);
+    each real row's metrics match those of the rows one at a time, and the padding rows are dropped."""
+    n_dev = len(jax.devices())
+    assert heldout.lane_groups(3, 2) == heldout.lane_groups(4, 2) == 4
+    assert heldout.lane_groups(1, 2) == 2 and heldout.lane_groups(5, 2) == (8 if n_dev >= 2 else 6)
+    loop = paper_closed_loop()
+    x0s = np.array(heldout.heldout_states(7, 4))
+    x0s[:, :2] *= 0.2  # short rollouts: 0.5 s of ACCURATE
+    plants = sample_plants(jax.random.PRNGKey(3), 4, PlantSpread(0.1), paper_true_arm())
+    shapes, plain = [], heldout.map_states
+
+    def recording(fn, args, rows, lanes=None, compiler_options=None):
+        shapes.append(jax.tree.leaves(rows)[0].shape[0])
+        return plain(fn, args, rows, lanes=lanes, compiler_options=compiler_options)
+
+    monkeypatch.setattr(heldout, "map_states", recording)
+    three = heldout.evaluate(loop, jax.tree.map(lambda a: np.asarray(a)[:3], (x0s, plants)), 0.5, lanes=2)
+    four = heldout.evaluate(loop, (x0s, plants), 0.5, lanes=2)
+    alone = heldout.evaluate(loop, (x0s, plants), 0.5)  # one row at a time: no padding
+    assert shapes == [heldout.lane_groups(3, 2), heldout.lane_groups(4, 2), 4]
+    assert three["ise"].shape == (3,) and four["ise"].shape == (4,)
+    np.testing.assert_allclose(three["ise"], alone["ise"][:3], rtol=1e-7)
+    np.testing.assert_allclose(four["ise"], alone["ise"], rtol=1e-7)
+    np.testing.assert_array_equal(four["settle_time"], alone["settle_time"])
+
 # ---- the gradient the tuner uses against finite differences of a converged solve -------------------
 
 

@@ -77,11 +77,31 @@ def evaluate(
     if digital is not None:
         lanes = DIGITAL_LANES
     x0s, plants = batch
-    ids = np.arange(len(x0s)) if noise_ids is None else noise_ids
+    n = len(x0s)
+    ids = np.arange(n) if noise_ids is None else noise_ids
     rows = (x0s, plants, np.asarray(ids, dtype=np.float64))
+    if digital is None and lanes is not None:
+        rows = jax.tree.map(lambda a: _pad_rows(np.asarray(a), lane_groups(n, lanes)), rows)
     dynamic, static = split_loop(loop)
     fn = HeldOutRollout(float(t1), digital, static)
-    return map_states(fn, (dynamic, np.asarray(noise_seed, np.int64)), rows, lanes=lanes)
+    out = map_states(fn, (dynamic, np.asarray(noise_seed, np.int64)), rows, lanes=lanes)
+    return {k: v[:n] for k, v in out.items()}
+
+
+def lane_groups(n: int, lanes: int) -> int:
+    """n rows padded to whole groups of `lanes` on every device: the rows a vmapped continuous evaluation runs.
+
+    Why: sets of other sizes then share one compiled program (the nominal set's 12 states and two paper cases,
+    the uncertain set's 12 states: 7 and 6 rows a device, 8 both), and a PUMA 560 program takes 12-17 s to
+    compile. The padding costs little, since a device's vmapped lanes run in lockstep until the slowest is done.
+    """
+    n_dev = min(len(jax.devices()), n)
+    return n_dev * lanes * math.ceil(n / (n_dev * lanes))
+
+
+def _pad_rows(a: np.ndarray, n: int) -> np.ndarray:
+    """a's leading axis padded to n by repeating its last row (a real rollout, so it cannot fail on its own)."""
+    return np.concatenate([a, np.repeat(a[-1:], n - a.shape[0], axis=0)])
 
 
 def row_costs(metrics: dict, weights: CostWeights, t1: float = HELDOUT_T1, u_max=None) -> np.ndarray:
