@@ -16,6 +16,7 @@ from sfftac_jax.simulate import SAVE_DT, save_grid
 from sfftac_jax.uncertainty import PlantSpread, batch_of, sample_plants
 
 from . import deployment, gap, heldout
+from .background import in_background
 from .objective import CostWeights
 
 PAPER_T_MAX = t_max(SFFTACGains(), DEFAULT_ZETA)
@@ -241,8 +242,15 @@ def robustness_checks(args, robot, state: dict, evaluate: Evaluator, spread: Pla
     held = {"before": state["before"], "after": state["best"], "nsftsmc": nsftsmc}
     known = {label: {name: ev["stats"][f"digital_{name}"] for name in sets if f"digital_{name}" in ev["stats"]}
              for label, ev in held.items() if ev is not None}
-    stats = {label: deployment.evaluate_conditions(loop, sets, t1, weights, seed, evaluate.u_max, known.get(label))
-             for label, loop in loops.items()}
+
+    def conditions(label: str) -> dict:
+        return deployment.evaluate_conditions(loops[label], sets, t1, weights, seed, evaluate.u_max, known.get(label))
+
+    # NSFTSMC's conditions in a thread of their own (tuning.background): its programs (another controller's)
+    # compile on the other core while the starting gains' compile here; the tuned gains then run those programs.
+    nsftsmc_conditions = in_background(lambda: conditions("nsftsmc"))
+    before_after = {label: conditions(label) for label in ("before", "after")}
+    stats = {**before_after, "nsftsmc": nsftsmc_conditions.result()}
     out = {"deployment": {"conditions": {k: d.describe() for k, d in deployment.CONDITIONS.items()},
                           "noise_seed": seed, **stats,
                           "targets": deployment.deployment_targets(stats["before"], stats["after"])},
