@@ -47,6 +47,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
+from tqdm import tqdm  # noqa: E402
 
 from sfftac_jax.cli import positive_float, positive_int  # noqa: E402
 from sfftac_jax.closed_loop import paper_closed_loop  # noqa: E402
@@ -114,6 +115,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="measure every tolerance of --cvodes-rtols and --lsoda-rtols (not only the loosest accurate "
                         "one) and plot rollouts per second against the final-state error of every row, the project's "
                         "tiers as listed in --project-solvers; a point outside --tol-final is then not a failure")
+    p.add_argument("--rounds", type=positive_int, default=1,
+                   help="after the table's measurement, rounds 2..ROUNDS run each project tier and each accurate "
+                        "CVODES row of the table once more, back to back, and report the ratio to CVODES in each "
+                        "round (JSON: rounds), so that a change of the machine's speed between the project's and "
+                        "CVODES's repeats shows as the spread of the ratios (default 1: none)")
     p.add_argument("--tol-final", type=positive_float, default=1e-6,
                    help="required max |q(t1) - q_ref(t1)| [rad] (default 1e-6)")
     add_common_args(p, "side_by_side")
@@ -142,11 +148,14 @@ def main(argv=None) -> int:
     rows, finals, attempts = [], [], []
 
     project_runs = []
+    again = []  # per row of the table that the rounds repeat (project tiers, then CVODES): one run -> seconds
     for tier, tier_rtol in tiers:
         solver = solver_from_args(tier, rtol=tier_rtol or args.project_rtol, pi=args.pi)
         runs = [rollouts(args.engine, loop, x0s, args.t1, solver, n_dev, args.chunk, args.lanes, desc=tier)
                 for _ in range(args.repeats)]
         project_runs.append(runs[0])
+        again.append(lambda solver=solver, tier=tier: rollouts(args.engine, loop, x0s, args.t1, solver, n_dev,
+                                                               args.chunk, args.lanes, desc=tier).run_s)
         pi = " PI" if args.pi else ""
         row = _row(f"project {tier} (montecarlo.run_rollouts, engine {args.engine})",
                    f"{type(solver.solver).__name__} rtol={solver.rtol:g} atol={solver.atol:g}{pi}, "
@@ -195,7 +204,11 @@ def main(argv=None) -> int:
             row = _row(f"CasADi + CVODES {method.upper()}", f"Newton, rtol=atol={rtol:g}, map over {threads} threads",
                        args.n, args.n, times, 0.0)
             row.update(cvodes_stats(sample, P, args.t1, method=method, rtol=rtol))
+            was_chosen = chosen
             chosen = keep(row, y, error_of(y, args.n), rtol == min(args.cvodes_rtols), chosen)
+            if chosen and not was_chosen:
+                again.append(lambda m=method, r=rtol: timed(
+                    lambda: cvodes_final_states(x0s, P, args.t1, threads, method=m, rtol=r), 1)[0][0])
             if chosen and not args.work_precision:
                 break
 
@@ -245,6 +258,8 @@ def main(argv=None) -> int:
         row["project_speedup"] = rows[0]["rollouts_per_s"] / row["rollouts_per_s"]
         row["x_cvodes"] = row["rollouts_per_s"] / peak if peak else None
 
+    repeated = [r for r in rows if r["method"].startswith(("project ", "CasADi"))]  # the rows `again` runs
+    rounds = interleaved_rounds(args.rounds, repeated, again, args.n)
     print(table(rows, [("method", "method", ""), ("setting", "setting", ""), ("states_run", "states", "d"),
                        ("best_s", "run s", ".2f"), ("extrapolated_s", f"s for {args.n}", ".1f"),
                        ("rollouts_per_s", "rollouts/s", ".2f"), ("steps_per_rollout", "steps", ".0f"),
@@ -253,10 +268,14 @@ def main(argv=None) -> int:
     print(f"reference ({reference_solver.rtol:g}) took {reference_s:.1f} s; times for subsets are extrapolated per "
           f"rollout to n = {args.n}; steps and RHS calls: mean over the first {len(sample)} states (project: "
           "accepted steps; LSODA, RK4, solve_ivp: over the states they ran)")
+    for row in rows[: len(tiers)] if rounds else ():
+        ratios = [row["x_cvodes"]] + [r["x_cvodes"][_label(row)] for r in rounds]
+        print(f"{_label(row)}: x CVODES in rounds 1..{args.rounds}: {', '.join(f'{x:.2f}' for x in ratios)} "
+              f"(min {min(ratios):.2f}, median {float(np.median(ratios)):.2f})")
     accurate = all(r["accurate"] for r in rows)
     config = {k: v for k, v in vars(args).items() if k != "out"}
     save(out, "side_by_side", config, rows, reference={"rtol": args.reference_rtol, "seconds": reference_s},
-         attempts=attempts, accuracy_met=accurate, x0=x0s)
+         attempts=attempts, accuracy_met=accurate, x0=x0s, rounds=rounds)
     if args.work_precision:
         save_figure(work_precision_figure(rows + attempts, args.tol_final, args.n, args.t1), args.work_precision)
         print(f"wrote {args.work_precision}")
@@ -269,6 +288,27 @@ def main(argv=None) -> int:
         print(f"ACCURACY NOT MET (> {args.tol_final:g} rad): {failed}")
         return 1
     return 0
+
+
+def _label(row: dict) -> str:
+    return f"{row['method']} ({row['setting']})"
+
+
+def interleaved_rounds(k: int, rows: list[dict], again: list, n: int) -> list[dict]:
+    """Rounds 2..k: each of `rows` (the project's tiers, then the table's accurate CVODES rows) run once more by
+    its entry of `again` (one run -> wall seconds), back to back, and its rollouts per second and ratio to the
+    fastest CVODES row of the same round. Why: the table's rows are best-of-repeats taken minutes apart, and this
+    machine's speed moves within minutes; a ratio of runs seconds apart is the measure of the one against the
+    other, and the rounds' spread says how far a single run can be trusted."""
+    cvodes = [_label(r) for r in rows if r["method"].startswith("CasADi") and r["accurate"]]
+    if k <= 1 or not cvodes:
+        return []
+    out = []
+    for i in tqdm(range(2, k + 1), desc="rounds", unit="round"):
+        rates = {_label(row): n / run_once() for row, run_once in zip(rows, again, strict=True)}
+        peak = max(rates[label] for label in cvodes)
+        out.append({"round": i, "rollouts_per_s": rates, "x_cvodes": {lb: v / peak for lb, v in rates.items()}})
+    return out
 
 
 def family(row: dict) -> str:

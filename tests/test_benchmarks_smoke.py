@@ -144,9 +144,16 @@ def test_side_by_side(tmp_path):
     # RK4 at dt = 5e-3 is far too coarse for the boundary layer of rho: the accuracy check must catch it.
     rc, data = run(side_by_side, tmp_path, "--n", 3, "--t1", 0.05, "--scipy-subset", 1, "--numba-dt", 5e-3,
                    "--repeats", 1, "--tol-final", 1e-8, "--project-solvers", "accurate", "--cvodes-rtols", "1e-6,1e-12",
-                   "--cvodes-methods", "bdf", "--lsoda-subset", 2, "--lsoda-rtols", "1e-12", "--stats-sample", 1)
+                   "--cvodes-methods", "bdf", "--lsoda-subset", 2, "--lsoda-rtols", "1e-12", "--stats-sample", 1,
+                   "--rounds", 3)
     rows = {r["method"].split()[0]: r for r in data["results"]}
     assert set(rows) == {"project", "numba", "scipy", "CasADi", "SciPy"}
+    # Rounds 2 and 3 repeat the project's tier and the table's accurate CVODES row (not the inaccurate 1e-6 one).
+    labels = {f"{rows[m]['method']} ({rows[m]['setting']})" for m in ("project", "CasADi")}
+    assert [r["round"] for r in data["rounds"]] == [2, 3]
+    for r in data["rounds"]:
+        assert set(r["rollouts_per_s"]) == set(r["x_cvodes"]) == labels
+        assert all(v > 0 for v in r["rollouts_per_s"].values()) and 1.0 in r["x_cvodes"].values()
     assert rc == 1 and not data["accuracy_met"]
     assert rows["project"]["accurate"] and rows["scipy"]["accurate"] and not rows["numba"]["accurate"]
     assert rows["scipy"]["states_run"] == 1 and rows["numba"]["states_run"] == 3 and rows["SciPy"]["states_run"] == 2
