@@ -3,7 +3,7 @@
     python -m benchmarks.side_by_side [--n 1024] [--t1 10] [--project-solvers accurate,stiff]
                                       [--cvodes-rtols 1e-6,1e-7,1e-8] [--lsoda-subset 32] [--lsoda-rtols 1e-7,1e-8]
                                       [--scipy-subset 8] [--scipy-method RK45] [--numba-dt 1e-5] [--numba-subset N]
-                                      [--out FILE.json]
+                                      [--rounds K] [--out FILE.json]
 
 (a) the project: its Monte-Carlo function `sfftac_jax.montecarlo.run_rollouts` (sharded over every CPU
     device), once per solver tier of --project-solvers; it computes the metrics on the 0.01 s grid, the
@@ -25,6 +25,10 @@ Tsit5 at rtol = atol = --reference-rtol, default 1e-11) of the same states, and 
 after writing the JSON) unless every method's max |q(t1) - q_ref(t1)| is at most --tol-final (1e-6 rad).
 SciPy is too slow for 1024 rollouts: it runs on the first --scipy-subset states and its time per rollout
 is extrapolated to n (the table says so).
+
+--rounds K repeats the project's tiers and the table's accurate CVODES rows once each, back to back, in rounds
+2..K, and prints and saves (JSON: rounds) each round's ratio to CVODES: the machine's speed can move between the
+table's best-of-repeats, which are minutes apart.
 
 --work-precision FILE.png sweeps instead: every tolerance of --cvodes-rtols and --lsoda-rtols is measured
 (the table keeps the loosest accurate one, the JSON's `attempts` hold the others), the project's tiers are
