@@ -430,9 +430,14 @@ def map_states(fn: Callable[..., dict] | Hashable, args, rows, lanes: int | None
     n = jax.tree.leaves(rows)[0].shape[0]
     n_dev = min(len(jax.devices()), n)
     padded = n_dev * math.ceil(n / n_dev)
-    block = jax.tree.map(lambda a: np.concatenate([a, np.repeat(a[-1:], padded - n, axis=0)]), rows)
+    block = jax.tree.map(lambda a: pad_rows(a, padded), rows)
     out = with_known_options(lambda key: _compiled_map(type(fn), fn, n_dev, lanes, key)(args, block), compiler_options)
     return {k: np.asarray(v)[:n] for k, v in out.items()}
+
+
+def pad_rows(a: np.ndarray, n: int) -> np.ndarray:
+    """a's leading axis padded to n by repeating its last row (a real rollout, so it cannot fail on its own)."""
+    return np.concatenate([a, np.repeat(a[-1:], n - a.shape[0], axis=0)])
 
 
 def split_loop(loop: ClosedLoop) -> tuple:

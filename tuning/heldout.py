@@ -17,7 +17,7 @@ from sfftac_jax.batch import rollout_metrics
 from sfftac_jax.closed_loop import ClosedLoop
 from sfftac_jax.digital import DigitalLoop, digital_rollout_metrics, row_key
 from sfftac_jax.metrics import TOL
-from sfftac_jax.montecarlo import DIGITAL_LANES, map_states, percentile_inf, split_loop
+from sfftac_jax.montecarlo import DIGITAL_LANES, map_states, pad_rows, percentile_inf, split_loop
 from sfftac_jax.robots import get_robot
 from sfftac_jax.simulate import ACCURATE
 
@@ -81,7 +81,7 @@ def evaluate(
     ids = np.arange(n) if noise_ids is None else noise_ids
     rows = (x0s, plants, np.asarray(ids, dtype=np.float64))
     if digital is None and lanes is not None:
-        rows = jax.tree.map(lambda a: _pad_rows(np.asarray(a), lane_groups(n, lanes)), rows)
+        rows = jax.tree.map(lambda a: pad_rows(np.asarray(a), lane_groups(n, lanes)), rows)
     dynamic, static = split_loop(loop)
     fn = HeldOutRollout(float(t1), digital, static)
     out = map_states(fn, (dynamic, np.asarray(noise_seed, np.int64)), rows, lanes=lanes)
@@ -97,11 +97,6 @@ def lane_groups(n: int, lanes: int) -> int:
     """
     n_dev = min(len(jax.devices()), n)
     return n_dev * lanes * math.ceil(n / (n_dev * lanes))
-
-
-def _pad_rows(a: np.ndarray, n: int) -> np.ndarray:
-    """a's leading axis padded to n by repeating its last row (a real rollout, so it cannot fail on its own)."""
-    return np.concatenate([a, np.repeat(a[-1:], n - a.shape[0], axis=0)])
 
 
 def row_costs(metrics: dict, weights: CostWeights, t1: float = HELDOUT_T1, u_max=None) -> np.ndarray:
