@@ -415,13 +415,14 @@ def _compiled_map(kind: type, fn: Callable, n_dev: int, lanes: int | None, optio
 
 
 def map_states(fn: Callable[..., dict] | Hashable, args, rows, lanes: int | None = None,
-               compiler_options: dict | None = None) -> dict[str, np.ndarray]:
+               compiler_options: dict | None = None, pad_to: int | None = None) -> dict[str, np.ndarray]:
     """{key: (B, ...)} = fn(args, row) for every row of `rows`, sharded over every device, as host NumPy arrays.
 
     rows: an array (B, d) or a pytree of arrays that share the leading axis B (e.g. (x0s, plants)).
     fn must be hashable by value (a NamedTuple with __call__), so that equal configurations share
     one compile; args is a pytree of arrays, replicated on every device. The batch is padded to
-    a multiple of the device count by repeating its last row. lanes: rows vmapped together on
+    a multiple of the device count by repeating its last row, and to at least `pad_to` rows if given (so that
+    batches of other sizes run one compiled program, `tuning.heldout.lane_groups`). lanes: rows vmapped together on
     a device (None: one at a time, the right choice for rollouts of very different lengths).
     compiler_options: XLA options on CPUs (e.g. CPU_COMPILER_OPTIONS; a jaxlib that does not know one
     compiles without them, as run_rollouts).
@@ -429,15 +430,10 @@ def map_states(fn: Callable[..., dict] | Hashable, args, rows, lanes: int | None
     rows = jax.tree.map(lambda a: np.asarray(a, dtype=np.float64), rows)
     n = jax.tree.leaves(rows)[0].shape[0]
     n_dev = min(len(jax.devices()), n)
-    padded = n_dev * math.ceil(n / n_dev)
-    block = jax.tree.map(lambda a: pad_rows(a, padded), rows)
+    padded = n_dev * math.ceil(max(n, pad_to or n) / n_dev)
+    block = jax.tree.map(lambda a: np.concatenate([a, np.repeat(a[-1:], padded - n, axis=0)]), rows)
     out = with_known_options(lambda key: _compiled_map(type(fn), fn, n_dev, lanes, key)(args, block), compiler_options)
     return {k: np.asarray(v)[:n] for k, v in out.items()}
-
-
-def pad_rows(a: np.ndarray, n: int) -> np.ndarray:
-    """a's leading axis padded to n by repeating its last row (a real rollout, so it cannot fail on its own)."""
-    return np.concatenate([a, np.repeat(a[-1:], n - a.shape[0], axis=0)])
 
 
 def split_loop(loop: ClosedLoop) -> tuple:

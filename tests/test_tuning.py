@@ -18,6 +18,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+import sfftac_jax.montecarlo as mc
 from sfftac_jax import PAPER_CASES
 from sfftac_jax.bounds import t_max
 from sfftac_jax.closed_loop import paper_closed_loop
@@ -126,7 +127,7 @@ def test_robust_mean_drops_failed_and_exploded_states():
 
 def test_vmapped_heldout_sets_of_other_sizes_run_one_program_and_keep_their_rows(monkeypatch):
     """A vmapped continuous evaluation (an n-joint arm's `robot_lanes`) pads its rows to whole lane groups on
-    every device, so that a set of 3 and one of 4 rows run with the same input shapes (one compiled program);
+    every device, so that a set of 3 and one of 4 rows reach the compiled program with the same shapes (one program);
     each real row's metrics match those of the rows one at a time, and the padding rows are dropped."""
     n_dev = len(jax.devices())
     assert heldout.lane_groups(3, 2) == heldout.lane_groups(4, 2) == 4
@@ -135,17 +136,24 @@ def test_vmapped_heldout_sets_of_other_sizes_run_one_program_and_keep_their_rows
     x0s = np.array(heldout.heldout_states(7, 4))
     x0s[:, :2] *= 0.2  # short rollouts: 0.5 s of ACCURATE
     plants = sample_plants(jax.random.PRNGKey(3), 4, PlantSpread(0.1), paper_true_arm())
-    shapes, plain = [], heldout.map_states
+    shapes, compiled = [], mc._compiled_map
 
-    def recording(fn, args, rows, lanes=None, compiler_options=None):
-        shapes.append(jax.tree.leaves(rows)[0].shape[0])
-        return plain(fn, args, rows, lanes=lanes, compiler_options=compiler_options)
+    def recording(*key):  # the rows each evaluation's compiled program receives
+        program = compiled(*key)
 
-    monkeypatch.setattr(heldout, "map_states", recording)
-    three = heldout.evaluate(loop, jax.tree.map(lambda a: np.asarray(a)[:3], (x0s, plants)), 0.5, lanes=2)
-    four = heldout.evaluate(loop, (x0s, plants), 0.5, lanes=2)
+        def run(args, block):
+            shapes.append(jax.tree.leaves(block)[0].shape[0])
+            return program(args, block)
+
+        return run
+
+    monkeypatch.setattr(mc, "_compiled_map", recording)
+    # 4 lanes: whole lane groups are more rows than the device count's padding alone (4 and 4 on two devices).
+    three = heldout.evaluate(loop, jax.tree.map(lambda a: np.asarray(a)[:3], (x0s, plants)), 0.5, lanes=4)
+    four = heldout.evaluate(loop, (x0s, plants), 0.5, lanes=4)
     alone = heldout.evaluate(loop, (x0s, plants), 0.5)  # one row at a time: no padding
-    assert shapes == [heldout.lane_groups(3, 2), heldout.lane_groups(4, 2), 4]
+    assert heldout.lane_groups(3, 4) == heldout.lane_groups(4, 4) == 4 * min(n_dev, 3)
+    assert shapes == [heldout.lane_groups(3, 4), heldout.lane_groups(4, 4), 4]
     assert three["ise"].shape == (3,) and four["ise"].shape == (4,)
     np.testing.assert_allclose(three["ise"], alone["ise"][:3], rtol=1e-7)
     np.testing.assert_allclose(four["ise"], alone["ise"], rtol=1e-7)

@@ -17,7 +17,7 @@ from sfftac_jax.batch import rollout_metrics
 from sfftac_jax.closed_loop import ClosedLoop
 from sfftac_jax.digital import DigitalLoop, digital_rollout_metrics, row_key
 from sfftac_jax.metrics import TOL
-from sfftac_jax.montecarlo import DIGITAL_LANES, map_states, pad_rows, percentile_inf, split_loop
+from sfftac_jax.montecarlo import DIGITAL_LANES, map_states, percentile_inf, split_loop
 from sfftac_jax.robots import get_robot
 from sfftac_jax.simulate import ACCURATE
 
@@ -77,15 +77,12 @@ def evaluate(
     if digital is not None:
         lanes = DIGITAL_LANES
     x0s, plants = batch
-    n = len(x0s)
-    ids = np.arange(n) if noise_ids is None else noise_ids
+    ids = np.arange(len(x0s)) if noise_ids is None else noise_ids
     rows = (x0s, plants, np.asarray(ids, dtype=np.float64))
-    if digital is None and lanes is not None:
-        rows = jax.tree.map(lambda a: pad_rows(np.asarray(a), lane_groups(n, lanes)), rows)
+    pad_to = lane_groups(len(x0s), lanes) if digital is None and lanes is not None else None
     dynamic, static = split_loop(loop)
     fn = HeldOutRollout(float(t1), digital, static)
-    out = map_states(fn, (dynamic, np.asarray(noise_seed, np.int64)), rows, lanes=lanes)
-    return {k: v[:n] for k, v in out.items()}
+    return map_states(fn, (dynamic, np.asarray(noise_seed, np.int64)), rows, lanes=lanes, pad_to=pad_to)
 
 
 def lane_groups(n: int, lanes: int) -> int:
