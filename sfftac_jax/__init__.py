@@ -2,9 +2,16 @@
 
 float64 is switched on at import: the paper's boundary layers (varpi = 1e-3) and the 1e-6 rad
 accuracy target are below what float32 resolves.
+
+A command line of the project (python -m sfftac_jax, tuning.*, benchmarks.*) gets the signal policy of
+`sfftac_jax.interrupts` here, before JAX is imported, so that Ctrl-C or SIGTERM at any moment stops it cleanly.
 """
 
-import jax
+from . import interrupts
+
+interrupts.install_for_entry_points()
+
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 

@@ -11,6 +11,7 @@ import math
 import re
 import sys
 
+from . import interrupts
 from .controllers import controller_names, get_controller, load_params
 from .digital import DigitalError
 from .gains import GainsError, SFFTACGains
@@ -96,14 +97,41 @@ def zeta_type(text: str) -> float:
     return x
 
 
-def positive_int(text: str) -> int:
+INT_MAX = 2**53
+"""The largest count any flag accepts: past it a float64 no longer holds every integer, and a count of 10^400
+(an OverflowError in the memory estimates) means a typo, not a run."""
+
+
+def _short_text(text: str, limit: int = 40) -> str:
+    """An argument as shown in a message: a 400-digit number cut to `limit` characters."""
+    return text if len(text) <= limit else f"{text[:limit - 3]}... ({len(text)} characters)"
+
+
+def int_in(text: str, lo: int, hi: int, hi_text: str | None = None) -> int:
+    """The one integer check of the command lines: `text` as an int in [lo, hi], else one ArgumentTypeError."""
     try:
-        x = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if x < 1:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text}")
+        x = int(text.strip()) if isinstance(text, str) else int(text)
+    except (ValueError, TypeError):  # int() also refuses more than 4300 digits with a ValueError
+        raise argparse.ArgumentTypeError(f"{_short_text(str(text))!r} is not an integer") from None
+    if not lo <= x <= hi:
+        bound = f"[{lo}, {hi_text or hi}]"
+        raise argparse.ArgumentTypeError(f"must be an integer in {bound}, got {_short_text(str(text))}")
     return x
+
+
+def int_type(lo: int, hi: int, hi_text: str | None = None):
+    """An argparse type: an integer in [lo, hi] (`int_in`)."""
+
+    def parse(text: str) -> int:
+        return int_in(text, lo, hi, hi_text)
+
+    parse.__name__ = f"integer in [{lo}, {hi_text or hi}]"
+    return parse
+
+
+def positive_int(text: str) -> int:
+    """A count: an integer in [1, 2^53]."""
+    return int_in(text, 1, INT_MAX, "2^53")
 
 
 def nonnegative_float(text: str) -> float:
@@ -134,13 +162,12 @@ def unit_fraction(text: str) -> float:
 
 def nonnegative_int(text: str) -> int:
     """An integer in [0, 1000] (the tuner's --adversary)."""
-    try:
-        x = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if not 0 <= x <= 1000:
-        raise argparse.ArgumentTypeError(f"must be an integer in [0, 1000], got {text}")
-    return x
+    return int_in(text, 0, 1000)
+
+
+def count_or_zero(text: str) -> int:
+    """A count that may be 0 (off): an integer in [0, 2^53] (the tuner's --test)."""
+    return int_in(text, 0, INT_MAX, "2^53")
 
 
 def t_max_bound(text: str) -> float:
@@ -225,14 +252,21 @@ def velocity_mode(text: str) -> tuple[str, float]:
 
 
 def seed_int(text: str) -> int:
-    """A seed: an integer in [0, 2^32)."""
+    """A seed: an integer in [0, 2^32) (what jax.random.PRNGKey takes without wrapping around)."""
+    return int_in(text, 0, 2**32 - 1, "2^32 - 1")
+
+
+def host_port(text: str) -> str:
+    """--coordinator HOST:PORT, PORT in [1, 65535] (an IPv6 host in brackets: [::1]:1234)."""
+    host, sep, port = str(text).rpartition(":")
+    if not sep or not host or not port:
+        raise argparse.ArgumentTypeError(f"{_short_text(str(text))!r}: expected HOST:PORT, e.g. localhost:1234")
     try:
-        x = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if not 0 <= x < 2**32:
-        raise argparse.ArgumentTypeError(f"must be an integer in [0, 2^32), got {text}")
-    return x
+        int_in(port, 1, 65535)
+    except argparse.ArgumentTypeError:
+        raise argparse.ArgumentTypeError(f"{_short_text(str(text))!r}: the port must be an integer in [1, 65535]"
+                                         ) from None
+    return text
 
 
 def add_digital_arguments(
@@ -289,9 +323,11 @@ def resolve_robot(args: argparse.Namespace):
     return get_robot(args.robot)
 
 
-NEGATIVE_NUMBER = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$|^-(inf|infinity|nan)$", re.IGNORECASE)
-"""A negative number as an argument. argparse's own pattern (Python <= 3.12) has no exponent, so that
-`--q-range -1e300 1e300` read -1e300 as an unknown option ("expected 2 arguments")."""
+_NUMBER = r"(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?|inf|infinity|nan"
+NEGATIVE_NUMBER = re.compile(rf"^-({_NUMBER})(:[-+]?({_NUMBER}))?$", re.IGNORECASE)
+"""A negative number as an argument, or a range LO:HI that starts with one. argparse's own pattern (Python <=
+3.12) has no exponent, so that `--q-range -1e300 1e300` read -1e300 as an unknown option ("expected 2
+arguments"), and `--payload -1:0` was "expected one argument" rather than the payload's own check."""
 
 
 class ArgumentParser(argparse.ArgumentParser):
@@ -319,12 +355,17 @@ def run_reporting_errors(run, args) -> int:
     Shared by every command line of the project (this one and `python -m tuning.optimize_gains`)."""
     try:
         return run(args)
-    except (UsageError, GainsError, OutputError, RolloutError, DigitalError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return 130
+    except BaseException as e:
+        if interrupts.received() is not None:  # a compiler killed by the same Ctrl-C: the signal's exit, not this
+            interrupts.stop(interrupts.received())
+        if isinstance(e, (UsageError, GainsError, OutputError, RolloutError, DigitalError, ValueError, OSError)):
+            # OSError: a file or folder the system refuses (permissions, a name too long), said in one line
+            print(f"error: {' '.join(str(e).split())}", file=sys.stderr)
+            return 2
+        if isinstance(e, KeyboardInterrupt):  # in-process callers; a command line stops through `interrupts`
+            print("interrupted", file=sys.stderr)
+            return 130
+        raise
     finally:
         release_out_dirs()  # unlock --out, and remove it if this run created it and wrote nothing
 

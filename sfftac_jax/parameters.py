@@ -16,6 +16,8 @@ from dataclasses import fields
 import equinox as eqx
 import jax.numpy as jnp
 
+from .io import InputError, read_json_input
+
 Range = tuple[float, bool, float, bool]
 """(low, low_inclusive, high, high_inclusive)."""
 
@@ -103,17 +105,14 @@ def _no_duplicates(pairs: list) -> dict:
 
 def read_json(path: str | os.PathLike, what: str = "gains file"):
     """The JSON value in `path`; every way it can fail is a GainsError naming the file."""
-    try:
-        with open(path) as f:
-            return json.load(f, object_pairs_hook=_no_duplicates)
+    try:  # regular files only, size-capped, a UTF-8 byte-order mark accepted (sfftac_jax.io)
+        return read_json_input(path, what, object_pairs_hook=_no_duplicates)
+    except InputError as e:
+        raise GainsError(str(e)) from None
     except _DuplicateKey as e:
         raise GainsError(f"{what} {str(path)!r}: key {e.args[0]!r} is given more than once") from None
     except RecursionError:
         raise GainsError(f"{what} {str(path)!r} is nested too deeply to be a gains object") from None
-    except FileNotFoundError:
-        raise GainsError(f"{what} {str(path)!r} does not exist") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise GainsError(f"{what} {str(path)!r} cannot be read: {e}") from None
     except json.JSONDecodeError as e:
         raise GainsError(f"{what} {str(path)!r} is not valid JSON: {e}") from None
     except ValueError as e:  # an integer of more than 4300 digits (Python's int-to-str limit)

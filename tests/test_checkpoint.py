@@ -314,7 +314,7 @@ def test_a_horizon_past_the_limit_is_refused_with_the_limit(tmp_path, capsys, fl
 def test_a_bound_that_is_an_npy_array_is_refused(tmp_path, capsys):
     np.save(tmp_path / "x.npy", np.zeros((2, 4)))
     err = one_line_error(capsys, ["--bound", str(tmp_path / "x.npy")], tmp_path / "out")
-    assert "is not a readable bound.npz (a single .npy array" in err
+    assert "is not a readable .npz archive (a single .npy array" in err
 
 
 @pytest.mark.parametrize(

@@ -34,21 +34,37 @@ def test_written_files_follow_the_umask(tmp_path, umask, mode):
         assert stat.S_IMODE((tmp_path / name).stat().st_mode) == mode, name
 
 
-def test_a_killed_write_leaves_a_temporary_the_next_run_removes(tmp_path):
+def killed() -> None:
+    """What SIGKILL leaves of this process's runs: the lock files with their lists, nothing cleaned up."""
+    while io._HELD:
+        _, held = io._HELD.popitem()
+        if held.lock is not None:
+            os.close(held.fd)  # the kernel drops the flock of a dead process
+    io._LIVE.clear()
+
+
+def test_a_killed_run_leaves_leftovers_the_next_run_removes_and_nothing_else(tmp_path):
     out = tmp_path / "out"
     out.mkdir()
-    # What SIGKILL during save_figure leaves: the temporary, never renamed and never deleted.
+    (out / "notes.tmp").write_text("the user's")
+    (out / ".hidden").write_text("the user's")
+    (out / ".notes.tmpabcdefgh").write_text("the user's, named like a temporary")
+    (out / ".sfftac-jax.staging-abcdefgh").mkdir()  # the user's too: no run listed it
+    io.prepare_out_dir(out)
     writing = io.atomic_path(out / "trajectory.png")
     tmp = writing.__enter__()
     tmp.write_bytes(b"\x89PNG half a figure")
     assert tmp.parent == out and tmp.name.startswith(".trajectory.png.tmp") and tmp.suffix != ".png"
     assert io.TEMPORARY.fullmatch(tmp.name)
-    (out / "notes.tmp").write_text("the user's")  # not ours: kept
-    (out / ".hidden").write_text("the user's")
-    io.prepare_out_dir(out)
-    assert files_under(out) == [".hidden", io.LOCK_NAME, "notes.tmp"]
+    staging = io.output_set(out)
+    stage = staging.__enter__()
+    (stage / "summary.json").write_text("{half")
+    killed()
+    io.prepare_out_dir(out)  # the next run: removes exactly what the killed one listed
+    users = [".hidden", ".notes.tmpabcdefgh", ".sfftac-jax.staging-abcdefgh", "notes.tmp"]
+    assert files_under(out) == sorted([*users, io.LOCK_NAME])
     io.release_out_dirs()
-    assert files_under(out) == [".hidden", "notes.tmp"]
+    assert files_under(out) == users
 
 
 def test_an_interrupted_figure_leaves_nothing(tmp_path):

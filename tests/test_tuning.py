@@ -425,7 +425,7 @@ def snapshot(folder):
         (["--horizon", "0.005"], "--horizon"),
         (["--init", '{"gamma2": 1.05}', "--max-t-max", "17.57"], "already exceeds --max-t-max 17.57 s"),
         (["--max-t-max", "10"], "the starting gains' T_max = 17.57 s (zeta = 0.5) already exceeds"),
-        (["--bound", "{not an npz}"], "is not a readable bound.npz"),
+        (["--bound", "{not an npz}"], "is not a readable .npz archive"),
         (["--rate", "continuous", "--continuous-fraction", "0.5"], "with --rate continuous every row is continuous"),
         (["--rate", "continuous", "--tv-cap", "1.2"], "--rate continuous has none"),
     ],

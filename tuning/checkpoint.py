@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sfftac_jax.io import atomic_path
+from sfftac_jax.io import InputError, atomic_path, load_npz, shown
 
 FORMAT = "sfftac-jax tuning checkpoint"
 VERSION = 2
@@ -55,8 +55,12 @@ def load(folder: Path, config: dict, method=None, theta0: np.ndarray | None = No
     fit `method` (a `tuning.methods` optimiser) started from theta0. `columns`: the history's."""
     where = f"--resume {str(folder)!r}"
     path = Path(folder) / FILENAME
-    if not path.is_file():
-        if (Path(folder) / OLD_FILENAME).exists():
+    try:
+        present, old = path.is_file(), (Path(folder) / OLD_FILENAME).exists()
+    except OSError as e:  # a folder that cannot be searched, a name too long
+        raise CheckpointError(f"{where} cannot be read: {e.strerror or e}") from None
+    if not present:
+        if old:
             raise CheckpointError(
                 f"{where}: {OLD_FILENAME} is a checkpoint of an older tuner, a Python pickle, which can run code "
                 "when loaded, so it is not read; start a new run"
@@ -101,11 +105,10 @@ def load(folder: Path, config: dict, method=None, theta0: np.ndarray | None = No
 
 def _read(path: Path) -> tuple:
     """(the JSON document, {name: array}) of a checkpoint file, loaded without pickle."""
-    loaded = np.load(path, allow_pickle=False)  # a pickle or an object array raises ValueError, unread
-    if not isinstance(loaded, np.lib.npyio.NpzFile):
-        raise CheckpointError("is a single .npy array, not a checkpoint archive")
-    with loaded as z:
-        arrays = {k: z[k] for k in z.files}
+    try:  # no pickle, a regular file, every member's header checked before it is read (sfftac_jax.io)
+        arrays = load_npz(path, FILENAME)
+    except InputError as e:
+        raise CheckpointError(f"cannot be read ({str(e).removeprefix(f'{FILENAME} {shown(path)} ')})") from None
     if JSON_MEMBER not in arrays:
         raise CheckpointError(f"has no {JSON_MEMBER}: not a checkpoint of this tuner ({FORMAT})")
     raw = arrays.pop(JSON_MEMBER)

@@ -17,12 +17,12 @@ t1 = 10 s, u_max = 30 N m, disturbance slow):
         --no-jit --out DIR
 """
 
-import zipfile
 from pathlib import Path
 
 import numpy as np
 from matplotlib.figure import Figure
 
+from sfftac_jax.io import load_npz
 from sfftac_jax.montecarlo import initial_error_norm
 from sfftac_jax.optimal_control import DISTURBANCES
 from sfftac_jax.plant import paper_true_arm
@@ -50,14 +50,7 @@ def load_bound(path: str | Path) -> dict:
     (t1 and u_max floats, disturbance a str) of a bound.npz, and its path; a file written without plant
     fields is on the paper's true plant. ValueError (one line) if it is not a bound file of the two-link arm."""
     name = f"--bound: {str(path)!r}"
-    try:
-        loaded = np.load(path, allow_pickle=False)
-        if not isinstance(loaded, np.lib.npyio.NpzFile):  # a .npy holds one array
-            raise ValueError("a single .npy array, not an .npz archive")
-        with loaded as z:
-            data = {k: np.asarray(z[k]) for k in z.files}
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
-        raise ValueError(f"{name} is not a readable bound.npz ({' '.join(str(e).split())})") from None
+    data = load_npz(path, "--bound:")  # a regular file, every member's header checked (sfftac_jax.io)
     missing = {"x0", "ise_star", "converged"} - set(data)
     if missing:
         raise ValueError(f"{name} has no {', '.join(sorted(missing))}: not a bound.npz")
@@ -70,6 +63,12 @@ def load_bound(path: str | Path) -> dict:
     for key in ("ise_star", "converged", *(f"plant_{f}" for f in PLANT_FIELDS)):
         if data[key].shape != (n,) or data[key].dtype.kind not in "biuf":
             raise ValueError(f"{name}: {key} is a {data[key].dtype} array of shape {data[key].shape}, not ({n},)")
+    ise_star = np.asarray(data["ise_star"], np.float64)
+    bad = np.flatnonzero(~(ise_star >= 0) & ~np.isnan(ise_star))  # NaN: a state the optimiser did not converge on
+    if bad.size or np.isinf(ise_star).any():
+        first = bad[0] if bad.size else int(np.flatnonzero(np.isinf(ise_star))[0])
+        raise ValueError(f"{name}: ise_star must be a least ISE, finite and >= 0 (or NaN where not converged); "
+                         f"row {first} is {ise_star[first]:g}")
     out = {**data, "path": str(path)}
     if "t1" not in data and "t" in data and data["t"].ndim == 1 and data["t"].size:
         out["t1"] = data["t"][-1]  # bound files written before t1 was recorded have the grid

@@ -33,6 +33,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
+from sfftac_jax import interrupts, io  # noqa: E402
 from sfftac_jax.bounds import DEFAULT_ZETA, gains_with_certificate, t_max  # noqa: E402
 from sfftac_jax.cli import (  # noqa: E402
     UsageError,
@@ -40,6 +41,7 @@ from sfftac_jax.cli import (  # noqa: E402
     add_digital_arguments,
     add_plant_arguments,
     add_robot_argument,
+    count_or_zero,
     digital_loop,
     nonnegative_float,
     nonnegative_int,
@@ -55,6 +57,7 @@ from sfftac_jax.cli import (  # noqa: E402
 )
 from sfftac_jax.controllers import get_controller, load_params  # noqa: E402
 from sfftac_jax.io import prepare_out_dir, write_json, write_text  # noqa: E402
+from sfftac_jax.montecarlo import check_batch_fits  # noqa: E402
 from sfftac_jax.parameters import to_dict  # noqa: E402
 from sfftac_jax.robots import get_robot  # noqa: E402
 from sfftac_jax.simulate import SAVE_DT, save_grid  # noqa: E402
@@ -163,7 +166,7 @@ def build_parser() -> argparse.ArgumentParser:
     h.add_argument("--eval-every", type=positive_int, default=5, help="held-out evaluation period, iterations (5)")
     h.add_argument("--checkpoint-every", type=positive_int, default=5, help="checkpoint period, iterations (5)")
     t = p.add_argument_group("test set (scored once, after the run: report.json's test section)")
-    t.add_argument("--test", type=nonnegative_int, default=None, metavar="N",
+    t.add_argument("--test", type=count_or_zero, default=None, metavar="N",
                    help="fresh test states, never used for training or selection; every target is scored on them "
                         "for the starting and the tuned parameters and NSFTSMC (default: as many as --heldout; 0: off)")
     t.add_argument("--test-seed", type=seed_int, default=4000, help="seed of the test states (4000)")
@@ -239,6 +242,7 @@ def check_inputs(args: argparse.Namespace):
             save_grid(t1, SAVE_DT)
         except ValueError as e:
             raise UsageError(f"{flag}: {e}") from None
+    check_sizes(args)
     if cls.certified:
         start_t_max = t_max(init, args.zeta, robot.n)
         max_t_max = start_t_max if args.max_t_max is None else args.max_t_max
@@ -273,6 +277,18 @@ def check_inputs(args: argparse.Namespace):
     else:
         out_arg = args.out
     return init, robot, reparam, certificate, bounds, method, config, state, out_arg
+
+
+def check_sizes(args: argparse.Namespace) -> None:
+    """The held-out, test and training sets fit in memory (montecarlo's estimate, `check_batch_fits`), before
+    anything is drawn: 10^12 held-out states otherwise end in an XLA check failure and a C++ stack trace."""
+    n_test = args.heldout if args.test is None else args.test
+    for flag, n, t1 in (("--heldout", args.heldout, args.heldout_t1), ("--test", n_test, args.heldout_t1),
+                        ("--batch", args.batch + 2, args.horizon)):
+        try:
+            check_batch_fits(n, t1)
+        except ValueError as e:
+            raise UsageError(f"{flag}: {e}") from None
 
 
 def write_gains(out: Path, gains: dict, zeta: float, n: int = 2, controller: str = "sfftac") -> None:
@@ -310,6 +326,26 @@ def training_tv_reference(args: argparse.Namespace, robot, params, spread: Plant
 def run(args: argparse.Namespace) -> int:
     init, robot, reparam, certificate, bounds, method, config, state, out_arg = check_inputs(args)
     out = prepare_out_dir(out_arg)
+    # A signal (Ctrl-C, SIGTERM; sfftac_jax.interrupts) saves the last completed iteration as the checkpoint;
+    # before the first checkpoint there is nothing to resume, so the files this run created are removed.
+    committed = {"state": state, "t_start": time.perf_counter()}
+
+    def save_on_stop():
+        last = committed["state"]
+        if last is None:
+            io.remove_created_files()
+            return
+        checkpoint.save(out, dict(last, wall_s=last["wall_s"] + time.perf_counter() - committed["t_start"]))
+        write_text(out / "history.csv", history_csv(last["history"]))
+        tqdm.write(f"stopped after iteration {last['iteration']}: {out / 'gains.json'} holds the best gains so "
+                   f"far; continue with --resume {out}")
+
+    with interrupts.on_stop(save_on_stop):
+        return tune(args, out, init, robot, reparam, certificate, bounds, method, state, config, committed)
+
+
+def tune(args, out, init, robot, reparam, certificate, bounds, method, state, config, committed) -> int:
+    """The run itself (see `run`): `committed["state"]` follows the last state a resume can start from."""
     t_start = time.perf_counter()
     weights = cost_weights(args)
     cls = get_controller(args.controller)
@@ -375,6 +411,7 @@ def run(args: argparse.Namespace) -> int:
         }
         write_text(out / "history.csv", history_csv(state["history"]))
         checkpoint.save(out, _with_wall(state, t_start))
+        committed["state"], committed["t_start"] = state, t_start
     else:
         say(f"resuming {out} at iteration {state['iteration']}")
     wall0 = state["wall_s"]
@@ -402,6 +439,7 @@ def run(args: argparse.Namespace) -> int:
                 state, iteration=k, theta=step.theta, opt_state=step.opt_state, best=best,
                 history=state["history"] + [row], rollouts=rollouts,
             )  # fmt: skip
+            committed["state"], committed["t_start"] = dict(state, wall_s=wall0), t_start
             write_text(out / "history.csv", history_csv(state["history"]))
             if k % args.checkpoint_every == 0 or k == args.iters:
                 checkpoint.save(out, dict(state, wall_s=wall))

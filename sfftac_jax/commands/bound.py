@@ -14,13 +14,14 @@ from ..cli import (
     UsageError,
     add_plant_arguments,
     add_robot_argument,
+    int_type,
     positive_float,
     positive_int,
     resolve_robot,
     seed_int,
 )
 from ..gains import SFFTACGains
-from ..io import prepare_out_dir, write_json, write_npz
+from ..io import output_set, prepare_out_dir, write_json, write_npz
 from ..metrics import ise
 from ..optimal_control import (
     COARSEST_DT,
@@ -78,14 +79,14 @@ def add_parser(sub) -> None:
                         "ISE* by < 1e-4, docs/bound.md), full (all, 25-40x slower), none")
     p.add_argument("--rel-tol", type=positive_float, default=DEFAULT_REL_TOL,
                    help=f"refine until ISE* moves by less than this fraction (default {DEFAULT_REL_TOL:g})")
-    p.add_argument("--max-refinements", type=int, default=DEFAULT_MAX_REFINEMENTS,
+    p.add_argument("--max-refinements", type=int_type(0, 30), default=DEFAULT_MAX_REFINEMENTS,
                    help=f"doublings of the {COARSEST_DT:g} s control grid at most (default {DEFAULT_MAX_REFINEMENTS})")
     p.add_argument("--jit", action=argparse.BooleanOptionalAction, default=None,
                    help="compile the NLP with the system C compiler: ~7 s once per grid, then ~5x faster per state "
                         "(default: on for the two-link arm when gcc is on the PATH; off for other robots, whose "
                         "NLP is too large to compile in useful time)")
     add_plant_arguments(p)
-    p.add_argument("--plant-seed", type=int, default=0,
+    p.add_argument("--plant-seed", type=seed_int, default=0,
                    help="with a plant spread or payload: PRNG seed of the true plants, one per state, drawn as "
                         "sample_plants(PRNGKey(seed), N) (the tuner's held-out plants: 2000; default 0)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -289,7 +290,8 @@ def run(args: argparse.Namespace) -> int:
         },
         "states": rows,
     }
-    write_npz(out / "bound.npz", **arrays)
-    write_json(out / "summary.json", summary)
+    with output_set(out) as stage:  # both files appear together or not at all
+        write_npz(stage / "bound.npz", **arrays)
+        write_json(stage / "summary.json", summary)
     print(f"wrote {out / 'bound.npz'} and {out / 'summary.json'}: {int(ok.sum())} of {len(results)} converged")
     return 0

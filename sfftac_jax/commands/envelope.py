@@ -26,7 +26,7 @@ from ..cli import (
 from ..controllers import get_controller, load_params
 from ..digital import MAX_RATE, DigitalLoop
 from ..gains import SFFTACGains
-from ..io import prepare_out_dir, save_figure, write_json, write_text
+from ..io import output_set, prepare_out_dir, save_figure, write_json, write_text
 from ..metrics import TOL
 from ..montecarlo import percentile_inf, run_rollouts
 from ..parameters import to_dict
@@ -157,9 +157,10 @@ def run(args: argparse.Namespace) -> int:
         "noise_levels": {k: {"q_rad": v[0], "qd_rad_per_s": v[1]} for k, v in NOISE_LEVELS.items()},
         "rows": rows,
     }
-    write_json(out / "envelope.json", report)
-    write_text(out / "envelope.csv", envelope_csv(rows))
-    save_figure(heatmap(rows, rates, noises, list(controllers), args.t1), out / "envelope.png")
+    with output_set(out) as stage:  # the three files appear together or not at all
+        write_json(stage / "envelope.json", report)
+        write_text(stage / "envelope.csv", envelope_csv(rows))
+        save_figure(heatmap(rows, rates, noises, list(controllers), args.t1), stage / "envelope.png")
     print(f"wrote {out / 'envelope.json'}, {out / 'envelope.csv'} and {out / 'envelope.png'}")
     return 0
 

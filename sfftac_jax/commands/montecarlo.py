@@ -19,6 +19,8 @@ from ..cli import (
     digital_loop,
     finite_float,
     gains_for,
+    host_port,
+    int_type,
     positive_float,
     positive_int,
     resolve_robot,
@@ -28,7 +30,7 @@ from ..cli import (
 from ..controllers import controller_names, get_controller
 from ..gains import gains_to_dict
 from ..initial_states import QD_RANGE, STATE_MAX, sample_initial_states
-from ..io import prepare_out_dir, save_figure, write_json, write_npz
+from ..io import InputError, load_npy, output_set, prepare_out_dir, save_figure, write_json, write_npz
 from ..metrics import TOL
 from ..montecarlo import (
     DEFAULT_CHUNK,
@@ -107,10 +109,11 @@ def add_parser(sub) -> None:
     p.add_argument("--zeta", type=zeta_type, default=DEFAULT_ZETA, help="zeta of eq. (53)-(54) for T_max (default 0.5)")
     add_plant_arguments(p)
     add_digital_arguments(p)
-    p.add_argument("--coordinator", metavar="HOST:PORT",
+    p.add_argument("--coordinator", type=host_port, metavar="HOST:PORT",
                    help="jax.distributed coordinator: run as one of --num-processes processes (all get the same flags)")
     p.add_argument("--num-processes", type=positive_int, help="with --coordinator: number of processes")
-    p.add_argument("--process-id", type=int, help="with --coordinator: this process's id, 0..num-processes-1")
+    p.add_argument("--process-id", type=int_type(0, 2**31 - 1, "2^31 - 1"),
+                   help="with --coordinator: this process's id, 0..num-processes-1")
     p.add_argument("--coordinator-timeout", type=positive_float, default=COORDINATOR_TIMEOUT_S, metavar="S",
                    help="with --coordinator: give up with an error if the job has not started (coordinator reached, "
                         f"every process joined) within S seconds (default {COORDINATOR_TIMEOUT_S:g})")
@@ -138,16 +141,10 @@ def check_range(name: str, lo_hi) -> tuple[float, float]:
 
 def load_ics(path: str, n_joints: int = 2) -> np.ndarray:
     """An (N, 2n) array of finite real initial states [q_1..q_n, qd_1..qd_n], N >= 1, as float64."""
-    try:
-        x = np.load(path, allow_pickle=False)
-    except FileNotFoundError:
-        raise UsageError(f"--ics: file {path!r} does not exist") from None
-    except IsADirectoryError:
-        raise UsageError(f"--ics: {path!r} is a folder, not a .npy file") from None
-    except (OSError, ValueError) as e:
-        raise UsageError(f"--ics: {path!r} is not a readable .npy array ({e})") from None
-    if not isinstance(x, np.ndarray):
-        raise UsageError(f"--ics: {path!r} holds several arrays (an .npz?); give one (N, {2 * n_joints}) .npy array")
+    try:  # a regular file, its header checked before anything is allocated (sfftac_jax.io)
+        x = load_npy(path, "--ics:")
+    except InputError as e:
+        raise UsageError(str(e)) from None
     if x.ndim != 2 or x.shape[1] != 2 * n_joints:
         raise UsageError(f"--ics: {path!r} has shape {x.shape}; expected (N, {2 * n_joints}) rows "
                          f"[q_1..q_{n_joints}, qd_1..qd_{n_joints}] for a {n_joints}-joint arm")
@@ -327,9 +324,10 @@ def run(args: argparse.Namespace) -> int:
         **per_controller,
     }
     if writer:
-        write_npz(out / "montecarlo.npz", **arrays)
-        write_json(out / "summary.json", summary)
-        write_figures(out, arrays, summary, u_max)
+        with output_set(out) as stage:  # the six files appear together or not at all
+            write_npz(stage / "montecarlo.npz", **arrays)
+            write_json(stage / "summary.json", summary)
+            write_figures(stage, arrays, summary, u_max)
         print(f"wrote {out / 'montecarlo.npz'}, {out / 'summary.json'} and 4 figures")
     if args.coordinator is not None:
         jax.distributed.shutdown()

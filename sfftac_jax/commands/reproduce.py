@@ -22,7 +22,7 @@ from ..closed_loop import paper_closed_loop
 from ..controllers import get_controller
 from ..digital import DigitalLoop, row_key, simulate_digital
 from ..gains import SFFTACGains, gains_to_dict
-from ..io import jsonable, prepare_out_dir, save_figure, write_json, write_text
+from ..io import jsonable, output_set, prepare_out_dir, save_figure, write_json, write_text
 from ..metrics import STEADY_WINDOW, TOL, summarize
 from ..plots import PAPER_FIGURES, paper_figures
 from ..simulate import SAVE_DT, SIGNAL_KEYS, Trajectory, save_grid, simulate
@@ -306,9 +306,10 @@ def run(args: argparse.Namespace) -> int:
         "results": [{"controller": c, "case": k, **row} for (c, k), row in rows.items()],
         "claims": evaluate_claims(rows, u_max),
     }
-    for name, fig in paper_figures(trajectories, u_max):
-        save_figure(fig, out / name)
-    write_json(out / "comparison.json", report)
-    write_text(out / "comparison.md", comparison_markdown(report))
+    with output_set(out) as stage:  # the 18 figures and the comparison appear together or not at all
+        for name, fig in paper_figures(trajectories, u_max):
+            save_figure(fig, stage / name)
+        write_json(stage / "comparison.json", report)
+        write_text(stage / "comparison.md", comparison_markdown(report))
     print(f"wrote {len(PAPER_FIGURES)} figures, {out / 'comparison.md'} and {out / 'comparison.json'}")
     return 0

@@ -21,7 +21,7 @@ from ..cli import (
 from ..controllers import build_controller, get_controller
 from ..digital import row_key, simulate_digital
 from ..gains import SFFTACGains, load_gains
-from ..io import prepare_out_dir, save_figure, write_json, write_npz
+from ..io import output_set, prepare_out_dir, save_figure, write_json, write_npz
 from ..metrics import TOL, summarize
 from ..parameters import to_dict
 from ..plots import plot_rollout
@@ -112,9 +112,10 @@ def run(args: argparse.Namespace) -> int:
         "gains": to_dict(own),
         **({"bounds": bounds_summary(own, DEFAULT_ZETA, robot.n)} if cls.certified else {}),
     }
-    write_npz(out / "trajectory.npz", **{k: np.asarray(v) for k, v in traj.arrays().items()})
-    write_json(out / "summary.json", summary)
     title = f"{robot.name}, case {args.case}, {cls.label}"
-    save_figure(plot_rollout(traj, loop.controller.u_max, title), out / "trajectory.png")
+    with output_set(out) as stage:  # the three files appear together or not at all
+        write_npz(stage / "trajectory.npz", **{k: np.asarray(v) for k, v in traj.arrays().items()})
+        write_json(stage / "summary.json", summary)
+        save_figure(plot_rollout(traj, loop.controller.u_max, title), stage / "trajectory.png")
     print(f"wrote {out / 'trajectory.npz'}, {out / 'summary.json'} and {out / 'trajectory.png'}")
     return 0
