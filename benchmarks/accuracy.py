@@ -31,12 +31,12 @@ import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from sfftac_jax import PAPER_CASES  # noqa: E402
-from sfftac_jax.cli import positive_float, positive_int  # noqa: E402
+from sfftac_jax.cli import int_type, positive_float, positive_int  # noqa: E402
 from sfftac_jax.closed_loop import paper_closed_loop  # noqa: E402
 from sfftac_jax.initial_states import sample_initial_states  # noqa: E402
 from sfftac_jax.simulate import ACCURATE, RK4, SolverConfig, simulate  # noqa: E402
 
-from .common import PI, add_common_args, check_out, save, script_parser, solver_from_args, table, timed  # noqa: E402
+from .common import PI, add_common_args, check_out, horizon, save, script, script_parser, solver_from_args, table, timed  # noqa: E402
 
 ADAPTIVE = {"tsit5": diffrax.Tsit5, "tsit5-pi": diffrax.Tsit5, "dopri5": diffrax.Dopri5, "dopri8": diffrax.Dopri8,
             "bosh3": diffrax.Bosh3, "bosh3-pi": diffrax.Bosh3, "kvaerno5": diffrax.Kvaerno5}
@@ -80,8 +80,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--configs", type=spec_list, default=DEFAULT_CONFIGS.split(","), metavar="S:V,S:V,...",
                    help=f"solver configs (default {DEFAULT_CONFIGS})")
     p.add_argument("--reference", default="dopri8:1e-12", help="the much finer solve (default dopri8:1e-12)")
-    p.add_argument("--t1", type=positive_float, default=10.0, help="horizon [s] (default 10)")
-    p.add_argument("--hard", type=int, default=3, help="hard random states added to the paper cases (default 3)")
+    p.add_argument("--t1", type=horizon, default=10.0, help="horizon [s] (default 10)")
+    p.add_argument("--hard", type=int_type(0, 1000), default=3,
+                   help="hard random states added to the paper cases (default 3)")
     p.add_argument("--pool", type=positive_int, default=32, help="draws the hard states are chosen from (default 32)")
     p.add_argument("--tol-final", type=positive_float, default=1e-6, help="acceptable final error [rad] (1e-6)")
     add_common_args(p, "accuracy")
@@ -100,6 +101,7 @@ def pick_states(loop, seed: int, pool: int, hard: int, t1: float) -> tuple[dict,
     return states, steps
 
 
+@script
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)

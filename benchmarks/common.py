@@ -7,6 +7,7 @@ this module), so that `jax.devices()` holds one CPU device per core.
 import argparse
 import dataclasses
 import datetime
+import functools
 import os
 import platform
 import sys
@@ -22,11 +23,11 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from sfftac_jax.cli import positive_int  # noqa: E402
+from sfftac_jax.cli import positive_float, positive_int, run_reporting_errors, seed_int  # noqa: E402
 from sfftac_jax.closed_loop import ClosedLoop  # noqa: E402
-from sfftac_jax.io import prepare_out_dir, write_json  # noqa: E402
+from sfftac_jax.io import OutputError, prepare_out_dir, shown, write_json  # noqa: E402
 from sfftac_jax.reference import PaperReference  # noqa: E402
-from sfftac_jax.simulate import SOLVERS, SolverConfig  # noqa: E402
+from sfftac_jax.simulate import SAVE_DT, SOLVERS, SolverConfig, save_grid  # noqa: E402
 
 RESULTS_DIR = Path(__file__).parent / "results"
 """Default folder of the JSON files (one per benchmark)."""
@@ -144,6 +145,24 @@ def int_list(text: str) -> list[int]:
     return values
 
 
+def horizon(text: str) -> float:
+    """A horizon [s] as the commands take it: > 0, a multiple of 0.01 s, at most the longest accepted."""
+    t1 = positive_float(text)
+    try:
+        save_grid(t1, SAVE_DT)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+    return t1
+
+
+def lanes_list(text: str) -> list[int | None]:
+    """--lanes 'default' or L,L,...: rollouts vmapped together per device (None: run_rollouts' choice)."""
+    parts = [v.strip() for v in text.split(",") if v.strip()]
+    if not parts:
+        raise argparse.ArgumentTypeError("give 'default' or comma-separated integers >= 1")
+    return [None if v == "default" else positive_int(v) for v in parts]
+
+
 def choice_list(choices: Sequence[str], what: str) -> Callable[[str], list[str]]:
     """An argparse type: 'a,b' -> ['a', 'b'], each one of `choices` (a `what`, e.g. "mode")."""
 
@@ -171,14 +190,34 @@ def add_common_args(parser: argparse.ArgumentParser, name: str) -> None:
         "--out", type=Path, default=RESULTS_DIR / f"{name}.json", metavar="FILE.json",
         help=f"where the raw numbers go (default benchmarks/results/{name}.json)",
     )
-    parser.add_argument("--seed", type=int, default=0, help="seed of the initial states (default 0)")
+    parser.add_argument("--seed", type=seed_int, default=0, help="seed of the initial states (default 0)")
     parser.add_argument("--repeats", type=positive_int, default=3, help="timed repeats per configuration (default 3)")
 
 
 def check_out(path: Path) -> Path:
-    """Check the output folder before any work is done (nothing is written on bad input)."""
+    """Check the output file's name and folder before any work is done (nothing is written on bad input; a folder
+    created here is removed again if the benchmark fails)."""
+    if os.fspath(path) in ("", ".") or path.name in ("", ".", ".."):
+        raise OutputError(f"--out {shown(path)}: name a file, e.g. --out results/NAME.json")
+    try:
+        is_dir = path.is_dir()
+    except OSError as e:
+        raise OutputError(f"--out {shown(path)} cannot be used: {e.strerror or e}") from None
+    if is_dir:
+        raise OutputError(f"--out {shown(path)} is a folder; name the JSON file to write, e.g. {path / 'NAME.json'}")
     prepare_out_dir(path.parent, lock=False)  # benchmarks/results is shared by every benchmark
     return path
+
+
+def script(main: Callable[[list[str] | None], int]) -> Callable[[list[str] | None], int]:
+    """A benchmark's main(argv) with the project's error handling (sfftac_jax.cli.run_reporting_errors): bad input
+    is one line and exit code 2, an output folder it created and left empty is removed."""
+
+    @functools.wraps(main)
+    def wrapped(argv: list[str] | None = None) -> int:
+        return run_reporting_errors(main, argv)
+
+    return wrapped
 
 
 def save(path: Path, benchmark: str, config: dict, results, **extra) -> None:

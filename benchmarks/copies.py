@@ -24,7 +24,7 @@ use_all_cpu_cores()
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from sfftac_jax.cli import positive_float, positive_int  # noqa: E402
+from sfftac_jax.cli import int_type, positive_float, positive_int  # noqa: E402
 from sfftac_jax.closed_loop import paper_closed_loop  # noqa: E402
 from sfftac_jax.initial_states import sample_initial_states  # noqa: E402
 from sfftac_jax.montecarlo import run_rollouts  # noqa: E402
@@ -35,6 +35,7 @@ from .common import (  # noqa: E402
     check_out,
     refuse_for_fixed_step,
     save,
+    script,
     script_parser,
     solver_from_args,
 )
@@ -45,7 +46,7 @@ REFERENCE_RTOL = 1e-11
 def build_parser() -> argparse.ArgumentParser:
     p = script_parser("copies", __doc__)
     p.add_argument("--n", type=positive_int, default=1024, help="states drawn (default 1024, as validate_tier)")
-    p.add_argument("--row", type=int, default=781,
+    p.add_argument("--row", type=int_type(0, 2**53, "2^53"), default=781,
                    help="which of them to copy (default 781, the worst ISE of validate_tier --seed 1)")
     p.add_argument("--copies", type=positive_int, default=128, help="copies in the batch (default 128)")
     p.add_argument("--tier", choices=sorted(SOLVERS), default="stiff", help="solver tier (default stiff)")
@@ -57,6 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+@script
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)

@@ -35,7 +35,7 @@ use_all_cpu_cores()
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from sfftac_jax.cli import positive_float, positive_int  # noqa: E402
+from sfftac_jax.cli import nonnegative_float, positive_int, seed_int  # noqa: E402
 from sfftac_jax.closed_loop import paper_closed_loop  # noqa: E402
 from sfftac_jax.digital import DigitalLoop, row_key, sensor_noise  # noqa: E402
 from sfftac_jax.initial_states import sample_initial_states  # noqa: E402
@@ -44,7 +44,7 @@ from sfftac_jax.montecarlo import run_rollouts  # noqa: E402
 from sfftac_jax.reference import PaperReference  # noqa: E402
 from sfftac_jax.simulate import SAVE_DT, save_grid  # noqa: E402
 
-from .common import add_common_args, check_out, choice_list, save, script_parser, table, timed  # noqa: E402
+from .common import add_common_args, check_out, choice_list, horizon, save, script, script_parser, table, timed  # noqa: E402
 from .model_numpy import loop_parameters  # noqa: E402
 
 METHODS = ("project", "numba", "casadi", "casadi_jit")
@@ -53,11 +53,11 @@ METHODS = ("project", "numba", "casadi", "casadi_jit")
 def build_parser() -> argparse.ArgumentParser:
     p = script_parser("digital", __doc__)
     p.add_argument("--n", type=positive_int, default=1024, help="initial states (default 1024)")
-    p.add_argument("--t1", type=positive_float, default=10.0, help="horizon [s] (default 10)")
+    p.add_argument("--t1", type=horizon, default=10.0, help="horizon [s] (default 10)")
     p.add_argument("--rate", type=positive_int, default=1000, help="sample rate [Hz] (default 1000)")
-    p.add_argument("--noise-q", type=float, default=1e-3, help="std of the q noise [rad] (default 1e-3)")
-    p.add_argument("--noise-qd", type=float, default=0.1, help="std of the qd noise [rad/s] (default 0.1)")
-    p.add_argument("--noise-seed", type=int, default=0, help="seed of the sensor noise (default 0)")
+    p.add_argument("--noise-q", type=nonnegative_float, default=1e-3, help="std of the q noise [rad] (default 1e-3)")
+    p.add_argument("--noise-qd", type=nonnegative_float, default=0.1, help="std of the qd noise [rad/s] (default 0.1)")
+    p.add_argument("--noise-seed", type=seed_int, default=0, help="seed of the sensor noise (default 0)")
     p.add_argument("--methods", type=choice_list(METHODS, "method"), default=list(METHODS),
                    help=f"comma-separated, any of {','.join(METHODS)} (default all; the project always runs: it "
                         "is every comparison's reference)")
@@ -90,6 +90,7 @@ def _agreement(qs, tv, t1, project) -> dict:
     }
 
 
+@script
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)

@@ -53,7 +53,18 @@ from sfftac_jax.initial_states import sample_initial_states  # noqa: E402
 from sfftac_jax.metrics import ise  # noqa: E402
 from sfftac_jax.simulate import SolverConfig, as_traced, simulate  # noqa: E402
 
-from .common import SOLVERS, add_common_args, check_out, choice_list, float_list, save, script_parser, table, timed  # noqa: E402
+from .common import (  # noqa: E402
+    SOLVERS,
+    add_common_args,
+    check_out,
+    choice_list,
+    float_list,
+    save,
+    script,
+    script_parser,
+    table,
+    timed,
+)
 from .model_numpy import loop_parameters  # noqa: E402
 
 TUNED_KEYS = ("k1", "k2", "k3", "lambda1", "lambda2", "lambda3", "gamma1", "gamma2", "c1", "c2", "c3", "c4")
@@ -306,6 +317,7 @@ def _row(t1, mode, batch, compile_s, times, value, grad, memory) -> dict:
     }
 
 
+@script
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     out = check_out(args.out)

@@ -20,11 +20,12 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+from sfftac_jax.cli import int_type  # noqa: E402
 from sfftac_jax.montecarlo import run_rollouts  # noqa: E402
 from sfftac_jax.robots import get_robot  # noqa: E402
 from sfftac_jax.simulate import ACCURATE, simulate  # noqa: E402
 
-from .common import add_common_args, check_out, int_list, save, script_parser, table  # noqa: I001  (sets the cores first)
+from .common import add_common_args, check_out, int_list, save, script, script_parser, table  # noqa: I001  (sets the cores first)
 
 CHAIN = 50
 """Vector-field evaluations chained in one compiled call (so dispatch does not count)."""
@@ -101,12 +102,14 @@ def rollout_rows(name: str, n_rollouts: int) -> list[dict]:
     return rows
 
 
+@script
 def main(argv=None) -> int:
     p = script_parser("robots", __doc__)
     p.add_argument("--robots", default="two-link,puma560",
                    help="comma-separated robot names or URDF paths, as --robot takes them (default two-link,puma560)")
     p.add_argument("--batch", type=int_list, default=[8, 32, 128, 512], help="vmapped batch sizes")
-    p.add_argument("--rollouts", type=int, default=16, help="10 s rollouts per robot and controller (0: none)")
+    p.add_argument("--rollouts", type=int_type(0, 10**6), default=16,
+                   help="10 s rollouts per robot and controller (0: none)")
     add_common_args(p, "robots")
     args = p.parse_args(argv)
     out = check_out(args.out)

@@ -68,6 +68,7 @@ from .common import (  # noqa: E402
     float_list,
     rollouts,
     save,
+    script,
     script_parser,
     solver_from_args,
     table,
@@ -130,6 +131,7 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+@script
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)

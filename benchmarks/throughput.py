@@ -32,10 +32,13 @@ from sfftac_jax.initial_states import sample_initial_states  # noqa: E402
 from .common import (  # noqa: E402
     add_common_args,
     check_out,
+    horizon,
     int_list,
+    lanes_list,
     refuse_for_fixed_step,
     rollouts,
     save,
+    script,
     script_parser,
     solver_from_args,
     table,
@@ -59,7 +62,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = script_parser("throughput", __doc__)
     p.add_argument("--batch-sizes", type=int_list, default=[1, 8, 64, 512, 1024, 8192], metavar="B,B,...",
                    help="numbers of rollouts per call (default 1,8,64,512,1024,8192)")
-    p.add_argument("--t1", type=positive_float, default=10.0, help="horizon [s] (default 10)")
+    p.add_argument("--t1", type=horizon, default=10.0, help="horizon [s] (default 10)")
     p.add_argument("--devices", type=device_counts, default=None, metavar="N,all",
                    help="device counts to compare (default 1,all)")
     p.add_argument("--solver", choices=("accurate", "fast"), default="accurate", help="default: accurate")
@@ -69,7 +72,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="PI step-size control (pcoeff 0.4, icoeff 0.3) instead of ACCURATE's I control")
     p.add_argument("--engine", choices=("queue", "map"), default="queue",
                    help="run_rollouts' engine: queue (default, lanes refilled as rollouts end) or map (lax.map)")
-    p.add_argument("--lanes", type=str, default="default", metavar="L,L",
+    p.add_argument("--lanes", type=lanes_list, default=[None], metavar="L,L",
                    help="rollouts vmapped together per device, a list; 'default' = run_rollouts' choice")
     p.add_argument("--budget", type=positive_float, default=120.0,
                    help="stop repeating a configuration once its runs took this many seconds (default 120)")
@@ -77,6 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+@script
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -87,9 +91,8 @@ def main(argv=None) -> int:
     loop = paper_closed_loop()
     x0_all = np.asarray(sample_initial_states(jax.random.PRNGKey(args.seed), max(args.batch_sizes)))
 
-    lanes_list = [None if v == "default" else int_list(v)[0] for v in args.lanes.split(",")]
     rows = []
-    configs = [(b, d, la) for b in args.batch_sizes for d in devices for la in lanes_list]
+    configs = [(b, d, la) for b in args.batch_sizes for d in devices for la in args.lanes]
     for batch, n_dev, lanes in tqdm(configs, desc="throughput", unit="config"):
         x0s = x0_all[:batch]
         runs, spent = [], 0.0
@@ -116,7 +119,7 @@ def main(argv=None) -> int:
                        ("best_s", "run s (best)", ".3f"), ("rollouts_per_s", "rollouts/s", ".1f"),
                        ("ms_per_rollout", "ms/rollout", ".2f"), ("all_success", "ok", "")]))
     config = {"t1": args.t1, "solver": args.solver, "pi": args.pi, "engine": args.engine, "chunk": args.chunk,
-              "lanes": args.lanes, "seed": args.seed,
+              "lanes": ",".join("default" if la is None else str(la) for la in args.lanes), "seed": args.seed,
               "repeats": args.repeats, "budget_s": args.budget, "batch_sizes": args.batch_sizes, "devices": devices,
               "loop": "paper SFFTAC, paper gains, disturbance and saturation on"}
     save(out, "throughput", config, rows)

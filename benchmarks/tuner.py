@@ -25,7 +25,7 @@ import numpy as np
 
 from sfftac_jax.io import OutputError, prepare_out_dir, save_figure
 
-from .common import RESULTS_DIR, save, script_parser, table
+from .common import RESULTS_DIR, check_out, save, script, script_parser, table
 
 METHODS = ("adam", "cmaes", "random")
 COLUMNS = {
@@ -43,7 +43,8 @@ OPTIONAL = ("train", "best_held_out")
 
 def build_parser() -> argparse.ArgumentParser:
     p = script_parser("tuner", __doc__)
-    p.add_argument("--work", type=Path, required=True, metavar="DIR", help="folder of the tuner runs (DIR/METHOD)")
+    # A str, not a Path: Path('') is the current folder, and an empty --work must be refused, not used.
+    p.add_argument("--work", required=True, metavar="DIR", help="folder of the tuner runs (DIR/METHOD)")
     p.add_argument("--methods", default=",".join(METHODS), help="comma-separated subset of adam,cmaes,random")
     p.add_argument("--tuner-args", default="", help="flags passed to every tuning.optimize_gains run")
     p.add_argument("--adam-args", default="", help="extra flags for the adam run")
@@ -129,6 +130,7 @@ def plot(summaries: list[dict], path: Path) -> None:
     save_figure(fig, path)
 
 
+@script
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -136,7 +138,7 @@ def main(argv=None) -> int:
     if not methods or any(m not in METHODS for m in methods):
         parser.error(f"--methods: choose from {','.join(METHODS)}")
     work = prepare_out_dir(args.work)
-    prepare_out_dir(args.out.parent, lock=False)  # shared, as benchmarks/results
+    check_out(args.out)  # a shared folder, as benchmarks/results
 
     runs = {}
     for method in methods:

@@ -18,7 +18,7 @@ import subprocess
 import sys
 import time
 
-from .common import add_common_args, check_out, choice_list, positive_int, save, script_parser, table
+from .common import add_common_args, check_out, choice_list, horizon, positive_int, save, script, script_parser, table
 
 VARIANTS = ("current", "lapack", "inline-rk4")
 
@@ -28,7 +28,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--robot", default="puma560", help="a registered robot or a URDF path (default puma560)")
     p.add_argument("--loop", choices=("digital", "continuous"), default="digital", help="default digital")
     p.add_argument("--rows", type=positive_int, default=6, help="(state, plant) rows in the batch (default 6)")
-    p.add_argument("--horizon", type=float, default=2.0, help="t1 [s], a multiple of 0.01 (default 2)")
+    p.add_argument("--horizon", type=horizon, default=2.0, help="t1 [s], a multiple of 0.01 (default 2)")
     p.add_argument("--variants", type=choice_list(VARIANTS, "variant"), default=list(VARIANTS), metavar="V,V,...",
                    help=f"any of {','.join(VARIANTS)} (default all)")
     p.add_argument("--one", choices=VARIANTS, help=argparse.SUPPRESS)  # the child process of one variant
@@ -83,11 +83,15 @@ def run_one(args) -> list[dict]:
     return rows
 
 
+@script
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     if args.one:
         print(json.dumps(run_one(args)))
         return 0
+    from sfftac_jax.robots import get_robot
+
+    get_robot(args.robot)  # a bad name stops here, in one line, before a child process is started
     out = check_out(args.out)
     rows = []
     for variant in args.variants:

@@ -34,6 +34,7 @@ from .common import (  # noqa: E402
     float_list,
     refuse_for_fixed_step,
     save,
+    script,
     script_parser,
     solver_from_args,
     table,
@@ -93,6 +94,7 @@ def compare(ref: dict, tier: dict, args) -> dict:
     return result
 
 
+@script
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)

@@ -25,14 +25,15 @@ from sfftac_jax.uncertainty import PlantSpread, batch_of, sample_plants  # noqa:
 from tuning import heldout  # noqa: E402
 from tuning.objective import CostWeights  # noqa: E402
 
-from .common import RESULTS_DIR, save, script_parser, table  # noqa: E402
+from .common import RESULTS_DIR, positive_int, save, script, script_parser, table  # noqa: E402
 
 
+@script
 def main(argv=None) -> int:
     p = script_parser("varpi2", __doc__)
     p.add_argument("--gains", default="paper,tuning/tuned_gains.json", help="comma-separated: 'paper' or gains files")
     p.add_argument("--varpi2", default="0.001,0.03,0.1,0.3", help="comma-separated varpi2 values")
-    p.add_argument("--n", type=int, default=32, help="held-out states (the first n of seed 1000)")
+    p.add_argument("--n", type=positive_int, default=32, help="held-out states (the first n of seed 1000)")
     p.add_argument("--out", default=str(RESULTS_DIR / "varpi2.json"), metavar="FILE.json")
     args = p.parse_args(argv)
     try:

@@ -28,7 +28,7 @@ from matplotlib.figure import Figure
 
 from sfftac_jax.cli import controller_list
 from sfftac_jax.controllers import controller_names, get_controller
-from sfftac_jax.io import prepare_out_dir, save_figure, write_json, write_text
+from sfftac_jax.io import output_set, prepare_out_dir, save_figure, write_json, write_text
 from sfftac_jax.parameters import read_json
 from sfftac_jax.plots import controller_color
 
@@ -86,6 +86,10 @@ def tuner_argv(args: argparse.Namespace, name: str) -> list[str]:
     return argv
 
 
+class TunerFailed(RuntimeError):
+    """The tuner of one controller exited with an error; it has said why, in its own line."""
+
+
 def tune(args: argparse.Namespace, name: str, out: Path) -> float:
     """Tune `name` into `out` (or keep a finished run there with --reuse); the tuner's wall time [s]."""
     from . import optimize_gains
@@ -101,7 +105,7 @@ def tune(args: argparse.Namespace, name: str, out: Path) -> float:
     # so a finished run's final evaluation and checks run again under the new reporting options.
     rc = optimize_gains.main([*argv, "--resume" if resume else "--out", str(out)])
     if rc != 0:
-        raise RuntimeError(f"tuning {name} failed (exit code {rc}); see its message above")
+        raise TunerFailed(rc)
     write_json(out / "fair_table_argv.json", argv)
     # A continued run's wall time is the tuner's own record, summed over its sessions.
     return float(read_json(report, "report")["wall_s"]) if resume else time.perf_counter() - start
@@ -221,18 +225,18 @@ def main(argv: list[str] | None = None) -> int:
         print(f"== tuning {get_controller(name).label} ({name}) ==", flush=True)
         try:
             wall = tune(args, name, out / name)
-        except RuntimeError as e:
-            print(f"error: {e}", file=sys.stderr)
-            return 2
+        except TunerFailed:
+            return 2  # the tuner's own line says why: a second one would repeat it
         report = read_json(out / name / "report.json", "report")
         runs[name] = {"folder": name, "tuning_wall_s": wall, "argv": tuner_argv(args, name),
                       "certified": get_controller(name).certified,
                       "defaults": report["before"]["gains"], "tuned": report["after"]["gains"]}
         rows += rows_of(name, report, wall)
-    write_json(out / "fair_table.json", {"controllers": runs, "conditions": list(CONDITIONS), "rows": rows})
-    write_text(out / "fair_table.csv", table_csv(rows))
-    write_text(out / "fair_table.md", table_markdown(rows))
-    save_figure(figure(rows), out / "fair_table.png")
+    with output_set(out) as stage:  # the four files appear together or not at all
+        write_json(stage / "fair_table.json", {"controllers": runs, "conditions": list(CONDITIONS), "rows": rows})
+        write_text(stage / "fair_table.csv", table_csv(rows))
+        write_text(stage / "fair_table.md", table_markdown(rows))
+        save_figure(figure(rows), stage / "fair_table.png")
     print(f"wrote {out}: fair_table.json, fair_table.csv, fair_table.md, fair_table.png")
     return 0
 

@@ -38,6 +38,16 @@ class RobotDescriptionError(ValueError):
     """A robot description that cannot be read or does not describe a fixed-base serial arm."""
 
 
+MAX_JOINTS = 12
+"""The most actuated joints of a URDF arm. The dynamics are built as one symbolic expression whose size grows
+quickly with the joints, and XLA compiles it whole: `simulate --t1 0.01 --solver fast` of a 9-joint chain took
+27 s and 0.9 GB on a 2-core machine, of a 12-joint chain 56 s and 2.2 GB, and of a 40-joint chain it had not
+finished in 300 s at 19 GB."""
+
+MAX_DESCRIPTION_BYTES = 16 * 2**20
+"""The largest URDF read (published arm descriptions are tens of kilobytes; meshes are separate files)."""
+
+
 class RigidBodyModel:
     """A parsed URDF: adam's algorithms, the actuated joints in order and each moving link's inertia.
 
@@ -58,12 +68,15 @@ class RigidBodyModel:
                 "pip install 'sfftac-jax[arms]'"
             ) from None
         self.path = pathlib.Path(path)
+        from ..io import InputError, read_input
+
         try:
             # Bytes, not text: lxml refuses a str that carries an encoding declaration
             # (<?xml version="1.0" encoding="UTF-8"?>, as most published URDFs begin), and decodes bytes itself.
-            text = self.path.read_bytes()
-        except OSError as err:
-            raise RobotDescriptionError(f"cannot read robot description {self.path}: {err.strerror}") from None
+            # A regular file of at most MAX_DESCRIPTION_BYTES (sfftac_jax.io): not a FIFO, not /dev/zero.
+            text = read_input(self.path, "robot description", MAX_DESCRIPTION_BYTES)
+        except InputError as err:
+            raise RobotDescriptionError(str(err)) from None
         try:
             robot = urdf_parser.URDF.from_xml_string(text)
         except Exception as err:  # urdf_parser_py raises bare Exceptions and lxml errors
@@ -74,6 +87,16 @@ class RigidBodyModel:
             raise RobotDescriptionError(f"{self.path.name}: only revolute joints are supported, got {others}")
         if not joints:
             raise RobotDescriptionError(f"{self.path.name}: no revolute joint")
+        mimics = [j.name for j in joints if getattr(j, "mimic", None) is not None]
+        if mimics:
+            # A mimic joint follows another one's angle: simulating it as an actuated joint of its own, as adam
+            # would, is another robot, silently.
+            raise RobotDescriptionError(f"{self.path.name}: <mimic> joints are not supported (joint(s) "
+                                        f"{', '.join(mimics)} follow another joint); give each joint its own actuator")
+        if len(joints) > MAX_JOINTS:
+            raise RobotDescriptionError(f"{self.path.name}: {len(joints)} actuated joints, more than the "
+                                        f"{MAX_JOINTS} supported (the dynamics of a longer chain take too long to "
+                                        "compile)")
         if len({j.parent for j in joints}) != len(joints):
             raise RobotDescriptionError(f"{self.path.name}: a branching tree, not a serial arm")
         self.joint_names = _serial_order(joints, self.path.name)
