@@ -46,7 +46,7 @@ REFERENCE_RTOL = 1e-11
 def build_parser() -> argparse.ArgumentParser:
     p = script_parser("copies", __doc__)
     p.add_argument("--n", type=positive_int, default=1024, help="states drawn (default 1024, as validate_tier)")
-    p.add_argument("--row", type=int_type(0, 2**53, "2^53"), default=781,
+    p.add_argument("--row", type=int_type(0, 2**53, "in [0, 2^53]"), default=781,
                    help="which of them to copy (default 781, the worst ISE of validate_tier --seed 1)")
     p.add_argument("--copies", type=positive_int, default=128, help="copies in the batch (default 128)")
     p.add_argument("--tier", choices=sorted(SOLVERS), default="stiff", help="solver tier (default stiff)")

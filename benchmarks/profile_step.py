@@ -34,7 +34,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from sfftac_jax.cli import positive_float, positive_int  # noqa: E402
+from sfftac_jax.cli import count_or_zero, positive_float, positive_int  # noqa: E402
 from sfftac_jax.closed_loop import paper_closed_loop  # noqa: E402
 from sfftac_jax.initial_states import sample_initial_states  # noqa: E402
 from sfftac_jax.simulate import ACCURATE, STIFF, as_traced, save_grid, simulate  # noqa: E402
@@ -81,7 +81,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--evals", type=positive_int, default=20000, help="vector-field calls per timing (20000)")
     p.add_argument("--widths", type=int_list, default=[1, 32, 256, 1024], help="vmap widths (default 1,32,256,1024)")
     p.add_argument("--steps-t1", type=positive_float, default=1.0, help="horizon of the timed solves [s] (1)")
-    p.add_argument("--step-sample", type=positive_int, default=128, metavar="N",
+    p.add_argument("--step-sample", type=count_or_zero, default=128, metavar="N",
                    help="count the accepted ACCURATE steps of 10 s rollouts from every 8th of 8N default draws "
                         "(default 128, i.e. of the 1024 side-by-side states; 0 skips)")
     p.add_argument("--no-stiff", dest="stiff", action="store_false",

@@ -107,31 +107,32 @@ def _short_text(text: str, limit: int = 40) -> str:
     return text if len(text) <= limit else f"{text[:limit - 3]}... ({len(text)} characters)"
 
 
-def int_in(text: str, lo: int, hi: int, hi_text: str | None = None) -> int:
-    """The one integer check of the command lines: `text` as an int in [lo, hi], else one ArgumentTypeError."""
+def int_in(text: str, lo: int, hi: int, accepted: str | None = None) -> int:
+    """The one integer check of the command lines: `text` as an int in [lo, hi], else one ArgumentTypeError
+    saying "must be an integer <accepted>" (default "in [lo, hi]")."""
     try:
         x = int(text.strip()) if isinstance(text, str) else int(text)
     except (ValueError, TypeError):  # int() also refuses more than 4300 digits with a ValueError
         raise argparse.ArgumentTypeError(f"{_short_text(str(text))!r} is not an integer") from None
     if not lo <= x <= hi:
-        bound = f"[{lo}, {hi_text or hi}]"
-        raise argparse.ArgumentTypeError(f"must be an integer in {bound}, got {_short_text(str(text))}")
+        accepted = accepted or f"in [{lo}, {hi}]"
+        raise argparse.ArgumentTypeError(f"must be an integer {accepted}, got {_short_text(str(text))}")
     return x
 
 
-def int_type(lo: int, hi: int, hi_text: str | None = None):
+def int_type(lo: int, hi: int, accepted: str | None = None):
     """An argparse type: an integer in [lo, hi] (`int_in`)."""
 
     def parse(text: str) -> int:
-        return int_in(text, lo, hi, hi_text)
+        return int_in(text, lo, hi, accepted)
 
-    parse.__name__ = f"integer in [{lo}, {hi_text or hi}]"
+    parse.__name__ = "integer"
     return parse
 
 
 def positive_int(text: str) -> int:
     """A count: an integer in [1, 2^53]."""
-    return int_in(text, 1, INT_MAX, "2^53")
+    return int_in(text, 1, INT_MAX, ">= 1 (at most 2^53)")
 
 
 def nonnegative_float(text: str) -> float:
@@ -167,7 +168,7 @@ def nonnegative_int(text: str) -> int:
 
 def count_or_zero(text: str) -> int:
     """A count that may be 0 (off): an integer in [0, 2^53] (the tuner's --test)."""
-    return int_in(text, 0, INT_MAX, "2^53")
+    return int_in(text, 0, INT_MAX, ">= 0 (at most 2^53)")
 
 
 def t_max_bound(text: str) -> float:
@@ -253,7 +254,7 @@ def velocity_mode(text: str) -> tuple[str, float]:
 
 def seed_int(text: str) -> int:
     """A seed: an integer in [0, 2^32) (what jax.random.PRNGKey takes without wrapping around)."""
-    return int_in(text, 0, 2**32 - 1, "2^32 - 1")
+    return int_in(text, 0, 2**32 - 1, "in [0, 2^32)")
 
 
 def host_port(text: str) -> str:

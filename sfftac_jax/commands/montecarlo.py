@@ -112,7 +112,7 @@ def add_parser(sub) -> None:
     p.add_argument("--coordinator", type=host_port, metavar="HOST:PORT",
                    help="jax.distributed coordinator: run as one of --num-processes processes (all get the same flags)")
     p.add_argument("--num-processes", type=positive_int, help="with --coordinator: number of processes")
-    p.add_argument("--process-id", type=int_type(0, 2**31 - 1, "2^31 - 1"),
+    p.add_argument("--process-id", type=int_type(0, 2**31 - 1, "in [0, 2^31)"),
                    help="with --coordinator: this process's id, 0..num-processes-1")
     p.add_argument("--coordinator-timeout", type=positive_float, default=COORDINATOR_TIMEOUT_S, metavar="S",
                    help="with --coordinator: give up with an error if the job has not started (coordinator reached, "
