@@ -204,19 +204,27 @@ def _rk4(plant, disturbance, t, y, u, h: float, substeps: int):
     return jax.lax.fori_loop(0, substeps, step, y) if substeps > 1 else step(0, y)
 
 
+def _advance(plant, disturbance, t, y, u, h: float, substeps: int):
+    """The plant with u held over [t, t + h]: a plant that integrates itself (the MuJoCo plant,
+    sfftac_jax/mujoco_plant.py) by its own steps, any other by `_rk4` on its forward dynamics."""
+    if plant.integrates_itself:
+        return plant.hold(disturbance, t, y, u, h)
+    return _rk4(plant, disturbance, t, y, u, h, substeps)
+
+
 def plant_tick(loop: ClosedLoop, t, y, u, h: float, substeps: int, jacobian: bool = False):
-    """The true plant of `loop` over one tick of length h (`_rk4`); with `jacobian`, its forward-mode tangents
-    go through the tick's Jacobian in (y, u) (`jacobian_jvp`): the same values, cheaper with more than 3n
-    tangents (one per tuned gain)."""
+    """The true plant of `loop` over one tick of length h (`_advance`); with `jacobian`, its forward-mode
+    tangents go through the tick's Jacobian in (y, u) (`jacobian_jvp`): the same values, cheaper with more than
+    3n tangents (one per tuned gain)."""
     if not jacobian:
-        return _rk4(loop.plant, loop.disturbance, t, y, u, h, substeps)
-    return through_jacobian(lambda p, y, u: _rk4(p[0], p[1], p[2], y, u, h, substeps),
+        return _advance(loop.plant, loop.disturbance, t, y, u, h, substeps)
+    return through_jacobian(lambda p, y, u: _advance(p[0], p[1], p[2], y, u, h, substeps),
                             (loop.plant, loop.disturbance, t), y, u)
 
 
 def simulate_digital(
     loop: ClosedLoop, x0, t1: float = 10.0, digital: DigitalLoop | None = None, key=None, *, save_dt: float = SAVE_DT,
-    plant_jacobian: bool = False,
+    plant_jacobian: bool = False, held_torques: bool = False,
 ) -> tuple[Trajectory, jax.Array]:
     """(trajectory on the saved grid, torque variation per second) of `loop` under `digital` from x0 = [q, qd].
 
@@ -225,18 +233,21 @@ def simulate_digital(
     applied from t_k. key: the sensor-noise key (default PRNGKey(0)). plant_jacobian: forward-mode tangents
     through the plant go through each tick's Jacobian (`plant_tick`; the same values, for gradients with
     respect to more parameters than 3n). Never raises on a diverging rollout: check `Trajectory.success`.
+    held_torques: also return the torque applied over each tick, (ticks, n), as a third value (what a replay of
+    the rollout in another simulator applies: `mujoco_plant.replay`).
     """
     if digital is None:
         raise DigitalError("simulate_digital needs a DigitalLoop")
     a, b, n_save = digital.grid(t1, save_dt)
     key = jax.random.PRNGKey(0) if key is None else key
-    return _simulate_digital(as_traced(loop), jnp.asarray(x0, jnp.float64), key, digital, a, b, n_save, float(t1),
-                             bool(plant_jacobian))
+    traj, tv, held = _simulate_digital(as_traced(loop), jnp.asarray(x0, jnp.float64), key, digital, a, b, n_save,
+                                       float(t1), bool(plant_jacobian), bool(held_torques))
+    return (traj, tv, held.reshape(-1, loop.n)) if held_torques else (traj, tv)
 
 
 @eqx.filter_jit
 def _simulate_digital(loop: ClosedLoop, x0, key, digital: DigitalLoop, a: int, b: int, n_save: int, t1: float,
-                      plant_jacobian: bool = False):
+                      plant_jacobian: bool = False, held_torques: bool = False):
     n = loop.n
     ts = digital.ts
     h = ts / a
@@ -302,16 +313,16 @@ def _simulate_digital(loop: ClosedLoop, x0, key, digital: DigitalLoop, a: int, b
     # benchmarks.tuner_step`, two pairs). The same operations in the same order: one rollout is
     # the same bit for bit; a vmapped batch agrees to round-off (~1e-13 relative), XLA fusing the new body its way.
     def step(c, m):
-        return tick(advance(c, m), m + 1), None
+        return tick(advance(c, m), m + 1), (c["u"] if held_torques else None)
 
     def save_interval(c, j):
         m0 = j * b
-        c, _ = jax.lax.scan(step, c, m0 + jnp.arange(b))
-        return c, record(c, (m0 + b) * h)
+        c, held = jax.lax.scan(step, c, m0 + jnp.arange(b))
+        return c, (record(c, (m0 + b) * h), held)
 
     c = tick(carry0, 0)
     first = record(c, 0.0)
-    c, recs = jax.lax.scan(save_interval, c, jnp.arange(n_save - 1))
+    c, (recs, held) = jax.lax.scan(save_interval, c, jnp.arange(n_save - 1))
     ys = jax.tree.map(lambda f, r: jnp.concatenate([f[None], r]), first, recs)
     t = jnp.arange(n_save) * (b * h)
     row_finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(v.reshape(n_save, -1)), axis=1) for v in ys.values()]), 0)
@@ -320,7 +331,7 @@ def _simulate_digital(loop: ClosedLoop, x0, key, digital: DigitalLoop, a: int, b
         t_reached=jnp.max(jnp.where(jnp.cumprod(row_finite).astype(bool), t, -jnp.inf)),
         num_steps=jnp.asarray(n_samples),
     )
-    return traj, c["tv"] / t1
+    return traj, c["tv"] / t1, held
 
 
 def digital_rollout_metrics(

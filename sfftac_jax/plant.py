@@ -78,6 +78,9 @@ class AbstractManipulator(eqx.Module):
     """The array leaves that make one arm of its kind differ from another (a plant spread perturbs them)."""
 
     closed_form: ClassVar[bool] = False
+    integrates_itself: ClassVar[bool] = False
+    """Whether the arm advances itself over a held torque (`hold(disturbance, t, y, u, h)`: the MuJoCo plant,
+    sfftac_jax/mujoco_plant.py) instead of the digital loop's RK4 on its forward dynamics."""
     """Whether the dynamics are a closed form of a few dozen operations (the digital loop writes its RK4 stages
     out for such an arm and loops over them otherwise: sfftac_jax/digital.py)."""
 

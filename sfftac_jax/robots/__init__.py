@@ -6,6 +6,9 @@
   two-link result of this project.
 - `puma560`: the Unimation PUMA 560 (6 joints) from its published parameters (robots/puma560.py),
   dynamics through adam-robotics from the shipped URDF.
+- `panda`, `ur5e`: the Franka Emika Panda (7 joints) and the Universal Robots UR5e (6 joints) from their
+  published parameters (robots/panda.py, robots/ur5e.py), dynamics through adam-robotics from the shipped
+  URDF, and a MuJoCo model of the same bodies for `--plant mujoco` (sfftac_jax/mujoco_plant.py).
 - a path to a `.urdf` file: any fixed-base serial arm of revolute joints, torque limits from each
   joint's `effort`, joint ranges from its limits, no armature.
 
@@ -19,6 +22,7 @@ and the tuner read facts and never ask which kind of arm they have (tests/test_r
 
 import dataclasses
 import functools
+import importlib
 import math
 import pathlib
 
@@ -36,7 +40,7 @@ from ..reference import ExponentialReference, PaperReference
 from .urdf_arm import RobotDescriptionError, URDFArm, check_physical, load_urdf
 
 DATA = pathlib.Path(__file__).parent / "data"
-NAMES = ("two-link", "puma560")
+NAMES = ("two-link", "puma560", "panda", "ur5e")
 NOMINAL_SCALE = 0.8
 
 
@@ -78,6 +82,9 @@ class Robot:
     """Controllers whose Monte-Carlo on this arm `montecarlo --solver auto` (the default) runs with the STIFF tier
     (Rodas5P): those for which it reproduced ACCURATE's statistics (benchmarks.validate_tier) and ran faster;
     every other controller, and every other arm, keeps ACCURATE."""
+    mujoco_links: tuple | None = None
+    """The arm's table of links (robots/description.Link) from which its MuJoCo model is written for
+    `--plant mujoco`; None: the arm has no MuJoCo description."""
 
     @property
     def n(self) -> int:
@@ -159,7 +166,7 @@ def paper_like_disturbance(u_max: np.ndarray) -> JointDisturbance:
 
 def urdf_robot(
     name: str, path: pathlib.Path, *, gravity=(0.0, 0.0, -9.81), armature=None, u_max=None, q_start=None,
-    q_final=None, source: str = "", check_links: bool = True,
+    q_final=None, source: str = "", check_links: bool = True, mujoco_links: tuple | None = None,
 ) -> Robot:
     """A robot from a URDF: limits and ranges from the description unless given. Unless check_links is False,
     a link that no rigid body can be (`urdf_arm.check_physical`) is refused."""
@@ -205,6 +212,7 @@ def urdf_robot(
         true_arm_name=name,
         optimality_gap=False,
         vmapped_rollouts=True,
+        mujoco_links=mujoco_links,
     )
 
 
@@ -226,6 +234,16 @@ def make_puma560() -> Robot:
     )
 
 
+def make_described(module) -> Robot:
+    """An arm whose description module (robots/panda.py, robots/ur5e.py) holds its table of links: the project's
+    plant and nominal model from the shipped URDF, `--plant mujoco` from the MJCF written from the same table."""
+    name = module.__name__.rsplit(".", 1)[-1]
+    return urdf_robot(
+        name, DATA / f"{name}.urdf", q_start=module.Q_START, q_final=module.Q_FINAL, source=module.SOURCE,
+        mujoco_links=module.LINKS,
+    )
+
+
 @functools.cache
 def get_robot(name: str) -> Robot:
     """The robot called `name` (one of NAMES) or described by the URDF file at `name` (cached: one Robot,
@@ -236,6 +254,8 @@ def get_robot(name: str) -> Robot:
         return make_two_link()
     if name == "puma560":
         return make_puma560()
+    if name in ("panda", "ur5e"):
+        return make_described(importlib.import_module(f".{name}", __name__))
     path = pathlib.Path(name)
     if path.suffix.lower() == ".urdf":
         if not path.is_file():
