@@ -95,6 +95,28 @@ def test_the_tuner_stopped_before_its_first_checkpoint_leaves_nothing(tmp_path):
     assert not out.exists()
 
 
+def test_the_tuner_stopped_in_its_loop_leaves_a_checkpoint_to_resume(tmp_path):
+    # Later in the loop the same Ctrl-C exits 130 with a checkpoint, now through the signal policy, and SIGTERM too.
+    from tuning import checkpoint
+
+    out = tmp_path / "out"
+    argv = ["--iters", "400", "--batch", "1", "--horizon", "0.1", "--heldout", "2", "--heldout-t1", "0.5",
+            "--no-deployment", "--test", "0", "--adversary", "0", "--eval-every", "1000", "--checkpoint-every", "1000",
+            "--rate", "continuous", "--out", str(out)]
+    proc = start(argv, tmp_path, module="tuning.optimize_gains", env={**os.environ, "PYTHONPATH": str(REPO)})
+    deadline = time.monotonic() + 240
+    while not (out / "history.csv").exists() or len((out / "history.csv").read_text().splitlines()) < 3:
+        assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    said, err = proc.communicate(timeout=60)
+    assert proc.returncode == 143, err
+    assert "stopped after iteration" in said and "continue with --resume" in said and "Traceback" not in err
+    doc, _ = checkpoint._read(out / checkpoint.FILENAME)
+    assert doc["state"]["iteration"] >= 1  # written by the stop: the periodic checkpoint was at iteration 0 only
+    assert sorted(p.name for p in out.iterdir()) == ["checkpoint.npz", "gains.json", "history.csv"]
+
+
 def test_a_failure_caused_by_the_same_ctrl_c_exits_as_the_signal(monkeypatch, capsys):
     # bound --jit: Ctrl-C reaches gcc too, and CasADi's "Compilation failed" came back as a traceback, exit 1.
     stopped = []
