@@ -1,8 +1,11 @@
 """`python -m sfftac_jax COMMAND ...`: see `python -m sfftac_jax --help`."""
 
-from sfftac_jax.devices import use_all_cpu_cores
+import sys
+
+from sfftac_jax.devices import prefer_mjx_compiles, use_all_cpu_cores
 
 use_all_cpu_cores()
+prefer_mjx_compiles(sys.argv[1:])
 
 from sfftac_jax.cli import main  # noqa: E402
 

@@ -300,9 +300,14 @@ def add_digital_arguments(
 
 def digital_loop(args: argparse.Namespace):
     """The DigitalLoop that the options name, or None for the continuous loop. Digital options without
-    --rate are refused: they would be silently ignored."""
+    --rate are refused: they would be silently ignored. With --plant mujoco the loop is digital, at
+    mujoco_plant.RATE unless --rate says otherwise."""
     from .digital import DigitalLoop
 
+    if args.rate is None and getattr(args, "plant", "own") == "mujoco":
+        from .mujoco_plant import RATE
+
+        args.rate = RATE
     if args.rate is None:
         given = [flag for flag, value, default in (
             ("--delay", args.delay, 0), ("--noise-q", args.noise_q, 0.0), ("--noise-qd", args.noise_qd, 0.0),
@@ -315,6 +320,84 @@ def digital_loop(args: argparse.Namespace):
     return DigitalLoop(rate=args.rate, delay=args.delay, noise_q=args.noise_q, noise_qd=args.noise_qd,
                        quantization=args.quantization, velocity=velocity, cutoff=cutoff,
                        adaptive=args.adaptive_update)
+
+
+EFFECTS = ("armature", "damping", "frictionloss", "limits")
+"""What --mujoco-without can switch off in the MuJoCo plant (sfftac_jax/mujoco_plant.MuJoCoSettings)."""
+
+
+def effect_list(text: str) -> tuple[str, ...]:
+    """--mujoco-without EFFECT[,EFFECT...]."""
+    chosen = tuple(dict.fromkeys(t.strip() for t in str(text).split(",") if t.strip()))
+    unknown = [e for e in chosen if e not in EFFECTS]
+    if unknown or not chosen:
+        raise argparse.ArgumentTypeError(f"unknown effect(s) {', '.join(unknown) or repr(text)}; choose from "
+                                         f"{', '.join(EFFECTS)}, comma-separated")
+    return chosen
+
+
+def timestep_s(text: str) -> float:
+    """--mujoco-timestep: seconds in (0, 0.1]."""
+    x = positive_float(text)
+    if x > 0.1:
+        raise argparse.ArgumentTypeError(f"must be at most 0.1 s, got {text}")
+    return x
+
+
+def add_plant_engine_arguments(p: argparse.ArgumentParser) -> None:
+    """--plant own|mujoco and the MuJoCo plant's options (sfftac_jax/mujoco_plant.py, docs/mujoco.md)."""
+    g = p.add_argument_group("true plant (docs/mujoco.md)")
+    g.add_argument("--plant", choices=("own", "mujoco"), default="own",
+                   help="own: the project's rigid-body equations (default); mujoco: the arm's MuJoCo model stepped "
+                        "by MJX, with armature, damping, friction loss and joint limits (panda, ur5e; the digital "
+                        "loop, 1000 Hz unless --rate; needs the mujoco extra)")
+    g.add_argument("--mujoco-timestep", type=timestep_s, default=None, metavar="S",
+                   help="MuJoCo's timestep, a divisor of the digital loop's tick (default: the largest divisor "
+                        "<= 1 ms)")
+    g.add_argument("--mujoco-integrator", choices=("implicitfast", "euler", "rk4"), default="implicitfast",
+                   help="MuJoCo's integrator (default implicitfast)")
+    g.add_argument("--mujoco-without", type=effect_list, default=(), metavar="EFFECT[,EFFECT]",
+                   help=f"switch effects of the MuJoCo plant off: {', '.join(EFFECTS)} (default: all on)")
+
+
+def true_plant(args: argparse.Namespace, robot, digital):
+    """The robot with the true plant that --plant names: itself (own), or its MuJoCo plant in place of its
+    true arm (--plant mujoco, for the digital loop `digital`). MuJoCo options without --plant mujoco, or a
+    robot without a MuJoCo description, raise UsageError."""
+    import dataclasses
+
+    if getattr(args, "plant", "own") == "own":
+        given = [flag for flag, value, default in (
+            ("--mujoco-timestep", args.mujoco_timestep, None), ("--mujoco-integrator", args.mujoco_integrator,
+            "implicitfast"), ("--mujoco-without", args.mujoco_without, ())) if value != default]
+        if given:
+            raise UsageError(f"{', '.join(given)}: only with --plant mujoco")
+        return robot
+    from .mujoco_plant import MuJoCoError, MuJoCoSettings, mujoco_arm
+
+    try:
+        settings = MuJoCoSettings(timestep=args.mujoco_timestep, integrator=args.mujoco_integrator,
+                                  **{e: e not in args.mujoco_without for e in EFFECTS})
+        a, _, _ = digital.grid(1.0)
+        arm = mujoco_arm(robot, settings, digital.ts / a)
+    except MuJoCoError as e:
+        raise UsageError(str(e)) from None
+    return dataclasses.replace(robot, true_arm=arm)
+
+
+def digital_summary(digital, robot) -> dict:
+    """The digital loop as written into summaries, its plant solver the MuJoCo plant's when that is the plant."""
+    out = digital.describe()
+    if robot.true_arm.integrates_itself:
+        plant = robot.true_arm.describe()
+        out["plant_solver"] = f"{plant['engine']}, {plant['integrator']}, timestep {plant['timestep_s']:g} s"
+    return out
+
+
+def plant_summary(robot) -> dict:
+    """The true plant as written into summaries."""
+    describe = getattr(robot.true_arm, "describe", None)
+    return describe() if describe is not None else {"engine": "the project's rigid-body equations"}
 
 
 def resolve_robot(args: argparse.Namespace):

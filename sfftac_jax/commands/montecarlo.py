@@ -14,17 +14,21 @@ from ..cli import (
     UsageError,
     add_digital_arguments,
     add_plant_arguments,
+    add_plant_engine_arguments,
     add_robot_argument,
     controller_list,
     digital_loop,
+    digital_summary,
     finite_float,
     gains_for,
     host_port,
     int_type,
+    plant_summary,
     positive_float,
     positive_int,
     resolve_robot,
     seed_int,
+    true_plant,
     zeta_type,
 )
 from ..controllers import controller_names, get_controller
@@ -109,6 +113,7 @@ def add_parser(sub) -> None:
     p.add_argument("--zeta", type=zeta_type, default=DEFAULT_ZETA, help="zeta of eq. (53)-(54) for T_max (default 0.5)")
     add_plant_arguments(p)
     add_digital_arguments(p)
+    add_plant_engine_arguments(p)
     p.add_argument("--coordinator", type=host_port, metavar="HOST:PORT",
                    help="jax.distributed coordinator: run as one of --num-processes processes (all get the same flags)")
     p.add_argument("--num-processes", type=positive_int, help="with --coordinator: number of processes")
@@ -238,6 +243,7 @@ def run(args: argparse.Namespace) -> int:
     check_distributed(args)
     check_solver_covered(args)
     digital = digital_loop(args)
+    robot = true_plant(args, robot, digital)
     ics = load_ics(args.ics, robot.n) if args.ics is not None else None
     try:  # before the states are drawn: 10^12 of them would end in an XLA abort
         check_batch_fits(len(ics) if ics is not None else 4096 if args.n is None else args.n, args.t1, args.chunk)
@@ -314,7 +320,8 @@ def run(args: argparse.Namespace) -> int:
         "saturation": not args.no_saturation,
         "disturbance": not args.no_disturbance,
         "solver": args.solver if digital is None else "digital",
-        "digital": None if digital is None else {**digital.describe(), "noise_seed": args.noise_seed,
+        "plant": plant_summary(robot),
+        "digital": None if digital is None else {**digital_summary(digital, robot), "noise_seed": args.noise_seed,
                                                  "noise_key": "fold_in(PRNGKey(noise_seed), row)"},
         "plants": {**spread.describe(robot.true_arm), "seed": args.seed, "key": f"fold_in(PRNGKey(seed), {PLANT_KEY})"},
         "gains": gains_to_dict(gains),

@@ -102,9 +102,6 @@ def urdf(name: str, links: tuple[Link, ...], header: str) -> str:
 
 TIMESTEP = 0.001
 """The shipped MJCF's timestep [s]; `--plant mujoco` sets its own (a divisor of the digital loop's tick)."""
-TOLERANCE = 1e-10
-"""The constraint solver's tolerance (MuJoCo's default 1e-8 left MJX and MuJoCo's C library 1.4e-8 rad apart after
-2 s of the Panda with friction loss; 1e-10 keeps them within 1e-9)."""
 INTEGRATOR = "implicitfast"
 """MuJoCo's integrator in the shipped MJCF: semi-implicit in the joint damping (MJX has no `implicit`)."""
 
@@ -121,7 +118,7 @@ def mjcf(name: str, links: tuple[Link, ...], header: str, *, timestep: float = T
     every digit (repr), so that the file is the model exactly."""
     scale = np.ones(len(links)) if link_scale is None else np.asarray(link_scale, np.float64)
     out = [f"<!-- {header} -->", f'<mujoco model="{name}">', '  <compiler angle="radian" autolimits="true"/>',
-           f'  <option timestep="{float(timestep)!r}" integrator="{integrator}" tolerance="{TOLERANCE!r}">',
+           f'  <option timestep="{float(timestep)!r}" integrator="{integrator}">',
            # No warm start of the constraint solver: the state is (q, qd) alone, so that a rollout restarted
            # from a saved state, or replayed from its torques, is the same rollout.
            '    <flag warmstart="disable"/>', "  </option>", "  <worldbody>"]
