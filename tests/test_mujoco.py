@@ -196,3 +196,27 @@ def test_mujoco_plant_without_the_extra_is_refused(tmp_path):
     assert len(lines) == 1 and "pip install 'sfftac-jax[mujoco]'" in lines[0], run.stderr
     assert "Traceback" not in run.stderr
     assert not out.exists()
+
+
+def test_envelope_refuses_the_continuous_loop_on_mujoco(tmp_path, capsys):
+    argv = ["envelope", "--robot", "panda", "--plant", "mujoco", "--rates", "continuous,1000", "--n", "2",
+            "--out", str(tmp_path / "o")]
+    assert_refused(argv, tmp_path / "o", capsys, "--rates continuous: not with --plant mujoco")
+
+
+def test_sim_to_sim_benchmark(tmp_path):
+    """benchmarks.sim_to_sim at a tiny size: one row per controller and plant, with the table's fields; the
+    project's plant and MuJoCo's differ (armature, damping, friction loss), MuJoCo without its four effects
+    comes close to the project's plant (the integrator and the timestep remain)."""
+    from benchmarks import sim_to_sim
+
+    out = tmp_path / "gap.json"
+    code = sim_to_sim.main(["--robot", "panda", "--controllers", "ct-pid", "--n", "2", "--t1", "0.2",
+                            "--variants", "own plant,MuJoCo,without all four", "--out", str(out)])
+    assert code == 0
+    rows = {r["plant"].strip(): r for r in json.loads(out.read_text())["results"]}
+    assert set(rows) == {"own plant", "MuJoCo", "without all four"}
+    for r in rows.values():
+        assert {"mean_ise", "settle_p50", "settle_p95", "unsettled", "steady_state_error", "torque_variation"} <= set(r)
+    own, full, bare = (rows[k]["mean_ise"] for k in ("own plant", "MuJoCo", "without all four"))
+    assert abs(bare - own) < abs(full - own)

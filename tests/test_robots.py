@@ -308,7 +308,7 @@ def test_malformed_descriptions_are_refused(tmp_path, text, match):
     assert "\n" not in str(err.value)
 
 
-@pytest.mark.parametrize("name, match", [("ur5e", "unknown robot"), ("missing.urdf", "no such file")])
+@pytest.mark.parametrize("name, match", [("kuka", "unknown robot"), ("missing.urdf", "no such file")])
 def test_unknown_robot_is_refused(name, match):
     with pytest.raises(RobotDescriptionError, match=match):
         get_robot(name)

@@ -15,13 +15,16 @@ from tqdm import tqdm
 
 from ..cli import (
     UsageError,
+    add_plant_engine_arguments,
     add_robot_argument,
     payload_range,
     plant_spread,
+    plant_summary,
     positive_float,
     positive_int,
     resolve_robot,
     seed_int,
+    true_plant,
 )
 from ..controllers import get_controller, load_params
 from ..digital import MAX_RATE, DigitalLoop
@@ -62,14 +65,19 @@ def add_parser(sub) -> None:
                    help="their payload range [kg] (default 0:0.5)")
     p.add_argument("--noise-seed", type=seed_int, default=3000, help="seed of the sensor noise (default 3000)")
     p.add_argument("--t1", type=positive_float, default=10.0, help="horizon [s], a multiple of 0.01 (default 10)")
-    p.add_argument("--rates", default=",".join("continuous" if r is None else str(r) for r in RATES),
-                   help="comma-separated rates in Hz or 'continuous' (default: the whole grid)")
+    p.add_argument("--rates", default=DEFAULT_RATES,
+                   help="comma-separated rates in Hz or 'continuous' (default: the whole grid; with --plant mujoco "
+                        "without continuous)")
     p.add_argument("--noise-levels", default=",".join(NOISE_LEVELS),
                    help=f"comma-separated noise levels, std of q [rad] / qd [rad/s], among {', '.join(NOISE_LEVELS)} "
                         "(default: all)")
+    add_plant_engine_arguments(p)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder (created if missing)")
     p.set_defaults(run=run)
+
+
+DEFAULT_RATES = ",".join("continuous" if r is None else str(r) for r in RATES)
 
 
 def parse_rates(text: str) -> tuple:
@@ -123,30 +131,41 @@ def run(args: argparse.Namespace) -> int:
     rates = parse_rates(args.rates)
     noises = parse_noise_levels(args.noise_levels)
     robot = resolve_robot(args)
+    if args.plant == "mujoco" and None in rates:
+        if args.rates != DEFAULT_RATES:
+            raise UsageError("--rates continuous: not with --plant mujoco (MuJoCo steps in discrete time)")
+        rates = tuple(r for r in rates if r is not None)
+    # The true plant of each rate (the MuJoCo plant's timestep divides the rate's tick), refused before anything
+    # is written.
+    robots = {r: robot if r is None else true_plant(args, robot, DigitalLoop(rate=r)) for r in rates}
     out = prepare_out_dir(args.out)
     x0s = robot.sample_states(jax.random.PRNGKey(args.seed), args.n)
     spread = PlantSpread(args.plant_spread, args.payload)
-    plant_sets = {"nominal": batch_of(robot.true_arm, args.n),
-                  "uncertain": sample_plants(jax.random.PRNGKey(args.plant_seed), args.n, spread, robot.true_arm)}
+
+    def plant_sets(rate):
+        arm = robots[rate].true_arm
+        return {"nominal": batch_of(arm, args.n),
+                "uncertain": sample_plants(jax.random.PRNGKey(args.plant_seed), args.n, spread, arm)}
     shared = SFFTACGains(u_max=u_max)  # the paper's gains and NSFTSMC run at the file's torque limit
     controllers = {"gains": (name, gains), "paper": ("sfftac", shared), "nsftsmc": ("nsftsmc", shared)}
     if args.gains is None:
         del controllers["gains"]
     cells = [(c, r, noise, plants) for c in controllers for r in rates for noise in noises
-             for plants in plant_sets if r is not None or noise == "none"]
+             for plants in ("nominal", "uncertain") if r is not None or noise == "none"]
     rows = []
     with tqdm(cells, desc="envelope", unit="cell", disable=args.no_progress) as bar:
         for label, rate, noise, plants in bar:
             name, g = controllers[label]
-            loop = robot.closed_loop(name, g)
+            loop = robots[rate].closed_loop(name, g)
             digital = None if rate is None else DigitalLoop(rate=rate, noise_q=NOISE_LEVELS[noise][0],
                                                             noise_qd=NOISE_LEVELS[noise][1])
-            mc = run_rollouts(loop, x0s, args.t1, plants=plant_sets[plants], digital=digital,
+            mc = run_rollouts(loop, x0s, args.t1, plants=plant_sets(rate)[plants], digital=digital,
                               noise_seed=args.noise_seed, progress=False)
             rows.append({"controller": label, "rate_hz": rate, "noise": noise, "plants": plants,
                          **cell_statistics(mc.metrics)})
     report = {
         "robot": robot.describe(),
+        "plant": {f"{r} Hz" if r else "continuous": plant_summary(robots[r]) for r in rates},
         "gains_file": args.gains,
         "gains": to_dict(gains),
         "controllers": {"gains": f"{get_controller(name).label}, {args.gains}", "paper": "SFFTAC, the paper's gains",
