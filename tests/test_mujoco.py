@@ -220,3 +220,16 @@ def test_sim_to_sim_benchmark(tmp_path):
         assert {"mean_ise", "settle_p50", "settle_p95", "unsettled", "steady_state_error", "torque_variation"} <= set(r)
     own, full, bare = (rows[k]["mean_ise"] for k in ("own plant", "MuJoCo", "without all four"))
     assert abs(bare - own) < abs(full - own)
+
+
+def test_mujoco_loop_benchmark_peer_computes_the_same_rollouts(tmp_path):
+    """benchmarks.mujoco_loop at a tiny size: the peer (MuJoCo's C library, the law in NumPy) and the project's
+    MJX loop give the same tracking errors (to 1e-8 rad) and settling times."""
+    from benchmarks import mujoco_loop
+
+    out = tmp_path / "loop.json"
+    assert mujoco_loop.main(["--n", "2", "--t1", "0.2", "--processes", "1", "--out", str(out)]) == 0
+    data = json.loads(out.read_text())
+    assert data["settle_equal"] == 2
+    assert data["tracking_error_max_abs_difference"] < 1e-8
+    assert data["speed_ratio"] > 0
