@@ -10,7 +10,7 @@ implicitfast at 1 ms), the paper's disturbance as a generalised force, from the 
 - the project: `montecarlo.run_rollouts` on the MJX plant, every core (compile and run timed apart);
 - the peer: one process per core (--processes), each a Python loop over its states of `mujoco.mj_step` on the
   same plant.xml, with the law in NumPy and the nominal model from MuJoCo itself (`mj_forward` on the
-  controller's model: every link 0.8, no armature; `mj_fullM`, `qfrc_bias`); timed as its slowest process's
+  controller's model: every link 0.8, the armature exact; `mj_fullM`, `qfrc_bias`); timed as its slowest process's
   loop (its start and imports left out; the pool's wall time is kept too).
 
 Reported: each side's seconds and rollouts per second, the ratio, the compile, and how far the two agree (the
@@ -146,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
     peer = Peer(
         plant_xml=arm.compiled.xml,
         nominal_xml=mjcf(robot.name, robot.mujoco_links, "the controller's model", link_scale=np.full(robot.n, 0.8),
-                         armature=False, damping=False, frictionloss=False, limits=False),
+                         damping=False, frictionloss=False, limits=False),
         kp=float(params.kp), kd=float(params.kd), ki=float(params.ki), kaw=float(params.kaw),
         u_max=np.asarray(loop.controller.u_max, np.float64), q_start=np.asarray(robot.reference.q_start, np.float64),
         q_final=np.asarray(robot.reference.q_final, np.float64), hf=np.asarray(dist.hf * dist.scale, np.float64),

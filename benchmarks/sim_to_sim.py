@@ -5,8 +5,9 @@
 
 For each controller (its defaults, or --gains for the one it names), the same --n initial states (the robot's
 default distribution, --seed) on the nominal plant, the digital loop at --rate without sensor noise, on:
-the project's own plant (adam's rigid-body terms, RK4 substeps); MuJoCo as shipped (armature, damping,
-friction loss, joint limits, implicitfast at 1 ms); MuJoCo with each of these effects switched off in turn;
+the project's own plant (adam's rigid-body terms and the armature, RK4 substeps); MuJoCo as shipped (the same
+bodies and armature, plus damping, friction loss and joint limits, implicitfast at 1 ms); MuJoCo with each of
+these four switched off in turn, and with the three the project's plant lacks all off ("without all three");
 MuJoCo's Euler and RK4 integrators; and a 0.25 ms timestep. Per variant: mean ISE, settling time p50 / p95
 (0.01 rad), the count that never settles, mean steady-state error and torque variation.
 Writes the table and benchmarks/results/sim_to_sim_ROBOT.json.
@@ -40,7 +41,7 @@ VARIANTS = {
     "  without damping": MuJoCoSettings(damping=False),
     "  without friction loss": MuJoCoSettings(frictionloss=False),
     "  without joint limits": MuJoCoSettings(limits=False),
-    "  without all four": MuJoCoSettings(armature=False, damping=False, frictionloss=False, limits=False),
+    "  without all three": MuJoCoSettings(damping=False, frictionloss=False, limits=False),
     "  Euler": MuJoCoSettings(integrator="euler"),
     "  RK4": MuJoCoSettings(integrator="rk4"),
     "  timestep 0.25 ms": MuJoCoSettings(timestep=0.00025),

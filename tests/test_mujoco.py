@@ -44,9 +44,9 @@ def test_shipped_files_are_written_from_the_table(name):
 
 @pytest.mark.parametrize("name", ARMS)
 def test_project_model_equals_mujoco_and_pinocchio(name):
-    """M(q) and C qd + G of the project's true arm (adam on the URDF) equal MuJoCo's mj_fullM less the armature
-    and qfrc_bias on the shipped MJCF, and Pinocchio's CRBA less the armature and RNEA, to 1e-10 on 1000
-    random states; the nominal model is 0.8 of them."""
+    """M(q) and C qd + G of the project's true arm (adam on the URDF, plus the description's armature) equal
+    MuJoCo's mj_fullM and qfrc_bias on the shipped MJCF, and Pinocchio's CRBA and RNEA, to 1e-10 on 1000 random
+    states; the nominal model is 0.8 of the rigid-body part with the armature exact."""
     pin = pytest.importorskip("pinocchio")
     robot = get_robot(name)
     qs, qds = random_states(robot, 1000)
@@ -60,20 +60,22 @@ def test_project_model_equals_mujoco_and_pinocchio(name):
     pd = pm.createData()
     full = np.zeros((m.nv, m.nv))
     armature = np.diag(m.dof_armature)
-    assert np.all(m.dof_armature > 0)  # what the project's plant leaves out, and MuJoCo's has
+    assert np.all(m.dof_armature > 0)
+    np.testing.assert_array_equal(np.asarray(robot.true_arm.armature), m.dof_armature)
+    np.testing.assert_array_equal(np.asarray(robot.nominal_arm.armature), m.dof_armature)
     for i, (q, qd) in enumerate(zip(qs, qds, strict=True)):
         d.qpos[:], d.qvel[:] = q, qd
         mujoco.mj_forward(m, d)
         mujoco.mj_fullM(m, d, full)
-        np.testing.assert_allclose(M[i], full - armature, rtol=0, atol=1e-10)
+        np.testing.assert_allclose(M[i], full, rtol=0, atol=1e-10)
         np.testing.assert_allclose(b[i], d.qfrc_bias, rtol=0, atol=1e-10)
         if i < 200:  # Pinocchio: a third implementation, on the same MJCF
             Mp = pin.crba(pm, pd, q)
             Mp = np.triu(Mp) + np.triu(Mp, 1).T
-            np.testing.assert_allclose(M[i], Mp - armature, rtol=0, atol=1e-10)
+            np.testing.assert_allclose(M[i], Mp, rtol=0, atol=1e-10)
             np.testing.assert_allclose(b[i], pin.rnea(pm, pd, q, qd, np.zeros(m.nv)), rtol=0, atol=1e-10)
         if i < 10:
-            np.testing.assert_allclose(M0[i], 0.8 * M[i], rtol=1e-12, atol=1e-14)
+            np.testing.assert_allclose(M0[i], 0.8 * (M[i] - armature) + armature, rtol=1e-12, atol=1e-14)
 
 
 def held_torque_rollout(arm, x0, u, d):
@@ -206,19 +208,19 @@ def test_envelope_refuses_the_continuous_loop_on_mujoco(tmp_path, capsys):
 
 def test_sim_to_sim_benchmark(tmp_path):
     """benchmarks.sim_to_sim at a tiny size: one row per controller and plant, with the table's fields; the
-    project's plant and MuJoCo's differ (armature, damping, friction loss), MuJoCo without its four effects
-    comes close to the project's plant (the integrator and the timestep remain)."""
+    project's plant and MuJoCo's differ (damping, friction loss, limits), MuJoCo without these three comes
+    closer to the project's plant (the integrator and the timestep remain)."""
     from benchmarks import sim_to_sim
 
     out = tmp_path / "gap.json"
     code = sim_to_sim.main(["--robot", "panda", "--controllers", "ct-pid", "--n", "2", "--t1", "0.2",
-                            "--variants", "own plant,MuJoCo,without all four", "--out", str(out)])
+                            "--variants", "own plant,MuJoCo,without all three", "--out", str(out)])
     assert code == 0
     rows = {r["plant"].strip(): r for r in json.loads(out.read_text())["results"]}
-    assert set(rows) == {"own plant", "MuJoCo", "without all four"}
+    assert set(rows) == {"own plant", "MuJoCo", "without all three"}
     for r in rows.values():
         assert {"mean_ise", "settle_p50", "settle_p95", "unsettled", "steady_state_error", "torque_variation"} <= set(r)
-    own, full, bare = (rows[k]["mean_ise"] for k in ("own plant", "MuJoCo", "without all four"))
+    own, full, bare = (rows[k]["mean_ise"] for k in ("own plant", "MuJoCo", "without all three"))
     assert abs(bare - own) < abs(full - own)
 
 
