@@ -1,9 +1,9 @@
 """The sim-to-sim gap: the same gains on the project's own plant and on MuJoCo, and which effect explains it.
 
-    python -m benchmarks.sim_to_sim [--robot panda] [--controllers sfftac,ct-pid] [--gains FILE.json]
+    python -m benchmarks.sim_to_sim [--robot panda] [--controllers sfftac,ct-pid] [--gains A.json,B.json]
                                     [--n 64] [--t1 10] [--rate 1000] [--seed 0] [--out FILE.json]
 
-For each controller (its defaults, or --gains for the one it names), the same --n initial states (the robot's
+For each controller (its defaults, or the --gains file that names it), the same --n initial states (the robot's
 default distribution, --seed) on the nominal plant, the digital loop at --rate without sensor noise, on:
 the project's own plant (adam's rigid-body terms and the armature, RK4 substeps); MuJoCo as shipped (the same
 bodies and armature, plus damping, friction loss and joint limits, implicitfast at 1 ms); MuJoCo with each of
@@ -59,8 +59,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--robot", default="panda", choices=("panda", "ur5e"), help="the arm (default panda)")
     p.add_argument("--controllers", type=controller_list, default=("sfftac", "ct-pid"),
                    help="controllers, comma-separated (default sfftac,ct-pid)")
-    p.add_argument("--gains", metavar="FILE.json", help="parameters of the controller the file names (default: "
-                   "every controller's defaults)")
+    p.add_argument("--gains", metavar="FILE.json[,FILE.json]", help="parameters of the controllers the files "
+                   "name, comma-separated (default: every controller's defaults)")
     p.add_argument("--n", type=positive_int, default=64, help="initial states (default 64)")
     p.add_argument("--t1", type=horizon, default=10.0, help="horizon [s] (default 10)")
     p.add_argument("--rate", type=int_type(1, 100_000), default=1000, help="sample rate [Hz] (default 1000)")
@@ -72,10 +72,10 @@ def main(argv: list[str] | None = None) -> int:
     out = check_out(args.out or RESULTS_DIR / f"sim_to_sim_{args.robot}.json")
     robot = get_robot(args.robot)
     params = {c: None for c in args.controllers}
-    if args.gains is not None:
-        name, given = load_params(args.gains)
+    for path in [] if args.gains is None else args.gains.split(","):
+        name, given = load_params(path)
         if name not in params:
-            raise UsageError(f"--gains {args.gains!r} holds {name} parameters, not one of {', '.join(params)}'s")
+            raise UsageError(f"--gains {path!r} holds {name} parameters, not one of {', '.join(params)}'s")
         params[name] = given
     variants = VARIANTS
     if args.variants is not None:

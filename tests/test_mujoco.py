@@ -235,3 +235,26 @@ def test_mujoco_loop_benchmark_peer_computes_the_same_rollouts(tmp_path):
     assert data["settle_equal"] == 2
     assert data["tracking_error_max_abs_difference"] < 1e-8
     assert data["speed_ratio"] > 0
+
+
+def test_line_search_cap_leaves_the_accelerations(simulated_panda):
+    """The shipped models cap the constraint solver's line search (robots/description.LS_ITERATIONS, for MJX's
+    speed): along the simulate run's states, torques and disturbance, MuJoCo's accelerations equal those with its
+    default line search (50 iterations) to 1e-10."""
+    from sfftac_jax.robots.description import LS_ITERATIONS
+
+    code, out = simulated_panda
+    xml = (out / "plant.xml").read_text()
+    assert f'ls_iterations="{LS_ITERATIONS}"' in xml
+    default = mujoco.MjModel.from_xml_string(xml.replace(f' ls_iterations="{LS_ITERATIONS}"', ""))
+    capped = mujoco.MjModel.from_xml_string(xml)
+    z, summary = np.load(out / "trajectory.npz"), json.loads((out / "summary.json").read_text())
+    d = mujoco.MjData(capped)
+    d.qpos[:], d.qvel[:] = np.split(np.asarray(summary["x0"]), 2)
+    for u, f in zip(z["mujoco_ctrl"], z["mujoco_qfrc_applied"], strict=True):
+        d.ctrl[:], d.qfrc_applied[:] = u, f
+        d0 = mujoco.MjData(default)
+        d0.qpos[:], d0.qvel[:], d0.ctrl[:], d0.qfrc_applied[:] = d.qpos, d.qvel, u, f
+        mujoco.mj_forward(default, d0)
+        mujoco.mj_step(capped, d)
+        np.testing.assert_allclose(d.qacc, d0.qacc, rtol=0, atol=1e-10)

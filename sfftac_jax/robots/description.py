@@ -102,6 +102,11 @@ def urdf(name: str, links: tuple[Link, ...], header: str) -> str:
 
 TIMESTEP = 0.001
 """The shipped MJCF's timestep [s]; `--plant mujoco` sets its own (a divisor of the digital loop's tick)."""
+LS_ITERATIONS = 8
+"""The constraint solver's line-search iterations (MuJoCo's default 50). Along a 10 s closed loop of the Panda the
+accelerations equal the default's to 2e-14 with 8 (0.85 rad/s^2 apart with 4; MuJoCo's C library); MJX, which runs
+a vmapped batch's line search for as long as its slowest lane, steps 4.7x faster (21 against 97 us per state and
+step, friction loss and limits on; tests/test_mujoco.py checks the accelerations)."""
 INTEGRATOR = "implicitfast"
 """MuJoCo's integrator in the shipped MJCF: semi-implicit in the joint damping (MJX has no `implicit`)."""
 
@@ -118,7 +123,7 @@ def mjcf(name: str, links: tuple[Link, ...], header: str, *, timestep: float = T
     every digit (repr), so that the file is the model exactly."""
     scale = np.ones(len(links)) if link_scale is None else np.asarray(link_scale, np.float64)
     out = [f"<!-- {header} -->", f'<mujoco model="{name}">', '  <compiler angle="radian" autolimits="true"/>',
-           f'  <option timestep="{float(timestep)!r}" integrator="{integrator}">',
+           f'  <option timestep="{float(timestep)!r}" integrator="{integrator}" ls_iterations="{LS_ITERATIONS}">',
            # No warm start of the constraint solver: the state is (q, qd) alone, so that a rollout restarted
            # from a saved state, or replayed from its torques, is the same rollout.
            '    <flag warmstart="disable"/>', "  </option>", "  <worldbody>"]
