@@ -18,10 +18,11 @@ and sets the payload body's mass in the compiled model, row by row. MuJoCo's con
 (dof_invweight0, computed when a model is compiled) stays the nominal model's there; `simulate`, which runs
 one plant, compiles the exact model it steps and writes it as plant.xml.
 
-Measured on this 2-core machine (Panda, 64 states, 200 steps, limits and friction loss on): XLA's CPU option
-`--xla_cpu_use_fusion_emitters=false` makes a vmapped MJX rollout 43 us per state and step instead of
-26 ms, and its compile 12 s instead of minutes; the command line sets it for `--plant mujoco`
-(`sfftac_jax.devices.prefer_mjx_compiles`). A user of the library sets it in XLA_FLAGS before JAX starts.
+Measured on this 2-core machine (Panda, 64 states, 200 steps, limits and friction loss on, MuJoCo's default
+line search): XLA's CPU option `--xla_cpu_use_fusion_emitters=false` makes a vmapped MJX rollout 43 us per
+state and step instead of 26 ms, and its compile 12 s instead of minutes; the command line sets it for
+`--plant mujoco` (`sfftac_jax.devices.prefer_mjx_compiles`). A user of the library sets it in XLA_FLAGS before
+JAX starts. The shipped models' line-search cap (robots/description.LS_ITERATIONS) makes it 4.7x faster again.
 """
 
 import dataclasses
