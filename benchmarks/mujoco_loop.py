@@ -183,7 +183,7 @@ def main(argv: list[str] | None = None) -> int:
          speed_ratio_with_compile=peer_s / (mc.run_s + mc.compile_s), settle_equal=int(same),
          tracking_error_max_abs_difference=err_gap,
          settle_p50={"mjx": float(np.median(settle_mjx)), "peer": float(np.median(settle_peer))},
-         settle_max_abs_difference=float(np.max(np.abs(settle_mjx - settle_peer)[both], initial=0.0)))
+         settle_max_abs_difference=float(np.max(np.abs(settle_mjx[both] - settle_peer[both]), initial=0.0)))
     return 0
 
 

@@ -207,21 +207,21 @@ def test_envelope_refuses_the_continuous_loop_on_mujoco(tmp_path, capsys):
 
 
 def test_sim_to_sim_benchmark(tmp_path):
-    """benchmarks.sim_to_sim at a tiny size: one row per controller and plant, with the table's fields; the
-    project's plant and MuJoCo's differ (damping, friction loss, limits), MuJoCo without these three comes
-    closer to the project's plant (the integrator and the timestep remain)."""
+    """benchmarks.sim_to_sim at a tiny size: one row per plant with the table's fields; MuJoCo without the three
+    effects the project's plant lacks (damping, friction loss, limits) gives the project's plant's ISE to 2 %
+    (the integrator and the timestep remain)."""
     from benchmarks import sim_to_sim
 
     out = tmp_path / "gap.json"
     code = sim_to_sim.main(["--robot", "panda", "--controllers", "ct-pid", "--n", "2", "--t1", "0.2",
-                            "--variants", "own plant,MuJoCo,without all three", "--out", str(out)])
+                            "--variants", "own plant,without all three", "--out", str(out)])
     assert code == 0
     rows = {r["plant"].strip(): r for r in json.loads(out.read_text())["results"]}
-    assert set(rows) == {"own plant", "MuJoCo", "without all three"}
+    assert set(rows) == {"own plant", "without all three"}
     for r in rows.values():
         assert {"mean_ise", "settle_p50", "settle_p95", "unsettled", "steady_state_error", "torque_variation"} <= set(r)
-    own, full, bare = (rows[k]["mean_ise"] for k in ("own plant", "MuJoCo", "without all three"))
-    assert abs(bare - own) < abs(full - own)
+    own, bare = rows["own plant"]["mean_ise"], rows["without all three"]["mean_ise"]
+    assert own > 0 and abs(bare - own) < 0.02 * own
 
 
 def test_mujoco_loop_benchmark_peer_computes_the_same_rollouts(tmp_path):
@@ -230,7 +230,7 @@ def test_mujoco_loop_benchmark_peer_computes_the_same_rollouts(tmp_path):
     from benchmarks import mujoco_loop
 
     out = tmp_path / "loop.json"
-    assert mujoco_loop.main(["--n", "2", "--t1", "0.2", "--processes", "1", "--out", str(out)]) == 0
+    assert mujoco_loop.main(["--n", "2", "--t1", "0.1", "--processes", "1", "--out", str(out)]) == 0
     data = json.loads(out.read_text())
     assert data["settle_equal"] == 2
     assert data["tracking_error_max_abs_difference"] < 1e-8

@@ -9,7 +9,7 @@ import numpy as np
 
 from sfftac_jax.bounds import DEFAULT_ZETA, bounds_summary, t_max
 from sfftac_jax.controllers import get_controller
-from sfftac_jax.io import save_figure, write_json
+from sfftac_jax.io import output_set, save_figure, write_json
 from sfftac_jax.metrics import TOL
 from sfftac_jax.simulate import ACCURATE
 from sfftac_jax.uncertainty import PlantSpread
@@ -105,20 +105,21 @@ def write_outputs(
         "optimality_gap_notes": list(gap_notes),  # why a bound file that holds a set's rows was not used
         **(checks or {}),
     }
-    write_json(out / "report.json", report)
     history = state["history"]
-    fig = figures.cost_curves(history, before["cost"], args.horizon, args.heldout_t1)
-    save_figure(fig, out / figures.FILENAMES[0])
     traces = {"before": before["traces"], "after": best["traces"], "nsftsmc": nsftsmc["traces"]}
-    save_figure(figures.tracking(t, traces, TOL), out / figures.FILENAMES[1])
     panels = {
         name: {"before": before["settle"][name], "after": best["settle"][name], "nsftsmc": nsftsmc["settle"][name]}
         for name in before["settle"]
     }
-    save_figure(figures.settling(panels, args.heldout_t1, TOL), out / figures.FILENAMES[2])
     found = {name: g for name, g in gaps.items() if g is not None}
-    if found:
-        save_figure(gap.figure(found), out / gap.FIGURE)
+    with output_set(out) as stage:  # the report and its figures appear together or not at all
+        write_json(stage / "report.json", report)
+        save_figure(figures.cost_curves(history, before["cost"], args.horizon, args.heldout_t1),
+                    stage / figures.FILENAMES[0])
+        save_figure(figures.tracking(t, traces, TOL), stage / figures.FILENAMES[1])
+        save_figure(figures.settling(panels, args.heldout_t1, TOL), stage / figures.FILENAMES[2])
+        if found:
+            save_figure(gap.figure(found), stage / gap.FIGURE)
 
 
 SET_LABELS = {"nominal": "nominal plant", "uncertain": "held-out plants",
