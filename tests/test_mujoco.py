@@ -144,7 +144,7 @@ def test_plant_batch_rows_are_the_compiled_perturbed_models():
 @pytest.fixture(scope="module")
 def simulated_panda(tmp_path_factory):
     out = tmp_path_factory.mktemp("panda") / "out"
-    code = run_cli(["simulate", "--robot", "panda", "--plant", "mujoco", "--case", "1", "--controller", "sfftac",
+    code = run_cli(["simulate", "--robot", "panda", "--plant", "mujoco", "--case", "1", "--controller", "ct-pid",
                     "--t1", "0.3", "--noise-q", "1e-4", "--noise-qd", "1e-2", "--out", str(out)])
     return code, out
 
@@ -213,7 +213,7 @@ def test_sim_to_sim_benchmark(tmp_path):
     from benchmarks import sim_to_sim
 
     out = tmp_path / "gap.json"
-    code = sim_to_sim.main(["--robot", "panda", "--controllers", "ct-pid", "--n", "2", "--t1", "0.2",
+    code = sim_to_sim.main(["--robot", "ur5e", "--controllers", "ct-pid", "--n", "2", "--t1", "0.2",
                             "--variants", "own plant,without all three", "--out", str(out)])
     assert code == 0
     rows = {r["plant"].strip(): r for r in json.loads(out.read_text())["results"]}
@@ -230,7 +230,7 @@ def test_mujoco_loop_benchmark_peer_computes_the_same_rollouts(tmp_path):
     from benchmarks import mujoco_loop
 
     out = tmp_path / "loop.json"
-    assert mujoco_loop.main(["--n", "2", "--t1", "0.1", "--processes", "1", "--out", str(out)]) == 0
+    assert mujoco_loop.main(["--robot", "ur5e", "--n", "2", "--t1", "0.1", "--processes", "1", "--out", str(out)]) == 0
     data = json.loads(out.read_text())
     assert data["settle_equal"] == 2
     assert data["tracking_error_max_abs_difference"] < 1e-8
