@@ -85,9 +85,8 @@ def main(argv: list[str] | None = None) -> int:
             raise UsageError(f"--variants: unknown {unknown}; choose from {[k.strip() for k in VARIANTS]}")
         variants = {k: v for k, v in VARIANTS.items() if k.strip() in labels}
     digital = DigitalLoop(rate=args.rate)
-    tick = digital.ts / digital.grid(args.t1)[0]
     try:  # every plant built (and its timestep checked) before the first rollout
-        arms = {k: robot.true_arm if s is None else mujoco_arm(robot, s, tick) for k, s in variants.items()}
+        arms = {k: robot.true_arm if s is None else mujoco_arm(robot, s, digital.tick) for k, s in variants.items()}
     except MuJoCoError as e:
         raise UsageError(str(e)) from None
     x0s = robot.sample_states(jax.random.PRNGKey(args.seed), args.n)

@@ -378,8 +378,7 @@ def true_plant(args: argparse.Namespace, robot, digital):
     try:
         settings = MuJoCoSettings(timestep=args.mujoco_timestep, integrator=args.mujoco_integrator,
                                   **{e: e not in args.mujoco_without for e in EFFECTS})
-        a, _, _ = digital.grid(1.0)
-        arm = mujoco_arm(robot, settings, digital.ts / a)
+        arm = mujoco_arm(robot, settings, digital.tick)
     except MuJoCoError as e:
         raise UsageError(str(e)) from None
     return dataclasses.replace(robot, true_arm=arm)

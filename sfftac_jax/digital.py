@@ -107,6 +107,11 @@ class DigitalLoop(eqx.Module):
             "plant_solver": f"RK4, substeps <= {self.max_substep:g} s",
         }
 
+    @property
+    def tick(self) -> float:
+        """The scan's tick h [s] on the default save grid (the module docstring): Ts / ticks per sample."""
+        return self.ts / self.grid(1.0)[0]
+
     def grid(self, t1: float, save_dt: float = SAVE_DT) -> tuple[int, int, int]:
         """(ticks per sample, ticks per save step, saved points N) for horizon t1."""
         saves_per_s = round(1.0 / save_dt)

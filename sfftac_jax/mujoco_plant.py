@@ -207,12 +207,10 @@ class MuJoCoArm(AbstractManipulator):
 
     def describe(self) -> dict:
         """The plant as written into summaries: what anyone needs to replay it in MuJoCo."""
-        mj = self.compiled.mj
-        integrator = {0: "euler", 1: "rk4", 2: "implicit", 3: "implicitfast"}.get(int(mj.opt.integrator), "?")
         return {
             "engine": f"MuJoCo {self.compiled.version} (MJX)",
-            "timestep_s": float(mj.opt.timestep),
-            "integrator": integrator,
+            "timestep_s": self.timestep,
+            "integrator": self.settings.integrator,  # the model was written from the settings (`plant_xml`)
             "steps_per_tick": int(self.steps),
             **self.settings.effects(),
         }

@@ -141,11 +141,9 @@ def run(args: argparse.Namespace) -> int:
     out = prepare_out_dir(args.out)
     x0s = robot.sample_states(jax.random.PRNGKey(args.seed), args.n)
     spread = PlantSpread(args.plant_spread, args.payload)
-
-    def plant_sets(rate):
-        arm = robots[rate].true_arm
-        return {"nominal": batch_of(arm, args.n),
-                "uncertain": sample_plants(jax.random.PRNGKey(args.plant_seed), args.n, spread, arm)}
+    key = jax.random.PRNGKey(args.plant_seed)
+    plant_sets = {r: {"nominal": batch_of(robots[r].true_arm, args.n),
+                      "uncertain": sample_plants(key, args.n, spread, robots[r].true_arm)} for r in rates}
     shared = SFFTACGains(u_max=u_max)  # the paper's gains and NSFTSMC run at the file's torque limit
     controllers = {"gains": (name, gains), "paper": ("sfftac", shared), "nsftsmc": ("nsftsmc", shared)}
     if args.gains is None:
@@ -159,7 +157,7 @@ def run(args: argparse.Namespace) -> int:
             loop = robots[rate].closed_loop(name, g)
             digital = None if rate is None else DigitalLoop(rate=rate, noise_q=NOISE_LEVELS[noise][0],
                                                             noise_qd=NOISE_LEVELS[noise][1])
-            mc = run_rollouts(loop, x0s, args.t1, plants=plant_sets(rate)[plants], digital=digital,
+            mc = run_rollouts(loop, x0s, args.t1, plants=plant_sets[rate][plants], digital=digital,
                               noise_seed=args.noise_seed, progress=False)
             rows.append({"controller": label, "rate_hz": rate, "noise": noise, "plants": plants,
                          **cell_statistics(mc.metrics)})
