@@ -240,8 +240,8 @@ def make_described(module) -> Robot:
     name = module.__name__.rsplit(".", 1)[-1]
     # The armature (rotor inertia) is a number of the arm's description, as the PUMA's: the project's plant and
     # the controller's model have it (exact, as the paper's J1, J2), the MuJoCo plant adds damping, friction loss
-    # and limits. Without it the Panda's wrist would be 0.005 kg m^2 about joint 7, against which the paper's
-    # disturbance (0.8 N m there) swings the default computed-torque PID by 2-3 rad (docs/mujoco.md).
+    # and limits. Without it the Panda's wrist would be 0.005 kg m^2 about joint 7, on which the paper's
+    # disturbance (0.8 N m there) is 160 rad/s^2 of acceleration (docs/mujoco.md).
     return urdf_robot(
         name, DATA / f"{name}.urdf", armature=[link.armature for link in module.LINKS], q_start=module.Q_START,
         q_final=module.Q_FINAL, source=module.SOURCE, mujoco_links=module.LINKS,
