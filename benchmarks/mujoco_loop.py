@@ -134,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
     robot = get_robot(args.robot)
     digital = DigitalLoop(rate=args.rate)
     arm = mujoco_arm(robot, MuJoCoSettings(), digital.tick)
-    loop = dataclasses.replace(robot, true_arm=arm).closed_loop(CONTROLLER)
+    loop = robot.with_true_arm(arm).closed_loop(CONTROLLER)
     x0s = robot.sample_states(jax.random.PRNGKey(args.seed), args.n)
     t = save_grid(args.t1, SAVE_DT)
 

@@ -93,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for controller in args.controllers:
         for label, arm in arms.items():
-            loop = dataclasses.replace(robot, true_arm=arm).closed_loop(controller, params[controller])
+            loop = robot.with_true_arm(arm).closed_loop(controller, params[controller])
             start = time.perf_counter()
             mc = run_rollouts(loop, x0s, args.t1, plants=batch_of(arm, args.n), digital=digital, progress=False)
             m = mc.metrics

@@ -364,8 +364,6 @@ def true_plant(args: argparse.Namespace, robot, digital):
     """The robot with the true plant that --plant names: itself (own), or its MuJoCo plant in place of its
     true arm (--plant mujoco, for the digital loop `digital`). MuJoCo options without --plant mujoco, or a
     robot without a MuJoCo description, raise UsageError."""
-    import dataclasses
-
     if getattr(args, "plant", "own") == "own":
         given = [flag for flag, value, default in (
             ("--mujoco-timestep", args.mujoco_timestep, None), ("--mujoco-integrator", args.mujoco_integrator,
@@ -381,7 +379,7 @@ def true_plant(args: argparse.Namespace, robot, digital):
         arm = mujoco_arm(robot, settings, digital.tick)
     except MuJoCoError as e:
         raise UsageError(str(e)) from None
-    return dataclasses.replace(robot, true_arm=arm)
+    return robot.with_true_arm(arm)
 
 
 def digital_summary(digital, robot) -> dict:

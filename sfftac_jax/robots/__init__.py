@@ -107,6 +107,11 @@ class Robot:
             n=self.n,
         )
 
+    def with_true_arm(self, arm: AbstractManipulator) -> "Robot":
+        """The same robot around another true plant (`--plant mujoco`: its MuJoCo plant); the controller's nominal
+        model, reference and disturbance are unchanged."""
+        return dataclasses.replace(self, true_arm=arm)
+
     def case_states(self) -> np.ndarray:
         """The simulate cases in order of their number, as rows [q, qd] (two-link: the paper's cases 1, 2)."""
         return np.asarray([self.cases[c] for c in sorted(self.cases)], dtype=np.float64)
